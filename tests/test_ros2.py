@@ -15,6 +15,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -28,9 +29,13 @@ from nnilqr.ros2 import bag as rosbag_node
 from nnilqr.ros2.core import (
     NO_FIX,
     NO_ODOMETRY,
+    NO_PLAN,
     STALE_ODOMETRY,
+    STALE_PLAN,
     ControlLoop,
     LoopConfig,
+    SolverThread,
+    TickReport,
     quaternion_to_yaw,
     vehicle_spec,
     yaw_to_quaternion,
@@ -42,59 +47,104 @@ ROS_PYTHON = ROOT / ".venv-ros2" / "bin" / "python"
 
 
 # ------------------------------------------------------------------ the loop, without ROS
+def _rec(status: str = "converged", safe_stop: bool = False) -> StepRecord:
+    return StepRecord(status, 1, 0.0, 0.1, False, safe_stop, 0.0, 0.1, 0.0, 1.0)
+
+
 class ScriptedController:
     """A controller double that returns a scripted command (NaN / out of bounds allowed) and
-    records the observations it was given; for fault injection into :class:`ControlLoop`."""
+    records the observations it was given; for fault injection into :class:`ControlLoop`.
+    With ``plan`` ``[K, m]`` it also exposes a shifted plan like ``MPC.plan``."""
 
-    def __init__(self, vehicle: str, u: np.ndarray) -> None:
+    def __init__(self, vehicle: str, u: np.ndarray, plan: np.ndarray | None = None) -> None:
         self.spec = vehicle_spec(vehicle)
         self.name = "scripted"
         self.u = np.asarray(u, dtype=float)
+        if plan is not None:
+            self.plan = np.asarray(plan, dtype=float)
         self.observations: list[Observation] = []
         self.resets = 0
+        self.safe_stop = False
 
     def reset(self) -> None:
         self.resets += 1
 
     def step(self, obs: Observation) -> tuple[np.ndarray, StepRecord]:
         self.observations.append(obs)
-        rec = StepRecord("converged", 1, 0.0, 0.1, False, False, 0.0, 0.1, 0.0, 1.0)
-        return self.u.copy(), rec
+        status = "safe_stop" if self.safe_stop else "converged"
+        return self.u.copy(), _rec(status, self.safe_stop)
+
+
+class BlockingController(ScriptedController):
+    """A controller whose step blocks until the test releases it (a solve that takes as long
+    as the test wants, without any wall-clock figure)."""
+
+    def __init__(self, vehicle: str, u: np.ndarray) -> None:
+        super().__init__(vehicle, u, plan=np.tile(u, (5, 1)))
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def step(self, obs: Observation) -> tuple[np.ndarray, StepRecord]:
+        self.entered.set()
+        assert self.release.wait(30), "the test never released the solve"
+        return super().step(obs)
+
+
+def _cycle(loop: ControlLoop, now: float) -> tuple[np.ndarray, TickReport]:
+    """A solve and a tick at the same time (what the two threads do when the solve is fast)."""
+    loop.solve(now)
+    return loop.tick(now)
+
+
+def _in_thread(fn, timeout: float = 10.0):
+    """Run ``fn()`` in a thread and return its result; fail (instead of hanging) when it does
+    not return within ``timeout`` s (it would be waiting for the blocked solve)."""
+    out: list = []
+    th = threading.Thread(target=lambda: out.append(fn()), daemon=True)
+    th.start()
+    th.join(timeout)
+    assert not th.is_alive() and out, "the call waited for the solve"
+    return out[0]
 
 
 def test_no_odometry_gives_safe_stop_unlatched() -> None:
     ctl = ScriptedController("warthog", np.array([1.0, 0.2]))
     loop = ControlLoop(ctl, LoopConfig())
-    u, rep = loop.tick(0.0)
+    u, rep = _cycle(loop, 0.0)
     assert rep.status == NO_ODOMETRY and rep.safe_stop and not rep.latched
     np.testing.assert_array_equal(u, ctl.spec.safe_command)
     assert not ctl.observations  # the controller is not run without odometry
     loop.on_odometry(0.01, 1.0, 2.0, 0.3, 0.5, 0.1)
-    u, rep = loop.tick(0.05)
-    assert not rep.safe_stop
+    _, rep = loop.tick(0.02)  # odometry but no plan yet: still stopped, not latched
+    assert rep.status == NO_PLAN and rep.safe_stop and not rep.latched
+    u, rep = _cycle(loop, 0.05)
+    assert not rep.safe_stop and rep.advanced == 0 and rep.solves == 1
     np.testing.assert_allclose(u, [1.0, 0.2])
     np.testing.assert_allclose(ctl.observations[-1].pose, [1.0, 2.0, 0.3])
     np.testing.assert_allclose(ctl.observations[-1].model_state, [0.5, 0.1])
+    assert ctl.observations[-1].t == pytest.approx(0.01)  # the state's time: the stamp
 
 
 def test_stale_odometry_latches_safe_stop_until_reset() -> None:
     ctl = ScriptedController("warthog", np.array([2.0, -0.5]))
     loop = ControlLoop(ctl, LoopConfig(odom_timeout=0.25))
     loop.on_odometry(0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
-    assert not loop.tick(0.2)[1].safe_stop  # 0.2 s old: fresh enough
-    u, rep = loop.tick(0.3)  # 0.3 s old: stale
+    assert not _cycle(loop, 0.2)[1].safe_stop  # 0.2 s old: fresh enough
+    n_obs = len(ctl.observations)
+    u, rep = _cycle(loop, 0.3)  # 0.3 s old: stale
+    assert len(ctl.observations) == n_obs  # no solve on stale odometry
     assert rep.status == STALE_ODOMETRY and rep.safe_stop and rep.latched
     np.testing.assert_array_equal(u, safe_stop_command([2.0, -0.5], ctl.spec))
     for k in range(200):  # the stop reaches the safe command and stays there
         u, _ = loop.tick(0.3 + k * ctl.spec.dt)
     np.testing.assert_array_equal(u, ctl.spec.safe_command)
     loop.on_odometry(0.31, 0.0, 0.0, 0.0, 1.0, 0.0)  # odometry returns: still stopped
-    assert loop.tick(0.32)[1].safe_stop
+    assert _cycle(loop, 0.32)[1].safe_stop
     n_resets = ctl.resets
     loop.reset()
     assert ctl.resets == n_resets + 1
     loop.on_odometry(0.4, 0.0, 0.0, 0.0, 1.0, 0.0)
-    assert not loop.tick(0.41)[1].safe_stop
+    assert not _cycle(loop, 0.41)[1].safe_stop
 
 
 def test_gem_safe_stop_ramps_within_rates_and_reads_steering() -> None:
@@ -103,7 +153,7 @@ def test_gem_safe_stop_ramps_within_rates_and_reads_steering() -> None:
     loop = ControlLoop(ctl, LoopConfig())
     loop.on_odometry(0.0, 0.0, 0.0, 0.0, 3.0, 0.2)
     loop.on_steering(angle=0.05, rate=-0.1)
-    u0, _ = loop.tick(0.01)
+    u0, _ = _cycle(loop, 0.01)
     obs = ctl.observations[-1]
     np.testing.assert_allclose(obs.model_state, [3.0, -0.1])
     assert obs.steer == pytest.approx(0.05)
@@ -116,24 +166,137 @@ def test_gem_safe_stop_ramps_within_rates_and_reads_steering() -> None:
         assert np.all(np.abs(u - u0) <= np.asarray(rates) * spec.dt + 1e-12)
 
 
+def test_plan_is_advanced_by_the_periods_elapsed_since_its_state() -> None:
+    spec = vehicle_spec("warthog")
+    dt = spec.dt
+    rows = np.column_stack([0.1 * np.arange(1, 6), -0.05 * np.arange(1, 6)])  # [5, 2]
+    ctl = ScriptedController("warthog", np.array([0.05, 0.0]), plan=rows)
+    loop = ControlLoop(ctl, LoopConfig(odom_timeout=0.35, plan_timeout=0.5))
+    loop.on_odometry(1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    plan = loop.solve(1.02)
+    assert plan is not None and plan.t == pytest.approx(1.0) and plan.commands.shape == (6, 2)
+    expected = np.vstack([[0.05, 0.0], rows])
+    for k in range(8):  # the solver is silent; odometry keeps coming
+        now = 1.0 + k * dt + 0.3 * dt
+        loop.on_odometry(now - 0.01, 0.0, 0.0, 0.0, 1.0, 0.0)
+        u, rep = loop.tick(now)
+        assert not rep.safe_stop and rep.advanced == min(k, 5)
+        np.testing.assert_allclose(u, expected[min(k, 5)])  # past its end: the last row held
+        assert rep.plan_age == pytest.approx(k * dt + 0.3 * dt)
+    # older than plan_timeout: safe stop, not latched; the next plan resumes tracking
+    loop.on_odometry(1.54, 0.0, 0.0, 0.0, 1.0, 0.0)
+    u_prev = loop.u_last
+    u, rep = loop.tick(1.55)
+    assert rep.status == STALE_PLAN and rep.safe_stop and not rep.latched
+    np.testing.assert_allclose(u, safe_stop_command(u_prev, spec))
+    u, rep = _cycle(loop, 1.56)
+    assert not rep.safe_stop and rep.advanced == 0
+    np.testing.assert_allclose(u, [0.05, 0.0])
+
+
+def test_controller_safe_stop_is_eased_one_step_per_tick() -> None:
+    spec = vehicle_spec("warthog")
+    ctl = ScriptedController("warthog", np.array([3.0, 2.0]))
+    loop = ControlLoop(ctl, LoopConfig())
+    loop.on_odometry(0.0, 0.0, 0.0, 0.0, 3.0, 0.0)
+    u, _ = _cycle(loop, 0.01)
+    np.testing.assert_allclose(u, [3.0, 2.0])
+    ctl.safe_stop, ctl.u = True, np.array([0.0, 0.0])  # the MPC stops: it asks for rest at once
+    loop.on_odometry(0.05, 0.0, 0.0, 0.0, 3.0, 0.0)
+    loop.solve(0.06)
+    step = np.asarray(spec.stop_rates) * spec.dt
+    prev = u
+    for k in range(1, 40):  # a solve every third tick: each tick one rate-limited step
+        loop.on_odometry(0.05 * k, 0.0, 0.0, 0.0, 3.0, 0.0)
+        if k % 3 == 0:
+            loop.solve(0.05 * k)
+        u, rep = loop.tick(0.05 * k + 0.01)
+        assert rep.safe_stop and rep.status == "safe_stop"
+        assert np.all(np.abs(u - prev) <= step + 1e-12)
+        assert np.all(np.abs(u) <= np.abs(prev) + 1e-12)  # toward the safe command
+        prev = u
+    np.testing.assert_allclose(u, spec.safe_command)
+
+
+def test_tick_never_waits_for_a_solve_and_the_watchdog_still_stops() -> None:
+    spec = vehicle_spec("warthog")
+    dt = spec.dt
+    t = [0.0]
+    ctl = BlockingController("warthog", np.array([1.5, 0.3]))
+    loop = ControlLoop(ctl, LoopConfig(odom_timeout=0.35), clock=lambda: t[0])
+    ctl.release.set()  # the first solve is quick: a plan exists
+    loop.on_odometry(0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    loop.solve(0.0)
+    ctl.release.clear()
+    ctl.entered.clear()
+    worker = SolverThread(loop, idle_timeout=0.05).start()
+    try:
+        loop.on_odometry(0.05, 0.0, 0.0, 0.0, 1.0, 0.0)  # wakes the worker, whose solve blocks
+        assert ctl.entered.wait(10), "the solver thread did not start a solve"
+        # the solve hangs; ticks still come every period, from the last plan, until the
+        # odometry (last at 0.05 s) is older than odom_timeout: then a latched, eased stop
+        reps = []
+        for k in range(1, 16):
+            t[0] = k * dt + 0.001
+            reps.append(_in_thread(loop.tick))
+        assert all(not rep.safe_stop for u, rep in reps if rep.odom_age <= 0.35)
+        assert [rep.advanced for u, rep in reps[:3]] == [1, 2, 3]
+        first = next(i for i, (u, rep) in enumerate(reps) if rep.safe_stop)
+        assert reps[first][1].status == STALE_ODOMETRY and reps[first][1].latched
+        assert reps[first][1].odom_age <= 0.35 + dt  # within one tick of the timeout
+        cmds = np.array([u for u, _ in reps[first - 1 :]])
+        assert np.all(np.diff(np.abs(cmds), axis=0) <= 1e-12)
+        assert np.all(np.abs(np.diff(cmds, axis=0)) <= np.asarray(spec.stop_rates) * dt + 1e-12)
+    finally:
+        ctl.release.set()
+        worker.stop()
+    assert not worker.alive and worker.error is None
+    assert loop.solves == 2  # the blocked solve finished once released, on stale-free odometry
+
+
+def test_deadline_misses_count_slow_solves_and_late_ticks() -> None:
+    spec = vehicle_spec("warthog")
+
+    class Slow(ScriptedController):
+        def step(self, obs: Observation) -> tuple[np.ndarray, StepRecord]:
+            time.sleep(1.5 * spec.dt)  # at least this long: an overrun whatever the machine
+            return super().step(obs)
+
+    loop = ControlLoop(Slow("warthog", np.array([1.0, 0.0])), LoopConfig())
+    loop.on_odometry(0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    loop.solve(0.0)
+    assert loop.solve_overruns == 1 and loop.deadline_misses == 1
+    for now in (0.01, 0.06, 0.11, 0.2):  # the last tick comes 0.09 s after the previous
+        _, rep = loop.tick(now)
+    assert rep.late_ticks == 1 and rep.solve_overruns == 1 and rep.deadline_misses == 2
+    assert rep.ticks == 4 and rep.solves == 1 and rep.solve_ms >= 1.5 * spec.dt * 1e3
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     st.sampled_from(["warthog", "gem"]),
     st.lists(
         st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.just(math.nan)),
-        min_size=3,
-        max_size=3,
+        min_size=12,
+        max_size=12,
     ),
     st.floats(0.0, 2.0),
+    st.booleans(),
 )
-def test_every_command_finite_and_within_bounds(vehicle: str, raw: list, age: float) -> None:
+def test_every_command_finite_and_within_bounds(
+    vehicle: str, raw: list, age: float, stop: bool
+) -> None:
     spec = vehicle_spec(vehicle)
     m = len(spec.control_names)
-    ctl = ScriptedController(vehicle, np.asarray(raw[:m]))
+    ctl = ScriptedController(
+        vehicle, np.asarray(raw[:m]), plan=np.asarray(raw[: 3 * m]).reshape(3, m)
+    )
+    ctl.safe_stop = stop
     loop = ControlLoop(ctl, LoopConfig())
     loop.on_odometry(0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
     loop.on_steering(angle=0.0, rate=0.0)
-    for now in (age, age + spec.dt):
+    loop.solve(0.0)
+    for now in (age / 4, age, age + spec.dt):  # plans advanced by 0 .. 40 periods
         u, _ = loop.tick(now)
         assert u.shape == (m,)
         assert np.all(np.isfinite(u))
@@ -145,12 +308,12 @@ def test_fix_estimator_waits_for_a_fix_then_fuses() -> None:
     cfg = LoopConfig(estimator="fix")
     loop = ControlLoop(ctl, cfg)
     loop.on_odometry(0.0, 100.0, 100.0, 0.2, 1.0, 0.0)  # odometry pose is ignored
-    assert loop.tick(0.01)[1].status == NO_FIX
+    assert _cycle(loop, 0.01)[1].status == NO_FIX
     from nnilqr.reference import LocalFrame
 
     lat, lon = LocalFrame(*cfg.origin).to_latlon(np.array([3.0]), np.array([-4.0]))
     loop.on_fix(0.02, float(lat[0]), float(lon[0]))
-    _, rep = loop.tick(0.03)
+    _, rep = _cycle(loop, 0.03)
     assert not rep.safe_stop
     np.testing.assert_allclose(ctl.observations[-1].pose, [3.0, -4.0, 0.2], atol=1e-6)
     # odometry keeps coming but the fixes stop: dead reckoning is trusted for fix_timeout only
@@ -158,7 +321,7 @@ def test_fix_estimator_waits_for_a_fix_then_fuses() -> None:
     for k in range(1, 60):
         t = 0.03 + 0.05 * k
         loop.on_odometry(t, 0.0, 0.0, 0.2, 1.0, 0.0)
-        _, rep = loop.tick(t + 0.001)
+        _, rep = _cycle(loop, t + 0.001)
         assert (rep.status == NO_FIX) == (t + 0.001 - 0.02 > cfg.fix_timeout)
         assert rep.safe_stop == (rep.status == NO_FIX)
     assert len(ctl.observations) > n_obs
@@ -170,6 +333,8 @@ def test_fix_estimator_waits_for_a_fix_then_fuses() -> None:
         {"odom_timeout": 0.0},
         {"odom_timeout": 0.6},
         {"odom_timeout": math.nan},
+        {"plan_timeout": 0.0},
+        {"plan_timeout": math.inf},
         {"estimator": "kalman"},
         {"fix_timeout": -1.0},
         {"origin": (91.0, 0.0)},
@@ -284,13 +449,6 @@ def _read_bag(path: Path) -> dict[str, list[tuple[float, object]]]:
 
 @pytest.mark.live
 @needs_ros
-@pytest.mark.xfail(
-    reason="known (issue 8 open): on the 2-core CI machine, with sim, recorder and controller "
-    "sharing the cores, the control node loses 10-25 % of its 20 Hz ticks and odometry "
-    "sometimes arrives more than 0.25 s late, latching a stale-odometry stop mid-run; it "
-    "passed on the helper's machine state (18.4-20.1 Hz) but fails on a fresh clone",
-    strict=False,
-)
 def test_live_sim_and_control_over_ros2(tmp_path: Path) -> None:
     from nnilqr.logs import read_log
     from nnilqr.reference import Reference

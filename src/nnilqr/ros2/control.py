@@ -28,13 +28,21 @@ Publications:
 - ``diagnostics_topic`` (``/diagnostics``, ``diagnostic_msgs/DiagnosticArray``), one status
   ``nnilqr/control`` per tick: level OK / WARN (fallback) / ERROR (safe stop), message the
   status, values ``status, safe_stop, latched, solve_ms, cross_track, odom_age,
-  deadline_misses, ticks, fallback, iterations``.
+  deadline_misses, ticks, fallback, iterations, tick_ms, plan_age, advanced, solves,
+  solve_overruns, late_ticks`` (:class:`~nnilqr.ros2.core.TickReport`).
+
+Threads: the MPC runs in its own solver thread (:class:`~nnilqr.ros2.core.SolverThread`, one
+solve per fresh odometry message); a ``SingleThreadedExecutor`` runs the subscriptions and the
+timer, whose tick only checks the watchdog and publishes the latest plan's command for now, so
+the command rate holds even when a solve takes longer than a period (JAX releases the GIL while
+the compiled solver runs). ``gil_switch_interval`` (s, default 0.001, ``sys.setswitchinterval``)
+bounds how long the executor thread waits for the GIL behind the solver thread.
 
 QoS: ``qos_depth``, ``qos_reliability``, ``qos_durability`` (see :mod:`nnilqr.ros2.qos`).
-Watchdog and estimator: :mod:`nnilqr.ros2.core` (``odom_timeout``, ``estimator``,
-``origin_lat``, ``origin_lon`` parameters). The odometry's age is measured from its header
-stamp on the wall clock (publisher and controller clocks synchronized, as on one machine or
-with chrony), so messages that queued up behind a slow tick do not count as fresh. The
+Watchdog and estimator: :mod:`nnilqr.ros2.core` (``odom_timeout``, ``plan_timeout``,
+``estimator``, ``origin_lat``, ``origin_lon`` parameters). The odometry's age is measured from
+its header stamp on the wall clock (publisher and controller clocks synchronized, as on one
+machine or with chrony), so messages that queued up in transit do not count as fresh. The
 controller is compiled (two warm-up solves) before the timer starts; the node logs ``ready``
 then.
 """
@@ -52,6 +60,7 @@ from nnilqr.ros2.core import (
     VEHICLES,
     ControlLoop,
     LoopConfig,
+    SolverThread,
     TickReport,
     build_mpc,
     default_horizon,
@@ -88,6 +97,18 @@ def message_time(stamp, arrival: float) -> float:
     return arrival if t <= 0.0 else min(t, arrival)
 
 
+def _percentiles(values: Sequence[float]) -> str:
+    """``"median m, p90 a, p99 b, max c"`` of the finite ``values``."""
+    import numpy as np
+
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return "none"
+    q = np.percentile(v, [50, 90, 99, 100])
+    return f"median {q[0]:.2f}, p90 {q[1]:.2f}, p99 {q[2]:.2f}, max {q[3]:.2f}"
+
+
 def _status_msg(rep: TickReport, stamp):  # -> DiagnosticArray
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
@@ -107,6 +128,12 @@ def _status_msg(rep: TickReport, stamp):  # -> DiagnosticArray
         "ticks": str(rep.ticks),
         "fallback": str(rep.fallback).lower(),
         "iterations": str(rep.iterations),
+        "tick_ms": f"{rep.tick_ms:.3f}",
+        "plan_age": f"{rep.plan_age:.4f}",
+        "advanced": str(rep.advanced),
+        "solves": str(rep.solves),
+        "solve_overruns": str(rep.solve_overruns),
+        "late_ticks": str(rep.late_ticks),
     }
     st = DiagnosticStatus(
         level=level,
@@ -127,8 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import Twist
     from nav_msgs.msg import Odometry
-    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
     from sensor_msgs.msg import NavSatFix
@@ -143,6 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         qos = declare_qos(node)
         odom_timeout = float(param(node, "odom_timeout", LoopConfig.odom_timeout))
+        plan_timeout = float(param(node, "plan_timeout", LoopConfig.plan_timeout))
         estimator = str(param(node, "estimator", "fix" if args.fix else "odom"))
         origin = (
             float(param(node, "origin_lat", DEFAULT_ORIGIN[0])),
@@ -159,15 +186,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 horizon=horizon, iterations=args.iterations, window_points=args.window_points
             ),
         )
+        clock = time.time  # wall clock: the odometry's age is judged by its header stamp
         loop = ControlLoop(
-            mpc, LoopConfig(odom_timeout=odom_timeout, estimator=estimator, origin=origin)
+            mpc,
+            LoopConfig(
+                odom_timeout=odom_timeout,
+                plan_timeout=plan_timeout,
+                estimator=estimator,
+                origin=origin,
+            ),
+            clock=clock,
         )
         spent = warm_up(loop, reference)
         node.get_logger().info(f"controller compiled in {spent:.1f} s")
-        # inputs are taken in their own thread while a tick runs, so a slow solve never leaves
-        # fresh odometry queued (it would look stale to the watchdog at the next tick)
-        inputs = MutuallyExclusiveCallbackGroup()
-        clock = time.time  # wall clock: the odometry's age is judged by its header stamp
 
         def on_odom(msg: Odometry) -> None:
             p, q, tw = msg.pose.pose.position, msg.pose.pose.orientation, msg.twist.twist
@@ -181,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
 
         odom_topic = param(node, "odom_topic", "/odom")
-        node.create_subscription(Odometry, odom_topic, on_odom, qos, callback_group=inputs)
+        node.create_subscription(Odometry, odom_topic, on_odom, qos)
         if estimator == "fix":
             node.create_subscription(
                 NavSatFix,
@@ -190,7 +221,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                     loop.on_fix(clock(), m.latitude, m.longitude) if m.status.status >= 0 else None
                 ),
                 qos,
-                callback_group=inputs,
             )
         spec = loop.spec
         if args.vehicle == "warthog":
@@ -207,14 +237,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 param(node, "steer_topic", "/steering_angle"),
                 lambda m: loop.on_steering(angle=m.data),
                 qos,
-                callback_group=inputs,
             )
             node.create_subscription(
                 Float64,
                 param(node, "steer_rate_topic", "/steering_rate"),
                 lambda m: loop.on_steering(rate=m.data),
                 qos,
-                callback_group=inputs,
             )
             defaults = ("/nnilqr/accel_cmd", "/nnilqr/brake_cmd", "/nnilqr/steer_rate_cmd")
             names = ("throttle_topic", "brake_topic", "steer_rate_cmd_topic")
@@ -233,33 +261,59 @@ def main(argv: Sequence[str] | None = None) -> int:
             qos,
         )
         mode = [""]
+        tick_ms: list[float] = []
+        solve_ms: list[float] = []
+        seen = [0]
+        solver = SolverThread(loop)
 
         def on_tick() -> None:
             u, rep = loop.tick(clock())
             publish(u)
             diag.publish(_status_msg(rep, node.get_clock().now().to_msg()))
+            tick_ms.append(rep.tick_ms)
+            if rep.solves != seen[0]:  # a new plan since the last tick: its solve time
+                seen[0] = rep.solves
+                solve_ms.append(rep.solve_ms)
             now_mode = "tracking"
             if rep.safe_stop or rep.fallback:
                 now_mode = "safe_stop" if rep.safe_stop else "fallback"
             if now_mode != mode[0]:  # log transitions, not every status change
                 node.get_logger().info(f"{now_mode} ({rep.status}, tick {rep.ticks})")
                 mode[0] = now_mode
+            if solver.error is not None and mode[0] != "solver_error":
+                node.get_logger().error(f"solver thread failed: {solver.error!r}")
+                mode[0] = "solver_error"
 
-        node.create_timer(spec.dt, on_tick, callback_group=MutuallyExclusiveCallbackGroup())
+        # the executor thread gives up the GIL in every wait and takes it back for each
+        # callback; behind a solver thread that computes in Python/numpy, each take waits up
+        # to the switch interval (5 ms by default, the GIL's convoy effect), which stretched
+        # ticks and odometry callbacks by 100 ms and more on a loaded 2-core machine
+        sys.setswitchinterval(float(param(node, "gil_switch_interval", 0.001)))
+        solver.start()
+        node.create_timer(spec.dt, on_tick)
         node.get_logger().info(
             f"ready: {args.vehicle} at {1 / spec.dt:.0f} Hz, estimator {estimator}, "
             f"reference {args.reference} ({reference.length:.1f} m)"
         )
-        executor = MultiThreadedExecutor(num_threads=2)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if "solver" in locals():
+            solver.stop()
         if "loop" in locals():  # rosout is gone after a signal: plain stderr
             print(
-                f"nnilqr_control: stopped after {loop.ticks} ticks, "
-                f"{loop.deadline_misses} deadline misses",
+                f"nnilqr_control: stopped after {loop.ticks} ticks and {loop.solves} solves, "
+                f"{loop.deadline_misses} deadline misses ({loop.solve_overruns} solves longer "
+                f"than a period, {loop.late_ticks} late ticks)",
+                file=sys.stderr,
+            )
+        if "tick_ms" in locals() and tick_ms and solve_ms:
+            print(
+                f"nnilqr_control: tick work ms {_percentiles(tick_ms)}; "
+                f"solve ms {_percentiles(solve_ms)}",
                 file=sys.stderr,
             )
         node.destroy_node()

@@ -1,23 +1,38 @@
 """The ROS-free part of the live nodes: controller construction, the control loop, its watchdog.
 
-:class:`ControlLoop` is what the ``control`` node runs on every timer tick, written without
-ROS so that it can be tested in any environment. The node only converts messages into calls:
+The live control loop, written without ROS so that it can be tested in any environment. It
+has two halves that the ``control`` node runs in two threads, so that the timer never waits for
+a solve (a real-time loop: the rate holds whatever a solve costs):
 
-- :meth:`ControlLoop.on_odometry` (``nav_msgs/Odometry``: pose and twist; for the GEM also the
-  steering angle and rate, :meth:`ControlLoop.on_steering`);
-- :meth:`ControlLoop.on_fix` (``sensor_msgs/NavSatFix``, optional);
-- :meth:`ControlLoop.tick` at the vehicle's rate, returning the command ``[m]`` and a
-  :class:`TickReport` (what goes on the diagnostics topic).
+- the solver (:class:`SolverThread`, a plain thread): each time fresh odometry arrives,
+  :meth:`ControlLoop.solve` runs the estimator and the MPC on it and publishes a
+  :class:`Plan`, the solve's first command followed by the MPC's shifted plan (``MPC.plan``),
+  time-indexed from the time of the state it was solved from;
+- the tick (:meth:`ControlLoop.tick`, the node's wall-clock timer at the vehicle's rate; well
+  under a millisecond of work): the watchdog, then the latest plan's command for now, row
+  ``k = floor((now - plan.t) / dt)`` (``k = 0``, the solve's first command, when the solve
+  ran on the latest odometry; a later row when the solver fell behind), returning the command
+  ``[m]`` and a :class:`TickReport` (what goes on the diagnostics topic).
 
-Watchdog (checked first on every tick; a stop is a safe-stop command, never a non-finite one):
+The node only converts messages into calls: :meth:`ControlLoop.on_odometry`
+(``nav_msgs/Odometry``: pose and twist; for the GEM also the steering angle and rate,
+:meth:`ControlLoop.on_steering`), :meth:`ControlLoop.on_fix` (``sensor_msgs/NavSatFix``,
+optional).
+
+Watchdog (checked first on every tick; a stop moves the previous command one rate-limited step
+toward the safe command per tick, :func:`~nnilqr.vehicles.base.safe_stop_command`, and every
+command passes :func:`~nnilqr.vehicles.base.sanitize_command`: finite, within bounds):
 
 - no odometry received yet (or, with ``estimator="fix"``, no GNSS fix for
-  ``fix_timeout``): safe-stop commands, not latched (the loop starts when they arrive);
+  ``fix_timeout``): safe stop, not latched (the loop starts when they arrive);
 - odometry older than ``LoopConfig.odom_timeout``: safe stop, latched until :meth:`reset`;
+- no plan yet, or the latest plan older than ``LoopConfig.plan_timeout`` (the solver is stuck
+  or starved): safe stop, not latched (tracking resumes with the next plan);
 - a solver failure streak or the vehicle off the path: the MPC's own safe stop (latched in the
-  MPC, ``MPCConfig.max_failures`` / ``max_cross_track`` / ``max_heading_error``);
-- a tick whose work took longer than the control period counts as a deadline miss (reported,
-  the command is still sent).
+  MPC, ``MPCConfig.max_failures`` / ``max_cross_track`` / ``max_heading_error``), eased here;
+- deadline misses, counted and reported, never blocking: a solve that took longer than a
+  control period, and a tick that came more than half a period late (or whose own work took
+  longer than a period).
 
 Estimation: ``estimator="odom"`` takes the pose of the odometry message as it is (the pose of a
 localization stack, e.g. a GNSS/INS); ``"fix"`` runs :class:`~nnilqr.estimate.PoseFilter`:
@@ -31,6 +46,7 @@ Shapes: a command ``u`` is ``[m]`` (``m = len(spec.control_names)``), a pose ``[
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +72,8 @@ DEFAULT_ORIGIN: tuple[float, float] = (30.6187, -96.3365)
 NO_ODOMETRY = "no_odometry"
 STALE_ODOMETRY = "stale_odometry"
 NO_FIX = "no_fix"
+NO_PLAN = "no_plan"
+STALE_PLAN = "stale_plan"
 
 
 def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
@@ -143,10 +161,16 @@ class LoopConfig:
     """Watchdog and estimator settings of the live control loop.
 
     Attributes:
-        odom_timeout: s, odometry older than this stops the vehicle (latched). Default 0.25:
-            five periods at 20 Hz; with one period and scheduling delay the stop begins well
-            within 0.5 s of the last odometry. Must lie in (0, 0.5] (issue 8: "older than 0.5
-            s" is the most that is allowed).
+        odom_timeout: s, odometry older than this stops the vehicle (latched). Default 0.3:
+            six periods at 20 Hz. On the loaded 2-core test machine the odometry's age at a
+            tick reached 0.15-0.19 s while tracking, and ticks came up to 0.17 s apart, so
+            0.3 s leaves a margin on both sides: no false stop, and the stop (the timeout
+            plus at most one, possibly late, tick) begins within 0.5 s of the last odometry.
+            Must lie in (0, 0.5] (issue 8: "older than 0.5 s" is the most that is allowed).
+        plan_timeout: s, a plan whose state is older than this (the solver has produced
+            nothing newer: stuck, or starved of CPU) is not advanced further: safe-stop
+            commands until a fresh plan arrives (not latched). Default 0.5 s, a third of a
+            1.5 s horizon. Must be positive.
         estimator: ``"odom"`` (pose of the odometry message) or ``"fix"`` (Kalman filter of
             odometry and GNSS fixes, module docstring).
         origin: ``(lat, lon)`` deg of the local frame of the reference, for GNSS fixes.
@@ -155,7 +179,8 @@ class LoopConfig:
             treated like stale odometry (dead reckoning drifts).
     """
 
-    odom_timeout: float = 0.25
+    odom_timeout: float = 0.3
+    plan_timeout: float = 0.5
     estimator: str = "odom"
     origin: tuple[float, float] = DEFAULT_ORIGIN
     filter: FilterConfig = field(default_factory=FilterConfig)
@@ -166,6 +191,8 @@ class LoopConfig:
             raise ValueError(
                 f"LoopConfig.odom_timeout must lie in (0, 0.5] s, got {self.odom_timeout}"
             )
+        if not (math.isfinite(self.plan_timeout) and self.plan_timeout > 0):
+            raise ValueError(f"LoopConfig.plan_timeout must be positive, got {self.plan_timeout}")
         if self.estimator not in ("odom", "fix"):
             raise ValueError(
                 f"LoopConfig.estimator must be 'odom' or 'fix', got {self.estimator!r}"
@@ -176,21 +203,60 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class Plan:
+    """What one solve produced: a time-indexed command sequence.
+
+    Attributes:
+        t: s (on the loop's clock), the time of the state the plan was solved from: the
+            odometry's stamp (``estimator="odom"``) or the time the filter was propagated to.
+        commands: ``[K, m]``, ``commands[k]`` is meant for the period ``[t + k dt, t + (k+1)
+            dt)``: row 0 is the solve's first command, rows 1.. the controller's shifted plan
+            (``MPC.plan``; a controller without one gives ``K = 1``, its command held).
+        status: the controller's status name.
+        safe_stop: the controller asked for a safe stop (its own, e.g. the MPC's latched one).
+        fallback: the controller's command came from its previous plan (a failed solve).
+        cross_track: m, of the pose it was solved from.
+        iterations: solver iterations.
+        solve_ms: wall time of the solve (estimator and controller step), ms.
+        seq: number of the solve since the last reset (1, 2, ...).
+    """
+
+    t: float
+    commands: NDArray[np.float64]
+    status: str
+    safe_stop: bool
+    fallback: bool
+    cross_track: float
+    iterations: int
+    solve_ms: float
+    seq: int
+
+
+@dataclass(frozen=True)
 class TickReport:
     """What one tick did (published on the diagnostics topic).
 
     Attributes:
-        status: the MPC's status name, or :data:`NO_ODOMETRY` / :data:`STALE_ODOMETRY` /
-            :data:`NO_FIX`.
+        status: the MPC's status name (of the plan the command came from), or
+            :data:`NO_ODOMETRY` / :data:`STALE_ODOMETRY` / :data:`NO_FIX` / :data:`NO_PLAN` /
+            :data:`STALE_PLAN`.
         safe_stop: the command is a safe-stop command.
         latched: the stop stays on until :meth:`ControlLoop.reset`.
-        solve_ms: wall time of the tick (estimator and MPC), ms.
-        cross_track: signed cross-track error of the estimated pose, m (NaN when unknown).
-        odom_age: s since the last odometry (inf before the first).
-        deadline_misses: ticks so far whose work exceeded the control period.
+        solve_ms: wall time of the latest solve (estimator and MPC), ms (NaN before the first).
+        cross_track: signed cross-track error of the pose of the latest plan, m (NaN when
+            unknown).
+        odom_age: s since the last odometry's stamp (inf before the first).
+        deadline_misses: ``solve_overruns + late_ticks`` so far.
         ticks: ticks so far.
-        fallback: the command came from the previous plan shifted.
-        iterations: solver iterations this tick.
+        fallback: the plan's command came from the controller's previous plan (failed solve).
+        iterations: solver iterations of the latest plan.
+        tick_ms: wall time of this tick's own work, ms.
+        plan_age: s since the state of the plan the command came from (NaN without a plan).
+        advanced: periods the plan was advanced for this command (0: its first command).
+        solves: solves so far.
+        solve_overruns: solves that took longer than a control period.
+        late_ticks: ticks that came more than half a period late (more than 1.5 periods after
+            the previous tick), or whose own work took longer than a period.
     """
 
     status: str
@@ -203,9 +269,15 @@ class TickReport:
     ticks: int
     fallback: bool = False
     iterations: int = 0
+    tick_ms: float = 0.0
+    plan_age: float = math.nan
+    advanced: int = 0
+    solves: int = 0
+    solve_overruns: int = 0
+    late_ticks: int = 0
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Odom:
     t: float
     pose: NDArray[np.float64]
@@ -216,12 +288,17 @@ class _Odom:
 class ControlLoop:
     """The live control loop around a :class:`~nnilqr.mpc.Controller` (module docstring).
 
+    Two entry points run in two threads of the node: :meth:`solve` (the solver worker, see
+    :class:`SolverThread`) and :meth:`tick` (the timer). They share only immutable snapshots
+    (the latest odometry, the latest :class:`Plan`) swapped by single assignments, so a tick
+    never waits for a solve. :meth:`reset` and :meth:`solve` exclude each other (a lock).
+
     Args:
         controller: the MPC (or any :class:`~nnilqr.mpc.Controller`).
         config: watchdog and estimator settings.
-        clock: time source in s (default ``time.monotonic``) of :meth:`tick`'s default
-            ``now``; the times given to ``on_*`` must be on the same clock (the node uses the
-            wall clock and the messages' header stamps).
+        clock: time source in s (default ``time.monotonic``) of the default ``now`` of
+            :meth:`tick` and :meth:`solve`; the times given to ``on_*`` must be on the same
+            clock (the node uses the wall clock and the messages' header stamps).
     """
 
     def __init__(
@@ -236,29 +313,52 @@ class ControlLoop:
         self.clock = clock
         self._steered = "steer_rate" in self.spec.state_names
         self._frame = LocalFrame(float(config.origin[0]), float(config.origin[1]))
+        self._lock = threading.Lock()
+        self._new_odom = threading.Event()
         self.reset()
 
     def reset(self) -> None:
-        """Forget odometry, fixes, the filter, counters and a latched stop; reset the MPC."""
-        self.controller.reset()
-        self._odom: _Odom | None = None
-        self._steer: tuple[float, float] | None = None  # (angle rad, rate rad/s)
-        self._fix: tuple[float, float, float] | None = None  # (t, x, y)
-        self._fix_used = -math.inf
-        self._filter = PoseFilter(self.config.filter)
-        self._t_predict: float | None = None
-        self.latched = False
-        self.deadline_misses = 0
-        self.ticks = 0
-        self.u_last = np.clip(
-            np.asarray(self.spec.safe_command, float), self.spec.lower_array, self.spec.upper_array
-        )
+        """Forget odometry, fixes, the filter, plans, counters and a latched stop; reset the
+        controller. Waits for a solve in progress to finish."""
+        with self._lock:
+            self.controller.reset()
+            self._odom: _Odom | None = None
+            self._new_odom.clear()
+            self._steer: tuple[float, float] | None = None  # (angle rad, rate rad/s)
+            self._fix: tuple[float, float, float] | None = None  # (t, x, y)
+            self._fix_used = -math.inf
+            self._filter = PoseFilter(self.config.filter)
+            self._t_predict: float | None = None
+            self._plan: Plan | None = None
+            self.latched = False
+            self.solves = 0
+            self.solve_overruns = 0
+            self.late_ticks = 0
+            self.ticks = 0
+            self._t_tick: float | None = None
+            self.u_last = np.clip(
+                np.asarray(self.spec.safe_command, float),
+                self.spec.lower_array,
+                self.spec.upper_array,
+            )
+
+    @property
+    def deadline_misses(self) -> int:
+        """Solves longer than a period plus late ticks, since the last reset."""
+        return self.solve_overruns + self.late_ticks
+
+    @property
+    def plan(self) -> Plan | None:
+        """The latest :class:`Plan` (None before the first solve after a reset)."""
+        return self._plan
 
     # -- inputs ---------------------------------------------------------------------------
     def on_odometry(self, t: float, x: float, y: float, heading: float, v: float, w: float) -> None:
-        """Odometry arrived at time ``t`` (on ``clock``): pose (m, rad), speed m/s, yaw rate."""
+        """Odometry arrived at time ``t`` (on ``clock``): pose (m, rad), speed m/s, yaw rate.
+        Wakes the solver (:meth:`wait_for_odometry`)."""
         pose = np.array([x, y, heading], dtype=np.float64)
         self._odom = _Odom(float(t), pose, float(v), float(w))
+        self._new_odom.set()
 
     def on_steering(self, angle: float | None = None, rate: float | None = None) -> None:
         """GEM steering report: road-wheel angle (rad) and/or its rate (rad/s)."""
@@ -272,55 +372,29 @@ class ControlLoop:
         x, y = self._frame.to_local(np.array([lat]), np.array([lon]))
         self._fix = (float(t), float(x[0]), float(y[0]))
 
-    # -- the tick -------------------------------------------------------------------------
-    def _stop(
-        self, status: str, latch: bool, t0: float, odom_age: float
-    ) -> tuple[NDArray, TickReport]:
-        self.latched = self.latched or latch
-        u = safe_stop_command(self.u_last, self.spec)
-        return self._finish(u, t0, status, True, math.nan, odom_age)
+    def wait_for_odometry(self, timeout: float) -> bool:
+        """Block up to ``timeout`` s for odometry newer than the last call's; True if some
+        arrived (and consume the notification)."""
+        if self._new_odom.wait(timeout):
+            self._new_odom.clear()
+            return True
+        return False
 
-    def _finish(
-        self,
-        u: ArrayLike,
-        t0: float,
-        status: str,
-        stop: bool,
-        cte: float,
-        odom_age: float,
-        fallback: bool = False,
-        iterations: int = 0,
-    ) -> tuple[NDArray, TickReport]:
-        u_safe, _ = sanitize_command(u, self.spec)  # the last guard: finite and within bounds
-        self.u_last = u_safe
-        ms = (time.perf_counter() - t0) * 1e3
-        if ms > self.spec.dt * 1e3:
-            self.deadline_misses += 1
-        return u_safe, TickReport(
-            status=status,
-            safe_stop=stop,
-            latched=self.latched,
-            solve_ms=ms,
-            cross_track=cte,
-            odom_age=odom_age,
-            deadline_misses=self.deadline_misses,
-            ticks=self.ticks,
-            fallback=fallback,
-            iterations=iterations,
-        )
-
-    def _pose(self, now: float, odom: _Odom) -> NDArray[np.float64] | None:
+    # -- the solver -----------------------------------------------------------------------
+    def _pose(self, now: float, odom: _Odom) -> tuple[NDArray[np.float64], float] | None:
+        """``(pose [3], t)``: the estimated pose and the time it refers to; None without a
+        (recent) fix."""
         if self.config.estimator == "odom":
-            return odom.pose
+            return odom.pose, odom.t
         f = self._filter
-        fix = self._fix  # read once: the node's subscriptions may run in another thread
+        fix = self._fix  # read once: the subscriptions run in another thread
         if not f.initialised:
             if fix is None or not math.isfinite(odom.pose[2]):
                 return None
             f.reset(fix[1], fix[2], float(odom.pose[2]))
             self._fix_used = fix[0]
             self._t_predict = now
-            return f.z.copy()
+            return f.z.copy(), now
         dt = max(now - (self._t_predict if self._t_predict is not None else now), 0.0)
         self._t_predict = now
         f.predict(odom.v, odom.w, dt)
@@ -330,40 +404,181 @@ class ControlLoop:
         f.update_heading(float(odom.pose[2]))
         if now - self._fix_used > self.config.fix_timeout:
             return None
-        return f.z.copy()
+        return f.z.copy(), now
+
+    def solve(self, now: float | None = None) -> Plan | None:
+        """Run the estimator and the controller on the latest odometry at time ``now``
+        (default ``clock()``) and publish the result as the latest :class:`Plan` (returned).
+
+        Returns None, and runs nothing, without odometry, with stale odometry, after a
+        latched stop, or with ``estimator="fix"`` and no recent fix: :meth:`tick` stops then.
+        """
+        with self._lock:
+            t0 = time.perf_counter()
+            now = self.clock() if now is None else float(now)
+            odom = self._odom  # read once: the subscriptions run in another thread
+            if odom is None or self.latched or now - odom.t > self.config.odom_timeout:
+                return None
+            est = self._pose(now, odom)
+            if est is None:
+                return None
+            pose, t_state = est
+            if self._steered:
+                angle, rate = self._steer if self._steer is not None else (math.nan, math.nan)
+                obs = Observation(
+                    t=t_state, pose=pose, model_state=np.array([odom.v, rate]), steer=angle
+                )
+            else:
+                obs = Observation(t=t_state, pose=pose, model_state=np.array([odom.v, odom.w]))
+            u, rec = self.controller.step(obs)
+            rows = [np.asarray(u, dtype=np.float64).reshape(1, -1)]
+            shifted = getattr(self.controller, "plan", None)  # MPC.plan: the shifted plan
+            if shifted is not None:
+                shifted = np.asarray(shifted, dtype=np.float64)
+                if shifted.ndim == 2 and shifted.shape[1] == rows[0].shape[1]:
+                    rows.append(shifted)
+            ms = (time.perf_counter() - t0) * 1e3
+            if ms > self.spec.dt * 1e3:
+                self.solve_overruns += 1
+            self.solves += 1
+            plan = Plan(
+                t=t_state,
+                commands=np.concatenate(rows, axis=0),
+                status=str(rec.status),
+                safe_stop=bool(rec.safe_stop),
+                fallback=bool(rec.fallback),
+                cross_track=float(rec.cross_track),
+                iterations=int(rec.iterations),
+                solve_ms=ms,
+                seq=self.solves,
+            )
+            self._plan = plan
+            return plan
+
+    # -- the tick -------------------------------------------------------------------------
+    def _stop(
+        self, status: str, latch: bool, t0: float, odom_age: float, plan: Plan | None
+    ) -> tuple[NDArray, TickReport]:
+        self.latched = self.latched or latch
+        u = safe_stop_command(self.u_last, self.spec)
+        return self._finish(u, t0, status, True, odom_age, plan, math.nan, 0)
+
+    def _finish(
+        self,
+        u: ArrayLike,
+        t0: float,
+        status: str,
+        stop: bool,
+        odom_age: float,
+        plan: Plan | None,
+        plan_age: float,
+        advanced: int,
+    ) -> tuple[NDArray, TickReport]:
+        u_safe, _ = sanitize_command(u, self.spec)  # the last guard: finite and within bounds
+        self.u_last = u_safe
+        ms = (time.perf_counter() - t0) * 1e3
+        if ms > self.spec.dt * 1e3:
+            self.late_ticks += 1
+        return u_safe, TickReport(
+            status=status,
+            safe_stop=stop,
+            latched=self.latched,
+            solve_ms=math.nan if plan is None else plan.solve_ms,
+            cross_track=math.nan if plan is None else plan.cross_track,
+            odom_age=odom_age,
+            deadline_misses=self.deadline_misses,
+            ticks=self.ticks,
+            fallback=False if plan is None else plan.fallback,
+            iterations=0 if plan is None else plan.iterations,
+            tick_ms=ms,
+            plan_age=plan_age,
+            advanced=advanced,
+            solves=self.solves,
+            solve_overruns=self.solve_overruns,
+            late_ticks=self.late_ticks,
+        )
 
     def tick(self, now: float | None = None) -> tuple[NDArray[np.float64], TickReport]:
-        """One control period at time ``now`` (default ``clock()``): ``(u [m], report)``."""
+        """One control period at time ``now`` (default ``clock()``): ``(u [m], report)``.
+
+        Cheap and never waits for a solve: the watchdog, then the latest plan's command for
+        ``now`` (module docstring). A safe stop moves the previous command one rate-limited
+        step toward the safe command.
+        """
         t0 = time.perf_counter()
         now = self.clock() if now is None else float(now)
         self.ticks += 1
-        odom = self._odom  # read once: the node's subscriptions may run in another thread
+        if self._t_tick is not None and now - self._t_tick > 1.5 * self.spec.dt:
+            self.late_ticks += 1
+        self._t_tick = now
+        odom = self._odom  # read once: the subscriptions run in another thread
+        plan = self._plan  # read once: the solver runs in another thread
         if odom is None:
-            return self._stop(NO_ODOMETRY, False, t0, math.inf)
+            return self._stop(NO_ODOMETRY, False, t0, math.inf, plan)
         age = now - odom.t
-        if self.latched:
-            return self._stop(STALE_ODOMETRY, True, t0, age)
-        if age > self.config.odom_timeout:
-            return self._stop(STALE_ODOMETRY, True, t0, age)
-        pose = self._pose(now, odom)
-        if pose is None:  # estimator="fix" without a (recent) fix
-            return self._stop(NO_FIX, False, t0, age)
-        if self._steered:
-            angle, rate = self._steer if self._steer is not None else (math.nan, math.nan)
-            obs = Observation(t=now, pose=pose, model_state=np.array([odom.v, rate]), steer=angle)
-        else:
-            obs = Observation(t=now, pose=pose, model_state=np.array([odom.v, odom.w]))
-        u, rec = self.controller.step(obs)
-        return self._finish(
-            u,
-            t0,
-            rec.status,
-            bool(rec.safe_stop),
-            float(rec.cross_track),
-            age,
-            fallback=bool(rec.fallback),
-            iterations=int(rec.iterations),
-        )
+        if self.latched or age > self.config.odom_timeout:
+            return self._stop(STALE_ODOMETRY, True, t0, age, plan)
+        if self.config.estimator == "fix":
+            fix = self._fix
+            if fix is None or now - fix[0] > self.config.fix_timeout:
+                return self._stop(NO_FIX, False, t0, age, plan)
+        if plan is None:
+            return self._stop(NO_PLAN, False, t0, age, plan)
+        plan_age = now - plan.t
+        if plan_age > self.config.plan_timeout:
+            return self._stop(STALE_PLAN, False, t0, age, plan)
+        k = max(math.floor(plan_age / self.spec.dt + 1e-9), 0)
+        k = min(k, len(plan.commands) - 1)
+        if plan.safe_stop:  # the controller's own stop: eased here, one step per tick
+            u = safe_stop_command(self.u_last, self.spec)
+            return self._finish(u, t0, plan.status, True, age, plan, plan_age, k)
+        return self._finish(plan.commands[k], t0, plan.status, False, age, plan, plan_age, k)
+
+
+class SolverThread:
+    """The solver worker: a daemon thread that runs :meth:`ControlLoop.solve` each time fresh
+    odometry arrives (at most once per odometry message; when a solve takes longer than the
+    odometry period it picks up the latest message, skipping the ones in between).
+
+    Args:
+        loop: the control loop.
+        idle_timeout: s to wait for odometry before looking again whether to stop.
+    """
+
+    def __init__(self, loop: ControlLoop, idle_timeout: float = 0.1) -> None:
+        if not (math.isfinite(idle_timeout) and idle_timeout > 0):
+            raise ValueError(f"SolverThread: idle_timeout must be positive, got {idle_timeout}")
+        self.loop = loop
+        self.idle_timeout = float(idle_timeout)
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="nnilqr-solver", daemon=True)
+
+    def start(self) -> SolverThread:
+        """Start the thread; returns self."""
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Ask the thread to end and wait up to ``timeout`` s for the solve in progress."""
+        self._stop.set()
+        self.loop._new_odom.set()  # wake it
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        """True while the thread runs."""
+        return self._thread.is_alive()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                if self.loop.wait_for_odometry(self.idle_timeout) and not self._stop.is_set():
+                    self.loop.solve()
+        except BaseException as e:  # reported by the node; the tick's plan watchdog stops
+            self.error = e
+            raise
 
 
 def warm_up(loop: ControlLoop, reference: Reference, steps: int = 2) -> float:
