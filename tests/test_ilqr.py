@@ -155,6 +155,7 @@ def lq_ref(N, seed=1):
         ("alpha_init", 1.5),
         ("alpha_shrink", 1.0),
         ("line_search_steps", 0),
+        ("line_search_batch", 0),
         ("accept_ratio", 1.0),
         ("cost_tolerance", -1.0),
         ("step_tolerance", float("nan")),
@@ -219,6 +220,62 @@ def test_box_qp_flags_indefinite_free_block():
     res2 = _box_qp(H, np.array([1.0, 5.0]), -np.ones(2), np.ones(2), np.array([0.0, -1.0]))
     assert bool(res2.ok)
     np.testing.assert_allclose(res2.x, [-1.0, -1.0])
+
+
+# ----------------------------------------------------------------------------- small solves
+
+
+@HYP
+@given(
+    m=st.integers(1, 6),
+    seed=st.integers(0, 2**31 - 1),
+    shift=st.floats(-2.0, 2.0),
+)
+def test_small_cholesky_matches_lapack_and_flags_indefinite(m, seed, shift):
+    """The unrolled factorization (m <= 4) and solve agree with numpy; NaN when not PD."""
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(m, m))
+    H = M @ M.T / m + shift * np.eye(m)
+    B = rng.normal(size=(m, 3))
+    L = np.asarray(jax.jit(ilqr._cholesky)(jnp.asarray(H)))
+    if np.all(np.linalg.eigvalsh(H) > 1e-9):
+        np.testing.assert_allclose(L, np.linalg.cholesky(H), rtol=1e-8, atol=1e-10)
+        X = np.asarray(jax.jit(ilqr._cho_solve)(jnp.asarray(L), jnp.asarray(B)))
+        np.testing.assert_allclose(H @ X, B, rtol=1e-7, atol=1e-8)
+        x = np.asarray(jax.jit(ilqr._cho_solve)(jnp.asarray(L), jnp.asarray(B[:, 0])))
+        np.testing.assert_allclose(x, X[:, 0], rtol=1e-10, atol=1e-12)
+    elif np.any(np.linalg.eigvalsh(H) < -1e-9):
+        assert not np.all(np.isfinite(L))
+
+
+@pytest.mark.parametrize("batch", [3, 10])
+def test_batched_line_search_equals_one_at_a_time(batch):
+    """Same iterates, step sizes and rollout counts bounded as documented, for any batch."""
+    x0 = jnp.array([0.0, 0.0, 3.0])  # facing away from the goal: the search backtracks
+    U0 = jnp.full((N_UNI, 2), 0.9)
+    lo, hi = np.array([-1.0, -1.5]), np.array([1.0, 1.5])
+    base = Settings(max_iterations=8, line_search_steps=7)
+    one = ilqr.solve(unicycle, unicycle_cost, unicycle_terminal, x0, U0, GOAL, lo, hi, base)
+    many = ilqr.solve(
+        unicycle,
+        unicycle_cost,
+        unicycle_terminal,
+        x0,
+        U0,
+        GOAL,
+        lo,
+        hi,
+        dataclasses.replace(base, line_search_batch=batch),
+    )
+    assert many.status == one.status
+    np.testing.assert_allclose(many.U, one.U, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(many.stats.alpha_history, one.stats.alpha_history)
+    tried_one = np.asarray(one.stats.line_search_steps)
+    tried_many = np.asarray(many.stats.line_search_steps)
+    # a batch rolls out whole batches: at least as many rollouts, at most one batch more
+    assert np.all(tried_many >= tried_one)
+    assert np.all(tried_many <= np.minimum(tried_one + batch - 1, base.line_search_steps))
+    assert np.min(one.stats.alpha_history) <= 0.25  # the search did backtrack
 
 
 # ----------------------------------------------------------------------------- LQ oracle

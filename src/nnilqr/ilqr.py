@@ -28,8 +28,9 @@ Contract
   N steps at once (:func:`linearize`, :func:`quadratize`: vmap of jacfwd / hessian); a backward
   pass (:func:`backward_pass`, a ``lax.scan``) with Levenberg-Marquardt ``mu`` added to ``V_xx``
   and the quadratic increase/decrease schedule of Tassa et al.; a forward pass (:func:`rollout`)
-  with a backtracking line search on ``alpha`` evaluated one alpha at a time, accepting on
-  sufficient decrease ``J - J_new >= accept_ratio * expected(alpha)`` (a non-finite cost is no
+  with a backtracking line search on ``alpha`` (``Settings.line_search_batch`` step sizes rolled
+  out at once with vmap, the largest accepted one taken), accepting on sufficient decrease
+  ``J - J_new >= accept_ratio * expected(alpha)`` (a non-finite cost is no
   decrease). Bounds: ``Settings(bounds="clamp")`` clips in the forward pass only, as in the
   paper; ``"box"`` (default) also solves a box-constrained QP per step in the backward pass
   (:func:`box_qp`, projected Newton as in Tassa, Mansard & Todorov 2014) and zeroes the feedback
@@ -126,6 +127,13 @@ class Settings:
         alpha_shrink: factor in (0, 1) between successive step sizes.
         line_search_steps: number of step sizes tried, >= 1 (smallest alpha is
             ``alpha_init * alpha_shrink**(line_search_steps - 1)``, 0.5**9 ~ 2e-3 by default).
+        line_search_batch: step sizes rolled out at once (``vmap`` over alpha), >= 1. The
+            search takes the largest accepted alpha of the first batch that has one, so the
+            result equals the one-at-a-time search (``1``); a batch costs little more than a
+            single rollout on a CPU, whose rollout time is loop overhead, not arithmetic.
+            Default 1: the warm-started MPC usually accepts alpha = 1, and batches of 4
+            measured 5-10 % slower there; larger batches pay when many steps are rejected
+            (cold starts).
         accept_ratio: accept a step when the actual decrease is at least this fraction of the
             decrease the quadratic model expects, in [0, 1). 0.1 as in Tassa et al.
         cost_tolerance: converged when the relative cost decrease of a step, or the expected
@@ -145,6 +153,7 @@ class Settings:
     alpha_init: float = 1.0
     alpha_shrink: float = 0.5
     line_search_steps: int = 10
+    line_search_batch: int = 1
     accept_ratio: float = 0.1
     cost_tolerance: float = 1e-8
     step_tolerance: float = 1e-8
@@ -157,7 +166,12 @@ class Settings:
 
         if self.bounds not in ("box", "clamp"):
             bad("bounds", "must be 'box' or 'clamp'")
-        for name in ("max_iterations", "line_search_steps", "qp_max_iterations"):
+        for name in (
+            "max_iterations",
+            "line_search_steps",
+            "line_search_batch",
+            "qp_max_iterations",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
                 bad(name, "must be an integer >= 1")
@@ -354,10 +368,51 @@ def _sym(H: Array) -> Array:
     return 0.5 * (H + H.T)
 
 
+#: command sizes up to this use the unrolled small factorization below
+_SMALL_M = 4
+
+
+def _cholesky(H: Array) -> Array:
+    """Lower Cholesky factor of ``H [m, m]``; NaN entries where ``H`` is not positive definite.
+
+    For ``m <= _SMALL_M`` the factorization is written out entry by entry: a few fused scalar
+    operations instead of a LAPACK call, which inside the backward pass's scan costs more in
+    dispatch than in arithmetic. Larger ``m`` use ``jnp.linalg.cholesky`` (same NaN convention).
+    """
+    m = H.shape[0]
+    if m > _SMALL_M:
+        return jnp.linalg.cholesky(H)
+    L = [[jnp.zeros((), H.dtype) for _ in range(m)] for _ in range(m)]
+    for j in range(m):
+        d = H[j, j] - sum((L[j][k] * L[j][k] for k in range(j)), jnp.zeros((), H.dtype))
+        # sqrt of a non-positive pivot: NaN, as LAPACK reports failure (checked by callers)
+        L[j][j] = jnp.sqrt(jnp.where(d > 0, d, jnp.nan))
+        for i in range(j + 1, m):
+            off = H[i, j] - sum((L[i][k] * L[j][k] for k in range(j)), jnp.zeros((), H.dtype))
+            L[i][j] = off / L[j][j]
+    return jnp.stack([jnp.stack(row) for row in L])
+
+
+def _cho_solve(L: Array, B: Array) -> Array:
+    """Solve ``L L^T X = B`` for ``X`` (``B [m]`` or ``[m, k]``), ``L`` from :func:`_cholesky`."""
+    m = L.shape[0]
+    if m > _SMALL_M:
+        return cho_solve((L, True), B)
+    y: list[Array] = []
+    for i in range(m):  # forward: L y = B
+        acc = B[i] - sum((L[i, k] * y[k] for k in range(i)), jnp.zeros_like(B[i]))
+        y.append(acc / L[i, i])
+    x: list[Array] = [jnp.zeros_like(B[0])] * m
+    for i in reversed(range(m)):  # backward: L^T x = y
+        acc = y[i] - sum((L[k, i] * x[k] for k in range(i + 1, m)), jnp.zeros_like(B[i]))
+        x[i] = acc / L[i, i]
+    return jnp.stack(x)
+
+
 def _masked_cholesky(H: Array, free: Array) -> tuple[Array, Array]:
     """Cholesky factor of ``H`` restricted to ``free`` (identity on the other rows/columns)."""
     both = free[:, None] & free[None, :]
-    L = jnp.linalg.cholesky(jnp.where(both, H, jnp.eye(H.shape[0], dtype=H.dtype)))
+    L = _cholesky(jnp.where(both, H, jnp.eye(H.shape[0], dtype=H.dtype)))
     return L, jnp.all(jnp.isfinite(L))
 
 
@@ -404,21 +459,16 @@ def box_qp(
         gfree = jnp.where(free, grad, 0.0)
         small = jnp.max(jnp.abs(gfree)) <= tolerance * scale
         L, ok_l = _masked_cholesky(H, free)
-        dx = jnp.where(free, -cho_solve((L, True), gfree), 0.0)
+        dx = jnp.where(free, -_cho_solve(L, gfree), 0.0)
         f0 = q(x)
-
-        def ls_body(ls: tuple[Array, Array, Array, Array]) -> tuple[Array, Array, Array, Array]:
-            j, step, _, _ = ls
-            xn = jnp.clip(x + step * dx, lower, upper)
-            accept = q(xn) <= f0 + 1e-4 * grad @ (xn - x)
-            return j + 1, step * 0.5, xn, accept
-
-        def ls_cond(ls: tuple[Array, Array, Array, Array]) -> Array:
-            return (ls[0] < line_search_steps) & ~ls[3]
-
-        _, _, xn, accepted = lax.while_loop(
-            ls_cond, ls_body, (jnp.asarray(0), jnp.asarray(1.0), x, jnp.asarray(False))
-        )
+        # projected Armijo search, every step size at once (m is small: one fused evaluation
+        # instead of a nested loop), the largest accepted step taken
+        steps = 0.5 ** jnp.arange(line_search_steps, dtype=x.dtype)
+        xs = jnp.clip(x[None, :] + steps[:, None] * dx[None, :], lower, upper)
+        qs = xs @ g + 0.5 * jnp.einsum("si,ij,sj->s", xs, H, xs)
+        ok_ls = qs <= f0 + 1e-4 * ((xs - x[None, :]) @ grad)
+        accepted = jnp.any(ok_ls)
+        xn = xs[jnp.argmax(ok_ls)]
         stop = small | ~ok_l | ~accepted
         x_new = jnp.where(stop, x, xn)
         return it + 1, x_new, stop, ok & (ok_l | small)
@@ -474,38 +524,46 @@ def backward_pass(
         :class:`BackwardPassResult`.
     """
     N, n, m = d.fu.shape
-    eye = jnp.eye(n, dtype=d.fu.dtype)
     if k_init is None:
         k_init = jnp.zeros((N, m), d.fu.dtype)
 
+    # per-step blocks that do not depend on the recursion, for all steps at once:
+    # F = [f_x f_u] [N, n, n+m] and F'F (the mu term of Q_uu and Q_ux)
+    F = jnp.concatenate([d.fx, d.fu], axis=2)
+    FtF = jnp.einsum("tki,tkj->tij", F, F)
+
     def step(carry: tuple[Array, Array, Array, Array], inp: tuple[Array, ...]):
         Vx, Vxx, lam, ok = carry
-        fx, fu, lx, lu, lxx, lux, luu, lo, hi, k0 = inp
-        Qx = lx + fx.T @ Vx
-        Qu = lu + fu.T @ Vx
-        Qxx = lxx + fx.T @ Vxx @ fx
-        Quu = _sym(luu + fu.T @ Vxx @ fu)
-        Qux = lux + fu.T @ Vxx @ fx
-        Vreg = Vxx + mu * eye
-        Quu_r = _sym(luu + fu.T @ Vreg @ fu)
-        Qux_r = lux + fu.T @ Vreg @ fx
+        Ft, FtFt, lx, lu, lxx, lux, luu, lo, hi, k0 = inp
+        # one product each for the first- and second-order terms: [Q_x; Q_u] and the Q block
+        g = Ft.T @ jnp.stack([Vx, lam], axis=1)  # [n+m, 2]: F'V_x and F'lambda
+        W = Ft.T @ (Vxx @ Ft)  # [n+m, n+m]: F'V_xx F
+        Qx = lx + g[:n, 0]
+        Qu = lu + g[n:, 0]
+        Qxx = lxx + W[:n, :n]
+        Quu = _sym(luu + W[n:, n:])
+        Qux = lux + W[n:, :n]
+        Quu_r = _sym(Quu + mu * FtFt[n:, n:])
+        Qux_r = Qux + mu * FtFt[n:, :n]
         if box:
             res = box_qp(Quu_r, Qu, lo, hi, k0, qp_max_iterations, qp_tolerance)
             k, free, L, ok_t = res.x, res.free, res.chol, res.ok
         else:
             free = jnp.ones((m,), bool)
             L, ok_t = _masked_cholesky(Quu_r, free)
-            k = -cho_solve((L, True), Qu)
-        K = jnp.where(free[:, None], -cho_solve((L, True), jnp.where(free[:, None], Qux_r, 0)), 0)
-        Vx_new = Qx + K.T @ Quu @ k + K.T @ Qu + Qux.T @ k
-        Vxx_new = _sym(Qxx + K.T @ Quu @ K + K.T @ Qux + Qux.T @ K)
-        gu = lu + fu.T @ lam
-        lam_new = lx + fx.T @ lam
+            k = -_cho_solve(L, Qu)
+        K = jnp.where(free[:, None], -_cho_solve(L, jnp.where(free[:, None], Qux_r, 0)), 0)
+        QuuK = Quu @ jnp.concatenate([K, k[:, None]], axis=1)  # [m, n+1]
+        Vx_new = Qx + K.T @ (QuuK[:, n] + Qu) + Qux.T @ k
+        KtQux = K.T @ Qux
+        Vxx_new = _sym(Qxx + K.T @ QuuK[:, :n] + KtQux + KtQux.T)
+        gu = lu + g[n:, 1]
+        lam_new = lx + g[:n, 1]
         dv = jnp.stack([k @ Qu, 0.5 * k @ Quu_r @ k])
         return (Vx_new, Vxx_new, lam_new, ok & ok_t), (k, K, dv, gu)
 
     init = (d.vx, _sym(d.vxx), d.vx, jnp.asarray(True))
-    xs = (d.fx, d.fu, d.lx, d.lu, d.lxx, d.lux, d.luu, du_lower, du_upper, k_init)
+    xs = (F, FtF, d.lx, d.lu, d.lxx, d.lux, d.luu, du_lower, du_upper, k_init)
     (_, _, _, ok), (k, K, dv, gu) = lax.scan(step, init, xs, reverse=True)
     ok = ok & jnp.all(jnp.isfinite(k)) & jnp.all(jnp.isfinite(K))
     return BackwardPassResult(
@@ -767,31 +825,47 @@ def solve_pure(
         converged_pre = bp_ok & (expected1 <= s.cost_tolerance * jnp.abs(st.J))
         do_search = bp_ok & ~converged_pre
 
-        def ls_cond(c: tuple) -> Array:
-            return do_search & (c[0] < s.line_search_steps) & ~c[2]
+        P = min(s.line_search_batch, s.line_search_steps)
+        n_batches = -(-s.line_search_steps // P)
+        tries = jnp.arange(n_batches * P)
+        alphas = s.alpha_init * s.alpha_shrink ** jnp.minimum(tries, s.line_search_steps - 1)
 
-        def ls_body(c: tuple) -> tuple:
-            i, alpha, _, _, _, _, _ = c
-            Xn, Un, Jn = rollout(
+        def trial(alpha: Array) -> tuple[Array, Array, Array]:
+            return rollout(
                 dynamics, cost, terminal_cost, x0, st.X, st.U, r.k, r.K, alpha, lower, upper, params
             )
-            finite = jnp.isfinite(Jn) & jnp.all(jnp.isfinite(Xn)) & jnp.all(jnp.isfinite(Un))
-            actual = st.J - Jn
-            expected = -(alpha * r.dV1 + alpha**2 * r.dV2)
-            accept = finite & (actual > 0) & (actual >= s.accept_ratio * expected)
-            return i + 1, alpha * s.alpha_shrink, accept, alpha, Xn, Un, Jn
 
-        i_ls, _, accepted, alpha, Xn, Un, Jn = lax.while_loop(
+        def ls_cond(c: tuple) -> Array:
+            return do_search & (c[0] < n_batches) & ~c[1]
+
+        def ls_body(c: tuple) -> tuple:
+            b = c[0]
+            a = lax.dynamic_slice(alphas, (b * P,), (P,))
+            Xb, Ub, Jb = jax.vmap(trial)(a)
+            finite = (
+                jnp.isfinite(Jb)
+                & jnp.all(jnp.isfinite(Xb), axis=(1, 2))
+                & jnp.all(jnp.isfinite(Ub), axis=(1, 2))
+            )
+            actual = st.J - Jb
+            expected = -(a * r.dV1 + a**2 * r.dV2)
+            ok = finite & (actual > 0) & (actual >= s.accept_ratio * expected)
+            ok = ok & (b * P + jnp.arange(P) < s.line_search_steps)
+            j = jnp.argmax(ok)  # the largest accepted alpha of this batch
+            tried = jnp.minimum((b + 1) * P, s.line_search_steps)
+            return b + 1, jnp.any(ok), a[j], Xb[j], Ub[j], Jb[j], tried
+
+        _, accepted, alpha, Xn, Un, Jn, i_ls = lax.while_loop(
             ls_cond,
             ls_body,
             (
                 jnp.asarray(0, jnp.int32),
-                jnp.asarray(s.alpha_init),
                 jnp.asarray(False),
                 jnp.asarray(0.0),
                 st.X,
                 st.U,
                 st.J,
+                jnp.asarray(0, jnp.int32),
             ),
         )
         alpha = jnp.where(accepted, alpha, 0.0)

@@ -64,7 +64,7 @@ path exactly (the known weakness DESIGN.md asks to fix, kept here as a selectabl
 
 ``"frenet"`` (default): exact Frenet-frame kinematics along the curved reference, with the
 reference curvature ``kappa(s)`` and speed ``v_ref(s)`` read from the window by linear
-interpolation (``jnp.interp``; constant beyond the window's ends)::
+interpolation (as ``jnp.interp``: constant beyond the window's ends)::
 
     s_dot_t           = v_t cos(theta_e_t) / D(1 - kappa(s_t) d_e_t)
     s_{t+1}           = s_t + s_dot_t dt
@@ -83,7 +83,7 @@ The rates ``d_e_dot``, ``theta_e_dot``, ``v_e_dot`` are carried in the state (as
 so that the cost can damp them; each error is advanced with explicit Euler from the rate stored
 at ``t``; ``v_e`` uses the model's speed at ``t + 1`` exactly (it needs ``u_t``, which ``gamma``
 has), so it never lags the model. Every derivative is automatic (``jax.jacfwd``); ``clip`` and
-``max`` have one-sided derivatives at their corners, ``jnp.interp`` is piecewise linear in ``s``.
+``max`` have one-sided derivatives at their corners, the interpolation is piecewise linear in ``s``.
 
 Source of the paper's ``gamma`` (reconstruction, please read)
 --------------------------------------------------------------
@@ -454,6 +454,22 @@ def _warthog_kinematics(model_step: ModelStep) -> _Kinematics:
     )
 
 
+def _interp(x: jax.Array, xp: jax.Array, *fps: jax.Array) -> tuple[jax.Array, ...]:
+    """``jnp.interp(x, xp, fp)`` for each ``fp [K]`` at one scalar ``x``, with one search.
+
+    Same values and derivatives as ``jnp.interp`` (linear between the knots ``xp [K]``,
+    strictly increasing; constant beyond the ends). The knot is found by comparing ``x`` with
+    all ``K`` knots at once (``searchsorted(method="compare_all")``): one fused reduction
+    instead of ``jnp.interp``'s binary-search loop, which costs a nested loop per call inside
+    the solver's scans (measured 2-3x slower rollouts for K = 128).
+    """
+    K = xp.shape[0]
+    i = jnp.clip(jnp.searchsorted(xp, x, side="right", method="compare_all") - 1, 0, K - 2)
+    x0, x1 = xp[i], xp[i + 1]
+    w = jnp.clip((x - x0) / (x1 - x0), 0.0, 1.0)
+    return tuple(fp[i] + w * (fp[i + 1] - fp[i]) for fp in fps)
+
+
 def _frenet_denominator(z: jax.Array) -> jax.Array:
     return jnp.maximum(z, FRENET_MIN_DENOMINATOR)
 
@@ -481,14 +497,14 @@ def _propagate(
         if frenet:
             s = x[i_s]
             ref_s = params["ref_s"]
-            kappa = jnp.interp(s, ref_s, params["ref_curvature"])
+            kappa, vr = _interp(s, ref_s, params["ref_curvature"], params["ref_speed"])
             s_next = s + v * jnp.cos(th) / _frenet_denominator(1.0 - kappa * d) * dt
-            dvr = jnp.interp(s_next, ref_s, params["ref_speed"]) - jnp.interp(
-                s, ref_s, params["ref_speed"]
+            kappa_next, vr_next = _interp(
+                s_next, ref_s, params["ref_curvature"], params["ref_speed"]
             )
+            dvr = vr_next - vr
             ve_next = ve + (v_next - v) - dvr
             dve_next = accel - dvr / dt
-            kappa_next = jnp.interp(s_next, ref_s, params["ref_curvature"])
             s_dot_next = v_next * jnp.cos(th_next) / _frenet_denominator(1.0 - kappa_next * d_next)
             dth_next = kin.yaw_rate(vs_next) - kappa_next * s_dot_next
             tail.append(s_next[None])
