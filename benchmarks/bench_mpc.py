@@ -50,6 +50,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from nnilqr import dynamics, experiments, ilqr, sim, tracks
+from nnilqr import mpc as mpc_module
 from nnilqr.mpc import MPC, MPCConfig, Observation, StepRecord
 from nnilqr.vehicles import get as get_vehicle
 from nnilqr.vehicles.tracking import PathPoint
@@ -176,18 +177,19 @@ def build_mpc(
 
 
 def compile_time(mpc: MPC) -> dict[str, float]:
-    """Trace+compile time of the MPC's solver shape: first call minus a warm call."""
+    """Trace+compile time of the MPC's fused step (``mpc.fused_step``): first call minus a
+    warm call, same shapes."""
     ref0 = mpc.reference.sample(mpc._offsets)
-    params = mpc.problem.make_params(mpc._window_table(0.0, ref0), mpc.model_params, check=False)
-    x0 = jnp.zeros(mpc.problem.n)
-    U0 = jnp.asarray(mpc.plan)
-    p = mpc.problem
+    window = mpc._window_table(0.0, ref0)
+    point = window[0].copy()
+    m = mpc.problem.m
 
     def call() -> None:
-        ilqr.solve(
-            p.dynamics, p.cost, p.terminal_cost, x0, U0, params, mpc.lower, mpc.upper,
-            mpc._settings,
-        ).U.block_until_ready()  # fmt: skip
+        out = mpc_module.fused_step(
+            mpc.problem, mpc._settings, np.zeros(3), np.zeros(2), point, 0.0, 0.0,
+            np.zeros(m), window, mpc.model_params, mpc.plan, 0.0, mpc._lower_N, mpc._upper_N,
+        )  # fmt: skip
+        jax.block_until_ready(out)
 
     traces = ilqr.trace_count()
     t0, c0 = time.perf_counter(), time.process_time()
@@ -306,38 +308,39 @@ def profile_step(
         speed=float(proj.speed),
     )
     steer = obs.steer if mpc._needs_steer else None
+    point_arr = np.array([point.s, point.x, point.y, point.heading, point.curvature, point.speed])
 
-    def error_state() -> Any:
-        return p.error_state(pose, xm, point, steer=steer, accel=0.0).block_until_ready()
+    def window() -> Any:  # reference.sample (scipy splines) and the [K, 6] table
+        return mpc._window_table(point.s, mpc.reference.sample(point.s + mpc._offsets))
 
-    def sample() -> Any:
-        return mpc.reference.sample(point.s + mpc._offsets)
-
-    r = sample()
-
-    def params() -> Any:
-        out = p.make_params(mpc._window_table(point.s, r), mpc.model_params, check=False)
-        jax.block_until_ready(out)
-        return out
-
-    x0 = error_state()
-    prm = params()
-    U0 = jnp.asarray(mpc.plan)
-    lo, hi = mpc.lower, mpc.upper
+    win = window()
     s = mpc._settings
+    fused_args = (
+        p, s, pose, xm, point_arr, 0.0 if steer is None else float(steer), 0.0, mpc.u_last,
+        win, mpc.model_params, mpc.plan, mpc.mu, mpc._lower_N, mpc._upper_N,
+    )  # fmt: skip
 
-    def solve_api() -> Any:  # what MPC.step calls: conversions, bounds, jitted core, status sync
-        return ilqr.solve(p.dynamics, p.cost, p.terminal_cost, x0, U0, prm, lo, hi, s, mu0=mpc.mu)
+    def fused() -> Any:  # what MPC.step calls: one compiled call, one transfer back
+        return jax.device_get(mpc_module.fused_step(*fused_args))
 
-    sol = solve_api()
-    N, m = U0.shape
-    lo_d = jnp.broadcast_to(jnp.asarray(lo), (N, m))
-    hi_d = jnp.broadcast_to(jnp.asarray(hi), (N, m))
+    out = fused()
+
+    def post() -> Any:  # what MPC.step does with the result
+        U = np.asarray(out.U)
+        mpc._emit(U[0])
+        return float(out.cost), mpc_module._shift(U, 1)
+
+    # the solver core alone, on the same problem (ilqr's private jitted core, reused)
+    x0 = p.error_state(pose, xm, point, steer=steer, accel=0.0)
+    prm = p.make_params(win, mpc.model_params, check=False)
+    U0 = jnp.asarray(mpc.plan)
+    N = U0.shape[0]
+    lo_d, hi_d = mpc._lower_N, mpc._upper_N
     mu_d = jnp.asarray(mpc.mu)
-    # ilqr's own jitted core (private name, reused so that nothing compiles again)
     fn = ilqr._solve_jit
     args = (p.dynamics, p.cost, p.terminal_cost, s, x0, U0, prm, lo_d, hi_d, mu_d)
-    fn(*args).U.block_until_ready()
+    sol = fn(*args)
+    sol.U.block_until_ready()
 
     def solve_jit() -> Any:  # the jitted core alone, inputs already on the device
         return fn(*args).U.block_until_ready()
@@ -348,16 +351,8 @@ def profile_step(
     def solve_aot() -> Any:  # AOT-compiled executable: minimum Python dispatch
         return compiled(*dyn_args).U.block_until_ready()
 
-    def post() -> Any:  # what MPC.step does with the solution
-        cost = float(sol.cost)
-        U = np.asarray(sol.U)
-        plan = np.asarray(ilqr.shift_controls(U))
-        mpc._emit(U[0])
-        return cost, plan
-
-    def post_numpy() -> Any:  # the same with numpy only
-        U = np.asarray(sol.U)
-        return float(sol.cost), np.concatenate([U[1:], U[-1:]])
+    def error_state_eager() -> Any:  # for comparison: the error state op by op (pre-fusion)
+        return p.error_state(pose, xm, point, steer=steer, accel=0.0).block_until_ready()
 
     # pieces of one iteration, jitted alone (each pays one dispatch)
     X = sol.X
@@ -384,16 +379,14 @@ def profile_step(
 
     stages = {
         "project (reference.project, scipy KD/spline)": project,
-        "error_state (jnp, eager)": error_state,
-        "window sample (reference.sample, scipy splines)": sample,
-        "make_params (window table -> jnp dict)": params,
-        "ilqr.solve (API: conversions + jitted core + status sync)": solve_api,
-        "post (float cost, np.asarray U, shift_controls, emit)": post,
+        "window (reference.sample, scipy splines; [K, 6] table)": window,
+        "fused step (error state + params + iLQR in one jitted call, device_get)": fused,
+        "post (emit, numpy shift)": post,
     }
     detail = {
-        "jitted solve_pure, device inputs": solve_jit,
+        "jitted solve_pure alone, device inputs": solve_jit,
         **({"AOT-compiled executable call (compiles again)": solve_aot} if aot else {}),
-        "post with numpy shift instead of jnp": post_numpy,
+        "error_state eager, op by op (what the fusion removed)": error_state_eager,
         "derivatives (jitted alone)": lambda: jax.block_until_ready(deriv(X, sol.U, prm)),
         "backward pass incl. box QP (jitted alone)": lambda: jax.block_until_ready(
             bwd(d, mu_d, du_lo, du_hi, sol.stats.k)

@@ -63,9 +63,11 @@ from bench_mpc import (
     sim_config_for_steps,
 )
 from nnilqr import dynamics, ilqr, sim, tracks
+from nnilqr import mpc as mpc_module
 from nnilqr.vehicles import get as get_vehicle
 from nnilqr.vehicles.gem import GemParams
 from nnilqr.vehicles.tracking import FRENET_MIN_DENOMINATOR, TrackingProblem
+from nnilqr.vehicles.tracking import rollout as tracking_rollout
 
 try:
     import casadi as ca
@@ -81,33 +83,49 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_peers.json"
 def record_problems(
     vehicle: str, model: dynamics.MLPModel, horizon: int, iterations: int, steps: int
 ) -> list[dict[str, Any]]:
-    """Run the closed loop and return every warm ``ilqr.solve`` call's inputs (step >= 1)."""
+    """Run the closed loop and return every warm solve's inputs (step >= 1): the MPC's
+    ``fused_step`` calls, with the error state and params it builds inside made explicit."""
     mod = get_vehicle(vehicle)
     ref = tracks.load_reference(TRACK[vehicle], vehicle=vehicle, seed=0)
     mpc = build_mpc(vehicle, model, ref, horizon, iterations)
     timed = TimedController(mpc)
     calls: list[dict[str, Any]] = []
-    original = ilqr.solve
+    original = mpc_module.fused_step
 
-    def recorder(dyn, cost, term, x0, U0, params, lower, upper, settings, *, mu0=None):  # type: ignore[no-untyped-def]
-        sol = original(dyn, cost, term, x0, U0, params, lower, upper, settings, mu0=mu0)
+    def recorder(
+        problem, settings, pose, xm, point, steer, accel, u_prev, window, mp, U0, mu0, lower, upper
+    ):  # type: ignore[no-untyped-def]
+        out = original(
+            problem, settings, pose, xm, point, steer, accel, u_prev, window, mp, U0, mu0,
+            lower, upper,
+        )  # fmt: skip
+        proj = dict(zip(("s", "x", "y", "heading", "curvature", "speed"), point, strict=True))
+        x0 = problem.error_state(
+            pose,
+            xm,
+            proj,
+            steer=steer if "phi" in problem.state_names else None,
+            accel=accel,
+            u_prev=u_prev if problem.weights.smooth else None,
+        )
+        params = problem.make_params(window, mp, check=False)
         calls.append(
             {
                 "step": len(timed.records),
                 "x0": np.asarray(x0),
                 "U0": np.asarray(U0),
                 "params": jax.tree_util.tree_map(np.asarray, params),
-                "lower": np.asarray(lower),
-                "upper": np.asarray(upper),
+                "lower": np.asarray(lower)[0],  # [m]: the MPC's bounds are the same each step
+                "upper": np.asarray(upper)[0],
                 "settings": settings,
                 "mu0": float(mu0),
-                "mpc_cost": float(sol.cost),
-                "X_solution": np.asarray(sol.X),
+                "mpc_cost": float(out.cost),
+                "X_solution": np.asarray(tracking_rollout(problem, x0, out.U, params)),
             }
         )
-        return sol
+        return out
 
-    ilqr.solve = recorder
+    mpc_module.fused_step = recorder
     try:
         sim.run(
             tracks.default_plant(vehicle),
@@ -118,7 +136,7 @@ def record_problems(
             config=sim_config_for_steps(ref, steps, mod.SPEC.dt),
         )
     finally:
-        ilqr.solve = original
+        mpc_module.fused_step = original
     return [c for c in calls if c["step"] >= 1]
 
 

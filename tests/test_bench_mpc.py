@@ -65,7 +65,7 @@ def test_bench_mpc_smoke(tmp_path, model_cache):
         assert math.isfinite(r["mean_cost"]) and r["mean_cost"] >= 0
     (prof,) = doc["profile"]
     stages = {r["stage"]: r for r in prof["stages"]}
-    assert any(s.startswith("ilqr.solve") for s in stages)
+    assert any(s.startswith("fused step") for s in stages)
     assert all(r["wall_ms"] >= 0 and r["cpu_ms"] >= 0 for r in prof["stages"])
     assert prof["status"] in ("CONVERGED", "MAX_ITERATIONS")
 

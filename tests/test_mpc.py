@@ -172,6 +172,41 @@ def test_injected_solver_failure_falls_back_then_stops() -> None:
     assert not rec.safe_stop
 
 
+def test_fallback_applies_the_plan_in_time_order() -> None:
+    """After a solve, plan[0] is the command for the next period; a fallback applies it, then
+    the one after (never the same command twice)."""
+    mpc = make_mpc(straight())
+    mpc.step(Observation(0.0, np.array([5.0, 0.3, 0.1]), np.array([2.0, 0.0])))
+    plan = mpc.plan.copy()
+    assert not np.allclose(plan[0], plan[1]), "the test needs a plan that changes"
+    mpc.model_params = jnp.asarray(np.nan)
+    for k in (1, 2):
+        u, rec = mpc.step(Observation(k * DT, np.array([5.3, 0.3, 0.1]), np.array([2.0, 0.0])))
+        assert rec.fallback and not rec.safe_stop
+        np.testing.assert_allclose(u, np.clip(plan[k - 1], SPEC.lower_array, SPEC.upper_array))
+
+
+def test_warm_start_catches_up_when_measurements_were_skipped(monkeypatch) -> None:
+    """An observation three periods after the last solved one warm-starts from the plan
+    advanced by three periods (a live loop that skipped odometry), not by one."""
+    import nnilqr.mpc as mpc_mod
+
+    seen = []
+    real = mpc_mod.fused_step
+
+    def spy(*args):
+        seen.append(np.asarray(args[10]))  # U0
+        return real(*args)
+
+    mpc = make_mpc(straight())
+    mpc.step(Observation(0.0, np.array([5.0, 0.3, 0.1]), np.array([2.0, 0.0])))
+    plan = mpc.plan.copy()  # that solve's plan shifted by one period
+    monkeypatch.setattr(mpc_mod, "fused_step", spy)
+    mpc.step(Observation(3 * DT, np.array([5.4, 0.3, 0.1]), np.array([2.0, 0.0])))
+    expect = np.concatenate([plan[2:], np.repeat(plan[-1:], 2, axis=0)])  # shifted by three
+    np.testing.assert_allclose(seen[0], expect)
+
+
 def test_off_path_start_commands_safe_stop() -> None:
     ref = straight()
     mpc = make_mpc(ref)

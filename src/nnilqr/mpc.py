@@ -8,7 +8,11 @@ Each step of :class:`MPC`:
    number of points (``MPCConfig.window_points``, so the jitted solver never retraces) spaced
    to cover the horizon's travel at the reference's top speed with a margin;
 3. builds the error state and the params pytree, and warm-starts iLQR from the previous plan
-   shifted by one step, with a small fixed iteration budget (``MPCConfig.iterations``);
+   shifted by the periods elapsed since it was made (one in a fixed-rate loop; more when a
+   live loop skipped measurements), with a small fixed iteration budget
+   (``MPCConfig.iterations``). Error state, params, solve and shift are ONE jit-compiled
+   function (:func:`fused_step`, compiled once per problem and settings): a step makes one
+   call into XLA and one transfer back, instead of dozens of small eager operations;
 4. on a usable solve (converged or out of iterations with a finite cost) applies its first
    command; on a failed one applies the previous plan shifted (fallback); after
    ``max_failures`` consecutive failures, or when the vehicle is off the path (cross-track or
@@ -27,8 +31,9 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,7 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 from nnilqr import ilqr
 from nnilqr.reference import Reference
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
-from nnilqr.vehicles.tracking import PathPoint, TrackingProblem
+from nnilqr.vehicles.tracking import TrackingProblem
 
 #: solver outcomes whose plan the MPC applies
 USABLE = (ilqr.Status.CONVERGED, ilqr.Status.MAX_ITERATIONS)
@@ -174,6 +179,68 @@ class MPCConfig:
         return ilqr.Settings(bounds=self.bounds, max_iterations=self.iterations)
 
 
+class StepOutput(NamedTuple):
+    """What :func:`fused_step` returns (device arrays; shapes with ``N`` steps, ``m`` commands)."""
+
+    U: jax.Array  # [N, m] the solved plan (finite, within bounds, whatever the status)
+    cost: jax.Array  # [] its cost
+    iterations: jax.Array  # [] iterations run
+    mu: jax.Array  # [] final regularization (the next warm start's mu0)
+    status: jax.Array  # [] int, an ilqr.Status
+
+
+def _fused_step(
+    problem: TrackingProblem,
+    settings: ilqr.Settings,
+    pose: jax.Array,
+    model_state: jax.Array,
+    point: jax.Array,
+    steer: jax.Array,
+    accel: jax.Array,
+    u_prev: jax.Array,
+    window: jax.Array,
+    model_params: Any,
+    U0: jax.Array,
+    mu0: jax.Array,
+    lower: jax.Array,
+    upper: jax.Array,
+) -> StepOutput:
+    proj = dict(zip(("s", "x", "y", "heading", "curvature", "speed"), point, strict=True))
+    x0 = problem.error_state(
+        pose,
+        model_state,
+        proj,
+        steer=steer if "phi" in problem.state_names else None,
+        accel=accel,
+        u_prev=u_prev if problem.weights.smooth else None,
+    )
+    params = problem.make_params(window, model_params, check=False)
+    sol = ilqr.solve_pure(
+        problem.dynamics,
+        problem.cost,
+        problem.terminal_cost,
+        settings,
+        x0,
+        U0,
+        params,
+        lower,
+        upper,
+        mu0,
+    )
+    return StepOutput(sol.U, sol.cost, sol.iterations, sol.mu, sol.status)
+
+
+fused_step = jax.jit(_fused_step, static_argnums=(0, 1))
+"""One MPC solve as a single compiled call (problem and settings static; the problem is hashed
+by identity, so one compilation per problem object and settings).
+
+Args: ``(problem, settings, pose [3], model_state [n_m], point [6] = (s, x, y, heading,
+curvature, speed) of the projection, steer [] (ignored without a steering state), accel [],
+u_prev [m] (ignored without a control-rate penalty), window [K, 6], model_params, U0 [N, m],
+mu0 [], lower [N, m], upper [N, m])``. Returns a :class:`StepOutput`.
+"""
+
+
 class MPC:
     """iLQR model-predictive path tracking (module docstring).
 
@@ -223,6 +290,9 @@ class MPC:
         self._offsets = np.arange(config.window_points) * self.window_ds
         self._needs_steer = "phi" in problem.state_names
         self._smooth = problem.weights.smooth
+        N, m = config.horizon, problem.m
+        self._lower_N = jnp.broadcast_to(jnp.asarray(self.lower, jnp.float64), (N, m))
+        self._upper_N = jnp.broadcast_to(jnp.asarray(self.upper, jnp.float64), (N, m))
         # validate the window/model once with concrete arrays; steps then skip the checks
         first = reference.sample(self._offsets)
         problem.make_params(self._window_table(0.0, first), model_params, check=True)
@@ -248,6 +318,7 @@ class MPC:
         self.started = False
         self.u_last = np.clip(np.asarray(self.spec.safe_command, float), self.lower, self.upper)
         self._v_prev: float | None = None
+        self._t_prev: float | None = None  # time of the last observation that was solved
         self._accel = 0.0
 
     # -- helpers --------------------------------------------------------------------------
@@ -288,9 +359,9 @@ class MPC:
         self.failures += 1
         if self.failures >= self.config.max_failures:
             return self._safe_stop(proj, t0)
-        if self.started:
-            self.plan = np.asarray(ilqr.shift_controls(self.plan))
+        if self.started:  # plan[0] is the command for now; keep the rest for later
             u = self._emit(self.plan[0])
+            self.plan = _shift(self.plan, 1)
             stop = False
         else:  # no plan yet: ease toward the safe command, without latching the stop
             u = self._emit(safe_stop_command(self.u_last, self.spec))
@@ -319,62 +390,71 @@ class MPC:
 
         xm = np.asarray(obs.model_state, dtype=np.float64)
         v = float(xm[0])
+        periods = 1
+        if self._t_prev is not None and obs.t > self._t_prev:
+            elapsed = obs.t - self._t_prev
+            periods = max(round(elapsed / self.spec.dt), 1)
+        else:
+            elapsed = self.spec.dt
         if self._v_prev is not None:
-            self._accel = 0.7 * self._accel + 0.3 * (v - self._v_prev) / self.spec.dt
+            self._accel = 0.7 * self._accel + 0.3 * (v - self._v_prev) / elapsed
         self._v_prev = v
-        point = PathPoint(
-            s=float(proj.s),
-            x=float(proj.x_ref),
-            y=float(proj.y_ref),
-            heading=float(proj.heading_ref),
-            curvature=float(proj.curvature),
-            speed=float(proj.speed),
+        self._t_prev = float(obs.t)
+        if periods > 1 and self.started:  # a live loop skipped measurements: catch the plan up
+            self.plan = _shift(self.plan, min(periods - 1, self.config.horizon))
+        point = np.array(
+            [proj.s, proj.x_ref, proj.y_ref, proj.heading_ref, proj.curvature, proj.speed],
+            dtype=np.float64,
         )
-        x0 = self.problem.error_state(
-            pose,
-            xm,
-            point,
-            steer=obs.steer if self._needs_steer else None,
-            accel=self._accel,
-            u_prev=self.u_last if self._smooth else None,
-        )
-        r = self.reference.sample(point.s + self._offsets)
-        params = self.problem.make_params(
-            self._window_table(point.s, r), self.model_params, check=False
-        )
-        U0 = jnp.asarray(self.plan, dtype=jnp.float64)
+        window = self._window_table(point[0], self.reference.sample(point[0] + self._offsets))
+        steer = 0.0 if obs.steer is None else float(obs.steer)
+        U0 = self.plan
         repeats = 1 if self.started else self.config.cold_start_solves
-        sol = None
+        out = None
         iterations = 0
         for _ in range(repeats):
-            sol = ilqr.solve(
-                self.problem.dynamics,
-                self.problem.cost,
-                self.problem.terminal_cost,
-                x0,
-                U0,
-                params,
-                self.lower,
-                self.upper,
-                self._settings,
-                mu0=self.mu,
+            out = jax.device_get(
+                fused_step(
+                    self.problem,
+                    self._settings,
+                    pose,
+                    xm,
+                    point,
+                    steer,
+                    self._accel,
+                    self.u_last,
+                    window,
+                    self.model_params,
+                    U0,
+                    self.mu,
+                    self._lower_N,
+                    self._upper_N,
+                )
             )
-            iterations += int(sol.iterations)
-            if sol.status not in USABLE:
+            status = ilqr.Status(int(out.status))
+            iterations += int(out.iterations)
+            if status not in USABLE:
                 break
-            U0 = sol.U
-            self.mu = float(sol.mu)
-        assert sol is not None
-        cost = float(sol.cost)
-        if sol.status not in USABLE or not math.isfinite(cost):
+            U0 = out.U
+            self.mu = float(out.mu)
+        assert out is not None
+        cost = float(out.cost)
+        if status not in USABLE or not math.isfinite(cost):
             self.mu = float(self._settings.mu_init)
-            return self._fallback(proj, t0, sol.status.name.lower())
-        U = np.asarray(sol.U)
+            return self._fallback(proj, t0, status.name.lower())
+        U = np.asarray(out.U)
         self.failures = 0
         self.started = True
         u = self._emit(U[0])
-        self.plan = np.asarray(ilqr.shift_controls(U))
+        self.plan = _shift(U, 1)
         ms = (time.perf_counter() - t0) * 1e3
         return u, self._record(
-            sol.status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms
+            status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms
         )
+
+
+def _shift(U: NDArray[np.float64], steps: int) -> NDArray[np.float64]:
+    """``U [N, m]`` advanced ``steps`` periods, the last command repeated (numpy, no dispatch)."""
+    U = np.asarray(U, dtype=np.float64)
+    steps = min(max(int(steps), 0), U.shape[0])
+    return np.concatenate([U[steps:], np.repeat(U[-1:], steps, axis=0)])
