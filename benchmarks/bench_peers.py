@@ -162,7 +162,7 @@ def casadi_problem(problem: TrackingProblem, model: dynamics.MLPModel) -> dict[s
     """The tracking problem's ``gamma``, stage and terminal cost as CasADi functions.
 
     Parameters ``p`` (one column): ``[ref_s (K), kappa_0, c_kappa (K), v_0, c_speed (K), q (6),
-    q_terminal (6), r (m)]``; see :func:`pack_params`. Returns ``{"f", "l", "lf", "np"}``.
+    q_terminal (6), r (m), lever]``; see :func:`pack_params`. Returns ``{"f", "l", "lf", "np"}``.
     """
     if problem.weights.smooth:
         raise ValueError("casadi_problem: control-rate weights are not transcribed")
@@ -189,12 +189,13 @@ def casadi_problem(problem: TrackingProblem, model: dynamics.MLPModel) -> dict[s
         return mask * xm + y
 
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
-    n_p = K + 1 + K + 1 + K + 6 + 6 + m
+    n_p = K + 1 + K + 1 + K + 6 + 6 + m + 1
     p = ca.SX.sym("p", n_p)
     ref_s = p[0:K]
     k0, ck = p[K], p[K + 1 : 2 * K + 1]
     v0, cv = p[2 * K + 1], p[2 * K + 2 : 3 * K + 2]
-    q, qT, r = p[3 * K + 2 : 3 * K + 8], p[3 * K + 8 : 3 * K + 14], p[3 * K + 14 :]
+    q, qT, r = p[3 * K + 2 : 3 * K + 8], p[3 * K + 8 : 3 * K + 14], p[3 * K + 14 : n_p - 1]
+    b = p[n_p - 1]
 
     def interp(z: Any, base: Any, c: Any) -> Any:
         return base + ca.dot(c, ca.fmax(z - ref_s, 0.0))
@@ -219,19 +220,19 @@ def casadi_problem(problem: TrackingProblem, model: dynamics.MLPModel) -> dict[s
     accel = (v_next - v) / dt
     d_next = d + dd * dt
     th_next = _wrap(th + dth * dt)
-    dd_next = v_next * ca.sin(th_next)
+    dd_next = v_next * ca.sin(th_next) + b * yaw(vs_next) * ca.cos(th_next)
     tail = []
     if frenet:
         s = x[6 + nv]
         kappa = interp(s, k0, ck)
-        s_next = s + v * ca.cos(th) / ca.fmax(1.0 - kappa * d, FRENET_MIN_DENOMINATOR) * dt
+        along = v * ca.cos(th) - b * yaw(vs) * ca.sin(th)
+        s_next = s + along / ca.fmax(1.0 - kappa * d, FRENET_MIN_DENOMINATOR) * dt
         dvr = interp(s_next, v0, cv) - interp(s, v0, cv)
         ve_next = ve + (v_next - v) - dvr
         dve_next = accel - dvr / dt
         kappa_next = interp(s_next, k0, ck)
-        s_dot_next = (
-            v_next * ca.cos(th_next) / ca.fmax(1.0 - kappa_next * d_next, FRENET_MIN_DENOMINATOR)
-        )
+        along_next = v_next * ca.cos(th_next) - b * yaw(vs_next) * ca.sin(th_next)
+        s_dot_next = along_next / ca.fmax(1.0 - kappa_next * d_next, FRENET_MIN_DENOMINATOR)
         dth_next = yaw(vs_next) - kappa_next * s_dot_next
         tail.append(s_next)
     else:
@@ -260,6 +261,7 @@ def pack_params(params: dict[str, Any]) -> np.ndarray:
             np.asarray(params["q"], float),
             np.asarray(params["q_terminal"], float),
             np.asarray(params["r"], float),
+            [float(params.get("lever", 0.0))],
         ]
     )
 

@@ -54,6 +54,39 @@ def test_filter_beats_raw_gps_on_circle() -> None:
     assert np.max(np.abs(th_err)) < np.deg2rad(1.0)
 
 
+def test_lever_is_identified_and_removes_the_lateral_bias_in_turns() -> None:
+    """A point 1.5 m ahead of the no-slip point (a car's CoG ahead of its rear axle) on a
+    20 m circle: it slides outward at b w. The filter learns b and tracks the point without
+    bias; the unicycle filter (no lever) lags it by a steady lateral offset."""
+    rng = np.random.default_rng(4)
+    b_true, r0, v, dt, n = 1.5, 20.0, 6.0, 0.05, 2400
+    w = v / r0
+    t = np.arange(n) * dt
+    th = w * t  # body heading; the no-slip point circles with radius r0
+    xr, yr = r0 * np.sin(th), r0 * (1 - np.cos(th))
+    x, y = xr + b_true * np.cos(th), yr + b_true * np.sin(th)  # the tracked point
+    gx, gy = x + rng.normal(0, 0.25, n), y + rng.normal(0, 0.25, n)
+    gth = th + rng.normal(0, np.deg2rad(0.3), n)
+    lateral = {}
+    levers = {}
+    for estimate in (True, False):
+        f = PoseFilter(FilterConfig(estimate_lever=estimate))
+        f.reset(gx[0], gy[0], gth[0])
+        err = []
+        for k in range(1, n):
+            f.predict(v + rng.normal(0, 0.05), w + rng.normal(0, 0.02), dt)
+            f.update_gps(gx[k], gy[k])
+            f.update_heading(gth[k])
+            dx, dy = f.z[0] - x[k], f.z[1] - y[k]
+            err.append(-np.sin(th[k]) * dx + np.cos(th[k]) * dy)
+        lateral[estimate] = float(np.mean(err[n // 2 :]))
+        levers[estimate] = f.lever
+    assert abs(levers[True] - b_true) < 0.25
+    assert levers[False] == 0.0
+    assert abs(lateral[True]) < 0.05
+    assert abs(lateral[False]) > 4 * abs(lateral[True]) and abs(lateral[False]) > 0.1
+
+
 def test_nonfinite_measurements_are_skipped_and_counted() -> None:
     f = PoseFilter()
     f.reset(0.0, 0.0, 0.0)
@@ -82,6 +115,8 @@ def test_reset_rejects_nonfinite_pose() -> None:
         ({"sigma_v": -1.0}, "sigma_v"),
         ({"sigma_gps": 0.0}, "sigma_gps"),
         ({"initial_sigma": (1.0, 1.0)}, "initial_sigma"),
+        ({"initial_lever_sigma": 0.0}, "initial_lever_sigma"),
+        ({"sigma_lever_rate": -0.1}, "sigma_lever_rate"),
     ],
 )
 def test_config_validation(kw: dict[str, object], match: str) -> None:

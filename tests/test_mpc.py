@@ -195,7 +195,7 @@ def test_warm_start_catches_up_when_measurements_were_skipped(monkeypatch) -> No
     real = mpc_mod.fused_step
 
     def spy(*args):
-        seen.append(np.asarray(args[10]))  # U0
+        seen.append(np.asarray(args[11]))  # U0 (see fused_step's argument list)
         return real(*args)
 
     mpc = make_mpc(straight())

@@ -189,7 +189,8 @@ def test_dynamics_jacobians_match_finite_differences(vehicle, formulation, smoot
     base = GEM_WEIGHTS if vehicle == "gem" else WARTHOG_WEIGHTS
     weights = TrackingWeights(control=base.control, control_rate=(0.5,) * m) if smooth else None
     problem = make(vehicle, formulation, weights)
-    params = problem.make_params(curvy_window(), toy_params(vehicle))
+    # a lateral lever (estimate.py) makes every kinematic term depend on the yaw rate too
+    params = problem.make_params(curvy_window(), toy_params(vehicle), lever=0.9)
     J = jitted(problem)
     rng = np.random.default_rng(1)
     for _ in range(3):
@@ -317,6 +318,35 @@ def test_frenet_on_a_circle_error_stays_constant(vehicle, offset):
     if offset == 0.0:
         assert float(problem.cost(x0, np.zeros(problem.m), 0, params)) < 1e-20
         assert float(problem.terminal_cost(X[-1], params)) < 1e-20
+
+
+@pytest.mark.parametrize("lever", [1.2, -0.8])
+def test_frenet_with_a_lever_tracks_a_sliding_point_without_drift(lever):
+    """A point ``b`` ahead of the no-slip point of a body turning at ``w`` slides sideways at
+    ``b w``: on a circle of radius R its heading lags the tangent by ``atan(b / R0)``,
+    ``R0 = sqrt(R^2 - b^2)``, and its odometry speed is ``w R0``. With the lever the model
+    holds that circle exactly; without it, it believes the point drifts off."""
+    problem = make("warthog", "frenet")
+    radius = 25.0
+    r0 = math.sqrt(radius**2 - lever**2)
+    v = 6.0
+    w = v / r0
+    beta = math.atan(lever / r0)
+    proj = PathPoint(s=0.0, x=0.0, y=0.0, heading=0.0, curvature=1.0 / radius, speed=w * radius)
+    U = np.tile([v, warthog_hold_w(w)], (N, 1))
+    drift = {}
+    for b in (lever, 0.0):
+        params = problem.make_params(window(1.0 / radius, w * radius, ds=0.5), WARTHOG_TOY, lever=b)
+        x0 = problem.error_state((0.0, 0.0, -beta), (v, w), proj, lever=b)
+        X = np.asarray(jitted(problem)["rollout"](x0, U, params))
+        drift[b] = np.max(np.abs(X[:, 0]))
+        if b == lever:
+            np.testing.assert_allclose(X[:, 0], 0.0, atol=1e-9)  # d_e
+            np.testing.assert_allclose(X[:, 1], -beta, atol=1e-9)  # theta_e constant
+            np.testing.assert_allclose(X[:, 3:5], 0.0, atol=1e-9)  # d_e_dot, theta_e_dot
+            # it advances along the circle at the point's speed w R
+            np.testing.assert_allclose(X[-1, problem.index("s")], w * radius * N * problem.dt)
+    assert drift[0.0] > 100 * max(drift[lever], 1e-9) and drift[0.0] > 0.05
 
 
 @pytest.mark.parametrize("vehicle", VEHICLES)

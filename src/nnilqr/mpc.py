@@ -57,17 +57,21 @@ class Observation:
         model_state: the learned model's state ``[n_m]``: Warthog ``(v, w)``, GEM
             ``(v, steer_rate)``.
         steer: GEM road-wheel angle, rad (None for vehicles without one).
+        lever: the tracked point's lateral velocity per unit yaw rate, m (the state
+            estimator's ``PoseFilter.lever``; 0 when unknown). The tracking problem's
+            kinematics use it (vehicles/tracking.py, ``params["lever"]``).
     """
 
     t: float
     pose: NDArray[np.float64]
     model_state: NDArray[np.float64]
     steer: float | None = None
+    lever: float = 0.0
 
     @property
     def finite(self) -> bool:
         """True when every number in the observation is finite."""
-        vals = [np.asarray(self.pose), np.asarray(self.model_state)]
+        vals = [np.asarray(self.pose), np.asarray(self.model_state), np.asarray([self.lever])]
         if self.steer is not None:
             vals.append(np.asarray([self.steer]))
         return bool(all(np.all(np.isfinite(v)) for v in vals)) and math.isfinite(self.t)
@@ -198,6 +202,7 @@ def _fused_step(
     steer: jax.Array,
     accel: jax.Array,
     u_prev: jax.Array,
+    lever: jax.Array,
     window: jax.Array,
     model_params: Any,
     U0: jax.Array,
@@ -213,8 +218,9 @@ def _fused_step(
         steer=steer if "phi" in problem.state_names else None,
         accel=accel,
         u_prev=u_prev if problem.weights.smooth else None,
+        lever=lever,
     )
-    params = problem.make_params(window, model_params, check=False)
+    params = problem.make_params(window, model_params, check=False, lever=lever)
     sol = ilqr.solve_pure(
         problem.dynamics,
         problem.cost,
@@ -236,7 +242,8 @@ by identity, so one compilation per problem object and settings).
 
 Args: ``(problem, settings, pose [3], model_state [n_m], point [6] = (s, x, y, heading,
 curvature, speed) of the projection, steer [] (ignored without a steering state), accel [],
-u_prev [m] (ignored without a control-rate penalty), window [K, 6], model_params, U0 [N, m],
+u_prev [m] (ignored without a control-rate penalty), lever [], window [K, 6], model_params,
+U0 [N, m],
 mu0 [], lower [N, m], upper [N, m])``. Returns a :class:`StepOutput`.
 """
 
@@ -423,6 +430,7 @@ class MPC:
                     steer,
                     self._accel,
                     self.u_last,
+                    float(obs.lever),
                     window,
                     self.model_params,
                     U0,

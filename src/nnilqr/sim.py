@@ -263,7 +263,8 @@ def run(
                 pose = np.array([m.x, m.y, m.heading])
             if fresh:
                 last_fix_t = m.t_fix
-            obs = Observation(t=t, pose=pose, model_state=odo, steer=steer)
+            lever = filt.lever if config.estimator and filt.initialised else 0.0
+            obs = Observation(t=t, pose=pose, model_state=odo, steer=steer, lever=lever)
             u, rec = controller.step(obs)
             step_ms = (time.perf_counter() - t0) * 1e3
             if m.valid:

@@ -423,13 +423,21 @@ class ControlLoop:
             if est is None:
                 return None
             pose, t_state = est
+            # the filter's lateral lever (estimate.py); a localization stack's pose: unknown, 0
+            lever = self._filter.lever if self.config.estimator == "fix" else 0.0
             if self._steered:
                 angle, rate = self._steer if self._steer is not None else (math.nan, math.nan)
                 obs = Observation(
-                    t=t_state, pose=pose, model_state=np.array([odom.v, rate]), steer=angle
+                    t=t_state,
+                    pose=pose,
+                    model_state=np.array([odom.v, rate]),
+                    steer=angle,
+                    lever=lever,
                 )
             else:
-                obs = Observation(t=t_state, pose=pose, model_state=np.array([odom.v, odom.w]))
+                obs = Observation(
+                    t=t_state, pose=pose, model_state=np.array([odom.v, odom.w]), lever=lever
+                )
             u, rec = self.controller.step(obs)
             rows = [np.asarray(u, dtype=np.float64).reshape(1, -1)]
             shifted = getattr(self.controller, "plan", None)  # MPC.plan: the shifted plan

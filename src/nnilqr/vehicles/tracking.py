@@ -48,7 +48,13 @@ wheelbase ``L``, bicycle geometry; Warthog ``w``, unicycle geometry)::
     a_t           = (v_{t+1} - v_t) / dt             # the model's acceleration over the step
     d_e_{t+1}     = d_e_t + d_e_dot_t dt
     theta_e_{t+1} = wrap(theta_e_t + theta_e_dot_t dt)
-    d_e_dot_{t+1} = v_{t+1} sin(theta_e_{t+1})
+    d_e_dot_{t+1} = v_{t+1} sin(theta_e_{t+1}) + b yaw(x_{t+1}) cos(theta_e_{t+1})
+
+``b`` (``params["lever"]``, m; default 0) is the tracked point's lateral velocity per unit yaw
+rate: a point ``b`` ahead of the vehicle's no-slip point (a car's rear axle; a skid-steer's
+instantaneous centre of rotation) moves sideways at ``b yaw`` in a turn. The state estimator
+identifies it (``estimate.PoseFilter.lever``; the GEM tracked at its centre of gravity has
+``b`` about ``l_r``); with ``b = 0`` the formulas are the paper's.
 
 ``"paper"`` (Nagariya & Saripalli 2020, as reconstructed, see below): the reference is frozen at
 the projection for the whole horizon: straight, with constant speed ``v_p`` (the projection's
@@ -66,12 +72,13 @@ path exactly (the known weakness DESIGN.md asks to fix, kept here as a selectabl
 reference curvature ``kappa(s)`` and speed ``v_ref(s)`` read from the window by linear
 interpolation (as ``jnp.interp``: constant beyond the window's ends)::
 
-    s_dot_t           = v_t cos(theta_e_t) / D(1 - kappa(s_t) d_e_t)
+    s_dot_t           = (v_t cos(theta_e_t) - b yaw(x_t) sin(theta_e_t)) / D(1 - kappa(s_t) d_e_t)
     s_{t+1}           = s_t + s_dot_t dt
     v_e_{t+1}         = v_e_t + (v_{t+1} - v_t) - (v_ref(s_{t+1}) - v_ref(s_t))
     v_e_dot_{t+1}     = a_t - (v_ref(s_{t+1}) - v_ref(s_t)) / dt
     theta_e_dot_{t+1} = yaw(x_{t+1}) - kappa(s_{t+1}) s_dot_{t+1}
-    s_dot_{t+1}       = v_{t+1} cos(theta_e_{t+1}) / D(1 - kappa(s_{t+1}) d_e_{t+1})
+    s_dot_{t+1}       = (v_{t+1} cos(theta_e_{t+1}) - b yaw(x_{t+1}) sin(theta_e_{t+1}))
+                        / D(1 - kappa(s_{t+1}) d_e_{t+1})
 
 ``D(z) = max(z, FRENET_MIN_DENOMINATOR)`` keeps ``s_dot`` finite when the vehicle nears the
 centre of curvature (``d_e -> 1/kappa``), far outside where the MPC keeps tracking. A vehicle
@@ -490,28 +497,32 @@ def _propagate(
         vs_next = kin.step(vs, u, params["model"])
         v, v_next = vs[0], vs_next[0]
         accel = (v_next - v) / dt
+        b = params["lever"]
+        yaw, yaw_next = kin.yaw_rate(vs), kin.yaw_rate(vs_next)
         d_next = d + dd * dt
         th_next = wrap_angle(th + dth * dt)
-        dd_next = v_next * jnp.sin(th_next)
+        dd_next = v_next * jnp.sin(th_next) + b * yaw_next * jnp.cos(th_next)
         tail = []
         if frenet:
             s = x[i_s]
             ref_s = params["ref_s"]
             kappa, vr = _interp(s, ref_s, params["ref_curvature"], params["ref_speed"])
-            s_next = s + v * jnp.cos(th) / _frenet_denominator(1.0 - kappa * d) * dt
+            along = v * jnp.cos(th) - b * yaw * jnp.sin(th)
+            s_next = s + along / _frenet_denominator(1.0 - kappa * d) * dt
             kappa_next, vr_next = _interp(
                 s_next, ref_s, params["ref_curvature"], params["ref_speed"]
             )
             dvr = vr_next - vr
             ve_next = ve + (v_next - v) - dvr
             dve_next = accel - dvr / dt
-            s_dot_next = v_next * jnp.cos(th_next) / _frenet_denominator(1.0 - kappa_next * d_next)
-            dth_next = kin.yaw_rate(vs_next) - kappa_next * s_dot_next
+            along_next = v_next * jnp.cos(th_next) - b * yaw_next * jnp.sin(th_next)
+            s_dot_next = along_next / _frenet_denominator(1.0 - kappa_next * d_next)
+            dth_next = yaw_next - kappa_next * s_dot_next
             tail.append(s_next[None])
         else:
             ve_next = ve + accel * dt
             dve_next = accel
-            dth_next = kin.yaw_rate(vs_next)
+            dth_next = yaw_next
         if smooth:
             tail.append(u)
         errors = jnp.stack([d_next, th_next, ve_next, dd_next, dth_next, dve_next])
@@ -606,6 +617,7 @@ class TrackingProblem:
         *,
         weights: TrackingWeights | None = None,
         check: bool = True,
+        lever: Any = 0.0,
     ) -> dict[str, Any]:
         """The ``params`` pytree for one solve (fixed shapes: no retrace between MPC steps).
 
@@ -622,10 +634,13 @@ class TrackingProblem:
             check: validate the window and the model's output shape (needs concrete arrays;
                 pass False under ``jit``; the model check traces ``model_step`` once, so an
                 MPC may check on its first step only).
+            lever: ``b`` in m, the tracked point's lateral velocity per unit yaw rate (the
+                state estimator's lever, ``estimate.PoseFilter.lever``; module docstring).
 
         Returns:
             ``{"model", "ref_s" [K], "ref_curvature" [K], "ref_speed" [K], "q" [6],
-            "q_terminal" [6], "r" [m], "r_rate" [m]}`` (``r_rate`` zeros without a rate penalty).
+            "q_terminal" [6], "r" [m], "r_rate" [m], "lever" []}`` (``r_rate`` zeros without a
+            rate penalty).
 
         Raises:
             ValueError: a window of the wrong size, non-finite, with non-increasing ``s`` or
@@ -674,6 +689,7 @@ class TrackingProblem:
             "q_terminal": q * w.terminal_scale,
             "r": jnp.asarray(w.control, dtype=jnp.float64),
             "r_rate": jnp.asarray(rate, dtype=jnp.float64),
+            "lever": jnp.asarray(lever, dtype=jnp.float64),
         }
 
     def error_state(
@@ -685,6 +701,7 @@ class TrackingProblem:
         steer: ArrayLike | None = None,
         accel: ArrayLike = 0.0,
         u_prev: ArrayLike | None = None,
+        lever: ArrayLike = 0.0,
     ) -> jax.Array:
         """The initial error state ``psi_0 [n]`` from a pose and its projection on the path.
 
@@ -703,6 +720,7 @@ class TrackingProblem:
             accel: current ``v_e_dot`` estimate (e.g. ``(v - v_prev) / dt``), default 0.
             u_prev: the command applied last ``[m]``; required when the weights carry a
                 control-rate penalty.
+            lever: ``b`` in m (as in :meth:`make_params`; pass the same value).
 
         Returns:
             ``psi_0`` with ``d_e`` positive left of the path and ``theta_e`` in (-pi, pi].
@@ -744,14 +762,16 @@ class TrackingProblem:
         d = -jnp.sin(h) * dx + jnp.cos(h) * dy
         th = wrap_angle(pose[2] - h)
         v = vs[0]
+        b = jnp.asarray(lever, dtype=jnp.float64)
+        yaw = kin.yaw_rate(vs)
         if self.formulation == "frenet":
-            s_dot = v * jnp.cos(th) / _frenet_denominator(1.0 - kappa * d)
-            dth = kin.yaw_rate(vs) - kappa * s_dot
+            along = v * jnp.cos(th) - b * yaw * jnp.sin(th)
+            s_dot = along / _frenet_denominator(1.0 - kappa * d)
+            dth = yaw - kappa * s_dot
         else:
-            dth = kin.yaw_rate(vs)
-        errors = jnp.stack(
-            [d, th, v - vr, v * jnp.sin(th), dth, jnp.asarray(accel, dtype=jnp.float64)]
-        )
+            dth = yaw
+        dd = v * jnp.sin(th) + b * yaw * jnp.cos(th)
+        errors = jnp.stack([d, th, v - vr, dd, dth, jnp.asarray(accel, dtype=jnp.float64)])
         parts = [errors, vs]
         if self.formulation == "frenet":
             parts.append(jnp.asarray(_get(projection, "s", what), dtype=jnp.float64).reshape(1))
