@@ -187,7 +187,7 @@ def compile_time(mpc: MPC) -> dict[str, float]:
     def call() -> None:
         out = mpc_module.fused_step(
             mpc.problem, mpc._settings, np.zeros(3), np.zeros(2), point, 0.0, 0.0,
-            np.zeros(m), window, mpc.model_params, mpc.plan, 0.0, mpc._lower_N, mpc._upper_N,
+            np.zeros(m), 0.0, window, mpc.model_params, mpc.plan, 0.0, mpc._lower_N, mpc._upper_N,
         )  # fmt: skip
         jax.block_until_ready(out)
 
@@ -317,7 +317,7 @@ def profile_step(
     s = mpc._settings
     fused_args = (
         p, s, pose, xm, point_arr, 0.0 if steer is None else float(steer), 0.0, mpc.u_last,
-        win, mpc.model_params, mpc.plan, mpc.mu, mpc._lower_N, mpc._upper_N,
+        0.0, win, mpc.model_params, mpc.plan, mpc.mu, mpc._lower_N, mpc._upper_N,
     )  # fmt: skip
 
     def fused() -> Any:  # what MPC.step calls: one compiled call, one transfer back

@@ -92,13 +92,10 @@ def record_problems(
     calls: list[dict[str, Any]] = []
     original = mpc_module.fused_step
 
-    def recorder(
-        problem, settings, pose, xm, point, steer, accel, u_prev, window, mp, U0, mu0, lower, upper
-    ):  # type: ignore[no-untyped-def]
-        out = original(
-            problem, settings, pose, xm, point, steer, accel, u_prev, window, mp, U0, mu0,
-            lower, upper,
-        )  # fmt: skip
+    def recorder(*args):  # type: ignore[no-untyped-def]
+        out = original(*args)
+        (problem, settings, pose, xm, point, steer, accel, u_prev, lever, window, mp, U0, mu0,
+         lower, upper) = args  # fmt: skip
         proj = dict(zip(("s", "x", "y", "heading", "curvature", "speed"), point, strict=True))
         x0 = problem.error_state(
             pose,
@@ -107,8 +104,9 @@ def record_problems(
             steer=steer if "phi" in problem.state_names else None,
             accel=accel,
             u_prev=u_prev if problem.weights.smooth else None,
+            lever=lever,
         )
-        params = problem.make_params(window, mp, check=False)
+        params = problem.make_params(window, mp, check=False, lever=lever)
         calls.append(
             {
                 "step": len(timed.records),
