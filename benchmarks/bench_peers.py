@@ -92,21 +92,10 @@ def record_problems(
     calls: list[dict[str, Any]] = []
     original = mpc_module.fused_step
 
-    def recorder(*args):  # type: ignore[no-untyped-def]
+    def recorder(*args):  # type: ignore[no-untyped-def]  # fused_step's arguments, in order
         out = original(*args)
-        (problem, settings, pose, xm, point, steer, accel, u_prev, lever, window, mp, U0, mu0,
-         lower, upper) = args  # fmt: skip
-        proj = dict(zip(("s", "x", "y", "heading", "curvature", "speed"), point, strict=True))
-        x0 = problem.error_state(
-            pose,
-            xm,
-            proj,
-            steer=steer if "phi" in problem.state_names else None,
-            accel=accel,
-            u_prev=u_prev if problem.weights.smooth else None,
-            lever=lever,
-        )
-        params = problem.make_params(window, mp, check=False, lever=lever)
+        problem, settings, U0, mu0, lower, upper = args[0], args[1], *args[11:]
+        x0, params = mpc_module.solve_inputs(problem, *args[2:11])
         calls.append(
             {
                 "step": len(timed.records),

@@ -193,6 +193,33 @@ class StepOutput(NamedTuple):
     status: jax.Array  # [] int, an ilqr.Status
 
 
+def solve_inputs(
+    problem: TrackingProblem,
+    pose: jax.Array,
+    model_state: jax.Array,
+    point: jax.Array,
+    steer: jax.Array,
+    accel: jax.Array,
+    u_prev: jax.Array,
+    lever: jax.Array,
+    window: jax.Array,
+    model_params: Any,
+) -> tuple[jax.Array, dict[str, Any]]:
+    """The solver's ``(x0 [n], params)`` of one MPC step (traceable; :func:`fused_step`'s first
+    half, arguments as there)."""
+    proj = dict(zip(("s", "x", "y", "heading", "curvature", "speed"), point, strict=True))
+    x0 = problem.error_state(
+        pose,
+        model_state,
+        proj,
+        steer=steer if "phi" in problem.state_names else None,
+        accel=accel,
+        u_prev=u_prev if problem.weights.smooth else None,
+        lever=lever,
+    )
+    return x0, problem.make_params(window, model_params, check=False, lever=lever)
+
+
 def _fused_step(
     problem: TrackingProblem,
     settings: ilqr.Settings,
@@ -210,17 +237,9 @@ def _fused_step(
     lower: jax.Array,
     upper: jax.Array,
 ) -> StepOutput:
-    proj = dict(zip(("s", "x", "y", "heading", "curvature", "speed"), point, strict=True))
-    x0 = problem.error_state(
-        pose,
-        model_state,
-        proj,
-        steer=steer if "phi" in problem.state_names else None,
-        accel=accel,
-        u_prev=u_prev if problem.weights.smooth else None,
-        lever=lever,
+    x0, params = solve_inputs(
+        problem, pose, model_state, point, steer, accel, u_prev, lever, window, model_params
     )
-    params = problem.make_params(window, model_params, check=False, lever=lever)
     sol = ilqr.solve_pure(
         problem.dynamics,
         problem.cost,
