@@ -451,9 +451,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--minutes", type=float, default=None, help="simulated driving, min")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
     parser.add_argument("--vehicles", nargs="+", default=list(VEHICLES), choices=VEHICLES)
+    parser.add_argument(
+        "--horizons", nargs="+", type=int, default=None, help="horizons N (default 30 60 100)"
+    )
+    parser.add_argument(
+        "--iterations",
+        nargs="+",
+        type=int,
+        default=None,
+        help="iLQR iterations per step (default 1 3 5); the middle N and count are profiled",
+    )
     args = parser.parse_args(argv)
-    horizons = [5] if args.smoke else [30, 60, 100]
-    iteration_counts = [3] if args.smoke else [1, 3, 5]
+    horizons = args.horizons or ([5] if args.smoke else [30, 60, 100])
+    iteration_counts = args.iterations or ([3] if args.smoke else [1, 3, 5])
     steps = args.steps or (8 if args.smoke else 300)
     minutes = args.minutes or (0.5 if args.smoke else 5.0)
     epochs = args.epochs or (2 if args.smoke else 40)
