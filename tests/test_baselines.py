@@ -339,3 +339,33 @@ def test_factory_errors() -> None:
         assert ctrl.name == name and ctrl.spec is SPECS[vehicle]
         assert isinstance(B.default_params(name, vehicle), type(ctrl.params))
     assert set(B.BASELINES) == {"pure-pursuit", "stanley", "lqr"}
+
+
+# ---------------------------------------------------------------------------- Riccati solver
+@settings(max_examples=40, deadline=None)
+@given(v=st.floats(0.5, 15.0), kappa=st.floats(-0.1, 0.1))
+def test_doubling_riccati_solution_equals_scipys(v: float, kappa: float) -> None:
+    """solve_dare (structure-preserving doubling) against scipy's QZ solver, on the GEM
+    model (a singular A: the steering rate row is zero) and on the Warthog's."""
+    import scipy.linalg
+
+    p = B.GemLQRParams()
+    Q_gem = np.diag([p.q_e, p.q_de, p.q_theta, p.q_dtheta, p.q_v])
+    R_gem = np.diag([p.r_steer, p.r_accel])
+    for A, B_, Q, R in (
+        (*B.gem_error_model(v, kappa, p.geometry.wheelbase, gem.SPEC.dt), Q_gem, R_gem),
+        (*B.warthog_error_model(v / 2.5, 0.3, warthog.SPEC.dt), np.eye(3), np.diag([1.0, 3.0])),
+    ):
+        P = B.solve_dare(A, B_, Q, R)
+        expected = scipy.linalg.solve_discrete_are(A, B_, Q, R)
+        scale = np.max(np.abs(expected))
+        np.testing.assert_allclose(P, expected, rtol=1e-9, atol=1e-10 * scale)
+        np.testing.assert_array_equal(P, P.T)
+
+
+def test_doubling_riccati_raises_without_a_stabilising_solution() -> None:
+    """An unstable mode the input cannot reach: no stabilising solution; the doubling
+    diverges and the scipy fallback raises instead of returning a non-finite matrix."""
+    A, B_ = np.diag([2.0, 0.5]), np.array([[0.0], [1.0]])
+    with pytest.raises(np.linalg.LinAlgError):
+        B.solve_dare(A, B_, np.eye(2), np.eye(1))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import jax
@@ -16,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nnilqr import experiments, report
+from nnilqr import experiments, report, sim
 from nnilqr.vehicles import get as get_vehicle
 
 QUICK_CONTROLLERS = ("nnilqr", "pure-pursuit")
@@ -372,3 +373,110 @@ def test_cli_rejects_a_missing_model_and_unknown_controllers(tmp_path: Path) -> 
     res = runner.invoke(app, ["paper", "--controllers", "nnilqr,mpc", "-o", str(tmp_path / "p")])
     assert res.exit_code == 2 and "unknown controller" in res.output
     assert not (tmp_path / "p" / "results.json").exists()
+
+
+# ---------------------------------------------------------------------------- parallel runs
+def _tiny(jobs: int) -> experiments.PaperConfig:
+    """Half a minute of Warthog data, 2 epochs, ours and a baseline on a run cut to ~6 s."""
+    return experiments.PaperConfig(
+        vehicles=("warthog",),
+        minutes=0.5,
+        epochs=2,
+        formulations=("frenet",),
+        controllers=("nnilqr", "pure-pursuit"),
+        jobs=jobs,
+        progress=False,
+        sim=sim.SimConfig(time_limit_factor=0.05, time_limit_extra=3.0),
+    )
+
+
+def test_results_do_not_depend_on_the_number_of_workers(tmp_path: Path) -> None:
+    """jobs=1 and jobs=2 (the two runs on two workers at once): the same model and the same
+    numbers, but for the measured times; runs in the serial order; every phase timed. (About
+    a minute of CPU: two spawned workers' imports, two trainings' and two solvers'
+    compilations.)"""
+    results, rows = {}, {}
+    for jobs in (1, 2):
+        results[jobs] = experiments.paper(tmp_path / f"j{jobs}", _tiny(jobs))
+        rows[jobs] = [
+            {k: v for k, v in r.items() if k not in experiments.TIMING_FIELDS}
+            for r in results[jobs]["runs"]
+        ]
+    assert [r["controller"] for r in rows[1]] == ["nnilqr", "pure-pursuit"]
+    assert rows[1][0]["steps"] > 50  # the runs did drive (cut by the time limit)
+    assert rows[1] == rows[2]
+    m1 = np.load(tmp_path / "j1" / "warthog" / "model.npz")
+    m2 = np.load(tmp_path / "j2" / "warthog" / "model.npz")
+    assert sorted(m1.files) == sorted(m2.files)
+    for k in m1.files:  # the weights and normalizer (the metadata holds training times)
+        if m1[k].dtype.kind == "f":
+            np.testing.assert_array_equal(m1[k], m2[k])
+    assert sum(m1[k].dtype.kind == "f" for k in m1.files) >= 6
+    t = results[2]["timings"]
+    assert t["jobs"] == 2 and results[1]["timings"]["jobs"] == 1
+    for key in ("warthog_collect_s", "warthog_train_s", "collect_s", "train_s", "runs_s"):
+        assert t[key] > 0, key
+    for key in ("workers_start_s", "models_s", "runs_wall_s", "report_s"):
+        assert 0 <= t[key] <= t["total_s"], key
+    assert all(r["cpu_s"] > 0 and r["wall_s"] > 0 for r in results[2]["runs"])
+
+
+def _spec(controller: str, formulation: str, index: int) -> experiments.RunSpec:
+    return experiments.RunSpec("gem", "gem-oval", controller, formulation, index)
+
+
+def test_a_worker_gets_runs_of_the_solver_it_compiled() -> None:
+    frenet = ("gem", "nnilqr", "frenet")
+    paper_ = ("gem", "nnilqr", "paper")
+    ready = [
+        _spec("nnilqr", "frenet", 0),
+        _spec("nnilqr", "paper", 1),
+        _spec("lqr", "-", 2),
+        _spec("nnilqr", "frenet", 5),
+    ]
+    pick = experiments.pick_run
+    assert pick(ready, set(), set()) == ready[0]  # iLQR first, serial order
+    # the other worker compiled frenet: this one starts the paper solver
+    assert pick(ready, set(), {frenet}) == ready[1]
+    assert pick(ready, {paper_}, {frenet, paper_}) == ready[1]
+    assert pick(ready[2:], {paper_}, {frenet, paper_}) == ready[2]  # a baseline, not a recompile
+    # only runs of another worker's solver left: compile it a second time rather than idle
+    assert pick(ready[3:], {paper_}, {frenet, paper_}) == ready[3]
+    with pytest.raises(ValueError, match="no run"):
+        pick([], set(), set())
+
+
+def test_plan_lists_runs_in_the_serial_order() -> None:
+    cfg = experiments.PaperConfig(tracks={"gem": ("gem-oval", "gem-eight"), "warthog": ()})
+    specs = experiments.plan_runs(cfg, {"gem": ("nnilqr", "lqr")})
+    assert [(s.track, s.controller, s.formulation) for s in specs] == [
+        ("gem-oval", "nnilqr", "frenet"),
+        ("gem-oval", "nnilqr", "paper"),
+        ("gem-oval", "lqr", "-"),
+        ("gem-eight", "nnilqr", "frenet"),
+        ("gem-eight", "nnilqr", "paper"),
+        ("gem-eight", "lqr", "-"),
+    ]
+    assert [s.index for s in specs] == list(range(6))
+    assert specs[0].problem == ("gem", "nnilqr", "frenet") and specs[2].problem is None
+    assert specs[3].label == "gem-eight: nnilqr (frenet)"
+
+
+def test_worker_environment_is_single_threaded_and_restored(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    with experiments._worker_environment():
+        assert os.environ["XLA_FLAGS"] == f"--xla_dump_to=/tmp/x {experiments.WORKER_XLA_FLAGS}"
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "1"
+    assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/tmp/x"
+    assert "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+@pytest.mark.parametrize("jobs", [0, -1, 1.5, True])
+def test_jobs_is_validated(jobs: object) -> None:
+    with pytest.raises(ValueError, match=r"PaperConfig\.jobs"):
+        experiments.PaperConfig(jobs=jobs)  # type: ignore[arg-type]
+    assert experiments.PaperConfig(jobs=3).workers == 3
+    assert experiments.PaperConfig().workers == (os.cpu_count() or 1)

@@ -991,6 +991,16 @@ def paper(
         Path | None,
         typer.Option("--real-data", help="Folder of the real logs (default ../shared/data/real)."),
     ] = None,
+    jobs: Annotated[
+        int | None,
+        typer.Option(
+            "--jobs",
+            "-j",
+            min=1,
+            help="Worker processes for the trainings and runs (default: the CPU cores). "
+            "Results do not depend on it.",
+        ),
+    ] = None,
 ) -> None:
     """The paper's experiments end to end: for each vehicle collect simulated joystick data,
     train the MLP, track all of its paper tracks with every selected controller (the iLQR ones
@@ -1016,6 +1026,8 @@ def paper(
         kw["formulations"] = tuple(f.value for f in formulations)
     if real_data is not None:
         kw["real_data"] = real_data
+    if jobs is not None:
+        kw["jobs"] = jobs
     console = _console()
     with _user_errors():
         if controllers is not None:
@@ -1024,7 +1036,12 @@ def paper(
         results = experiments.paper(out, config, console=console)
     console.print((out / "table.md").read_text())
     t = results["timings"]
-    console.print(f"total {t['total_s']:.0f} s; wrote {out}/results.json, table.md, report.html")
+    console.print(
+        f"total {t['total_s']:.0f} s with {t['jobs']:g} worker(s) (models "
+        f"{t.get('models_s', 0):.0f} s, runs {t['runs_wall_s']:.0f} s, report "
+        f"{t['report_s']:.0f} s); wrote "
+        f"{out}/results.json, table.md, report.html"
+    )
 
 
 # ----------------------------------------------------------------------------------------------

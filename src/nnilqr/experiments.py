@@ -35,15 +35,28 @@ overlays every controller's true path.
 A tracking problem depends on the vehicle, the model, and the formulation, not on the track (the
 reference enters through ``params``), so one problem, hence one compiled solver, serves every
 track of a vehicle, controller and formulation.
+
+Parallelism (:func:`paper`, ``PaperConfig.jobs``, ``nnilqr paper --jobs``): the trainings and the
+runs are independent tasks, run by ``jobs`` spawned worker processes (default: one per core),
+each with single-threaded XLA and BLAS (:data:`WORKER_XLA_FLAGS`, :data:`WORKER_ENV`). A
+worker keeps the problems it compiled (an iLQR solver's first step costs 15-30 s of CPU
+compiling, measured on this machine), and the scheduler gives a run preferably to a worker that
+has its solver (:func:`pick_run`). The results do not depend on ``jobs``: every task is seeded by
+the configuration alone, and a model reaches the runs through its saved file whatever the
+worker (tests/test_experiments.py compares jobs=1 and jobs=2 field by field, but for the
+measured times, :data:`TIMING_FIELDS`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import multiprocessing
 import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from nnilqr import collect, dynamics, logs, plots, report, sim, tracks
 from nnilqr.baselines import BASELINES, SUPPORTED, make_baseline
@@ -148,6 +162,9 @@ class PaperConfig:
             note.
         real_data: folder of the real logs for ``ilqr-real`` (None: :func:`default_real_data`).
         progress: show progress bars.
+        sim: sensors, estimator and stopping rules of every run (default ``SimConfig()``).
+        jobs: worker processes for the trainings and runs (:func:`paper`); None (default): the
+            number of CPU cores (``os.cpu_count()``). Results do not depend on it.
     """
 
     vehicles: tuple[str, ...] = ("gem", "warthog")
@@ -160,8 +177,13 @@ class PaperConfig:
     controllers: tuple[str, ...] = DEFAULT_CONTROLLERS
     real_data: Path | None = None
     progress: bool = True
+    jobs: int | None = None
+    sim: sim.SimConfig = field(default_factory=sim.SimConfig)
 
     def __post_init__(self) -> None:
+        j = self.jobs
+        if j is not None and (isinstance(j, bool) or not isinstance(j, int) or j < 1):
+            raise ValueError(f"PaperConfig.jobs must be an integer >= 1 or None, got {j!r}")
         for v in self.vehicles:
             get_vehicle(v)
         if not (np.isfinite(self.minutes) and self.minutes > 0):
@@ -174,6 +196,8 @@ class PaperConfig:
         _check_controllers(self.controllers, "PaperConfig.controllers")
         if self.iterations < 1:
             raise ValueError(f"PaperConfig.iterations must be >= 1, got {self.iterations}")
+        if not isinstance(self.sim, sim.SimConfig):
+            raise ValueError(f"PaperConfig.sim must be a sim.SimConfig, got {self.sim!r}")
 
     @classmethod
     def quick(cls, **over: Any) -> PaperConfig:
@@ -185,6 +209,11 @@ class PaperConfig:
         )
         kw.update(over)
         return cls(**kw)
+
+    @property
+    def workers(self) -> int:
+        """``jobs``, or the number of CPU cores when it is None."""
+        return self.jobs if self.jobs is not None else max(os.cpu_count() or 1, 1)
 
     def controllers_for(self, vehicle: str) -> tuple[str, ...]:
         """The selected controllers that ``vehicle`` supports, in selection order."""
@@ -391,13 +420,19 @@ def train_on_simulated_driving(
     *,
     plant: Any = None,
     progress: bool = True,
+    timings: dict[str, float] | None = None,
 ) -> tuple[dynamics.MLPModel, dynamics.TrainSummary, logs.Log]:
     """Drive the vehicle's plant with a simulated joystick for ``minutes`` and fit the MLP.
+
+    Args:
+        timings: when given, receives the wall seconds of the two phases, ``"collect_s"``
+            (driving the plant, building the log) and ``"train_s"`` (the fit).
 
     Returns:
         ``(model, training summary, the collected log)``.
     """
     mod = get_vehicle(vehicle)
+    t0 = time.perf_counter()
     plant = tracks.default_plant(vehicle) if plant is None else plant
     rec = collect.drive(plant, mod.joystick_command, minutes, seed, progress=progress)
     log = collect.record_to_log(
@@ -407,6 +442,7 @@ def train_on_simulated_driving(
         meta={"vehicle": vehicle, "seed": seed, "minutes": minutes},
     )
     ds = logs.to_dataset(log, mod.SPEC.state_names, mod.SPEC.control_names)
+    t1 = time.perf_counter()
     model, summary = dynamics.fit(
         ds.x,
         ds.u,
@@ -419,6 +455,9 @@ def train_on_simulated_driving(
         provenance={"source": log.source},
         progress=progress,
     )
+    if timings is not None:
+        timings["collect_s"] = t1 - t0
+        timings["train_s"] = time.perf_counter() - t1
     return model, summary, log
 
 
@@ -648,56 +687,236 @@ def plot_overlay(
     )
 
 
-def _learned_models(
-    vehicle: str,
-    controllers: Sequence[str],
-    config: PaperConfig,
-    out: Path,
-    console: Console,
-    timings: dict[str, float],
-    notes: list[str],
-) -> tuple[dict[str, dynamics.MLPModel], tuple[str, ...]]:
-    """Train the models the selected controllers need; returns them and the controllers that
-    can run (``ilqr-real`` dropped with a note when the real log is absent)."""
-    models: dict[str, dynamics.MLPModel] = {}
-    runnable = list(controllers)
-    if NNILQR in controllers:
-        t0 = time.perf_counter()
-        console.print(f"[bold]{vehicle}[/]: {config.minutes:g} min of simulated joystick driving")
+# ---------------------------------------------------------------------------- the paper run
+#: XLA flags of a worker process: one thread, so ``jobs`` workers share the cores without
+#: oversubscription (appended to the parent's ``XLA_FLAGS``)
+WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+#: environment of a worker process besides XLA_FLAGS: single-threaded BLAS (numpy, scipy)
+WORKER_ENV: dict[str, str] = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+}
+#: results.json ``runs`` fields that are measured times, not results (they differ from run to
+#: run of the same configuration; every other field is reproducible for a seed, whatever
+#: ``jobs``)
+TIMING_FIELDS: tuple[str, ...] = (
+    "wall_s",
+    "cpu_s",
+    "solve_ms_p50",
+    "solve_ms_p99",
+    "solve_ms_max",
+)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One closed-loop run of :func:`paper`: a controller (and formulation) on a track.
+
+    Attributes:
+        vehicle, track, controller: what runs.
+        formulation: the iLQR error-state formulation, :data:`NO_FORMULATION` for a baseline.
+        index: its place in the serial order (results.json lists runs in that order).
+    """
+
+    vehicle: str
+    track: str
+    controller: str
+    formulation: str
+    index: int
+
+    @property
+    def name(self) -> str:
+        """``"nnilqr (frenet)"``, ``"lqr"`` (:func:`run_label`)."""
+        return run_label(self.controller, self.formulation)
+
+    @property
+    def label(self) -> str:
+        """``"gem-snake: nnilqr (frenet)"``."""
+        return f"{self.track}: {self.name}"
+
+    @property
+    def problem(self) -> tuple[str, str, str] | None:
+        """The tracking problem (so the compiled solver) it needs, None for a baseline: the
+        key of :func:`make_mpc`'s cache."""
+        if self.controller in ILQR_CONTROLLERS:
+            return (self.vehicle, self.controller, self.formulation)
+        return None
+
+
+def plan_runs(config: PaperConfig, chosen: dict[str, tuple[str, ...]]) -> list[RunSpec]:
+    """Every run of ``config`` in the serial order (vehicle, track, controller, formulation),
+    ``chosen`` giving each vehicle's runnable controllers."""
+    specs: list[RunSpec] = []
+    for vehicle in config.vehicles:
+        for track in config.tracks.get(vehicle, ()):
+            for controller in chosen.get(vehicle, ()):
+                forms = config.formulations if controller in ILQR_CONTROLLERS else (NO_FORMULATION,)
+                for formulation in forms:
+                    specs.append(RunSpec(vehicle, track, controller, formulation, len(specs)))
+    return specs
+
+
+@dataclass(frozen=True)
+class _TrainJob:
+    vehicle: str
+    kind: str  # NNILQR (simulated driving) or REAL_LOG
+    path: Path  # where the model is saved
+    real_log: Path | None = None
+
+
+@dataclass
+class _WorkerState:
+    """What a worker process keeps between its tasks: tracking problems (so compiled solvers,
+    :func:`make_mpc`'s cache) and loaded models, by file."""
+
+    problems: dict[tuple[str, ...], Any] = field(default_factory=dict)
+    models: dict[str, dynamics.MLPModel] = field(default_factory=dict)
+
+
+#: the worker's state; set in worker processes only (:func:`_worker_init`)
+_WORKER: _WorkerState | None = None
+
+
+def _worker_init() -> None:
+    global _WORKER
+    _WORKER = _WorkerState()
+
+
+def _worker_ready() -> int:
+    """A no-op task that makes the pool start its process (under the worker environment)."""
+    return os.getpid()
+
+
+def _train_job(job: _TrainJob, config: PaperConfig) -> dict[str, Any]:
+    """Worker task: train one model, save it to ``job.path``; returns its summary and times."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    if job.kind == NNILQR:
+        phases: dict[str, float] = {}
         model, summary, _ = train_on_simulated_driving(
-            vehicle, config.minutes, config.seed, config.epochs, progress=config.progress
+            job.vehicle,
+            config.minutes,
+            config.seed,
+            config.epochs,
+            progress=False,
+            timings=phases,
         )
-        dynamics.save(model, out / vehicle / "model.npz")
-        timings[f"{vehicle}_collect_train_s"] = time.perf_counter() - t0
-        console.print(
-            f"  trained: {summary.epochs_run} epochs, best validation loss "
+        text = f"{summary.epochs_run} epochs, best validation loss {summary.best_val_loss:.3g}"
+    else:
+        assert job.real_log is not None
+        t1 = time.perf_counter()
+        model, summary, ds, reports = train_on_real_warthog_log(
+            job.real_log, config.seed, config.epochs, progress=False
+        )
+        phases = {"train_s": time.perf_counter() - t1}
+        read = sum(r.rows_read for r in reports)
+        kept = sum(r.rows_kept for r in reports)
+        text = (
+            f"real log {job.real_log.name}: {read} rows read, {kept} kept by the cleaning, "
+            f"{len(ds)} pairs; {summary.epochs_run} epochs, best validation loss "
             f"{summary.best_val_loss:.3g}"
         )
-        models[NNILQR] = model
-    if REAL_LOG in controllers:
-        try:
-            path = real_warthog_log(config.real_data)
-        except FileNotFoundError as err:
-            note = f"{vehicle}: {REAL_LOG} skipped: {err}"
-            console.print(f"[yellow]note:[/] {note}")
-            notes.append(note)
-            runnable.remove(REAL_LOG)
-        else:
-            t0 = time.perf_counter()
-            console.print(f"[bold]{vehicle}[/]: training on the real log {path.name}")
-            model, summary, ds, reports = train_on_real_warthog_log(
-                path, config.seed, config.epochs, progress=config.progress
-            )
-            dynamics.save(model, out / vehicle / "model-real.npz")
-            timings[f"{vehicle}_train_real_s"] = time.perf_counter() - t0
-            read = sum(r.rows_read for r in reports)
-            kept = sum(r.rows_kept for r in reports)
-            console.print(
-                f"  real log: {read} rows read, {kept} kept by the cleaning, {len(ds)} pairs; "
-                f"{summary.epochs_run} epochs, best validation loss {summary.best_val_loss:.3g}"
-            )
-            models[REAL_LOG] = model
-    return models, tuple(runnable)
+    dynamics.save(model, job.path)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"text": text, "wall_s": wall, "cpu_s": cpu, **phases}
+
+
+def _run_job(
+    spec: RunSpec, reference: Reference, model_path: Path | None, config: PaperConfig, out: Path
+) -> tuple[dict[str, Any], list[Path], sim.RunResult]:
+    """Worker task: one closed-loop run with its log and figures (:func:`run_track`);
+    returns ``(results row, figures, result)``. The worker's problem cache serves every run of
+    the same vehicle, controller and formulation, so each worker compiles a solver once."""
+    state = _WORKER if _WORKER is not None else _WorkerState()
+    t0, c0 = time.perf_counter(), time.process_time()
+    model = None
+    if model_path is not None:
+        key = str(model_path)
+        if key not in state.models:
+            state.models[key] = dynamics.load(model_path)
+        model = state.models[key]
+    ctrl = make_controller(
+        spec.controller,
+        spec.vehicle,
+        reference,
+        model=model,
+        formulation=spec.formulation,
+        iterations=config.iterations,
+        cache=state.problems,
+    )
+    result, figs = run_track(
+        spec.vehicle,
+        ctrl,
+        reference,
+        seed=config.seed,
+        out_dir=run_dir(out, spec.vehicle, spec.track, spec.controller, spec.formulation),
+        label=spec.label,
+        sim_config=config.sim,
+    )
+    row = run_row(spec.vehicle, spec.track, spec.formulation, result, spec.controller)
+    row["wall_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0
+    return row, figs, result
+
+
+@contextlib.contextmanager
+def _worker_environment() -> Any:
+    """Set the worker environment (:data:`WORKER_XLA_FLAGS`, :data:`WORKER_ENV`) in this
+    process while workers start (a spawned process inherits it), then restore it."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} {WORKER_XLA_FLAGS}".strip()
+    new = {"XLA_FLAGS": flags, **WORKER_ENV}
+    old = {k: os.environ.get(k) for k in new}
+    os.environ.update(new)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class _Slot:
+    """One worker process (a one-process pool, so the scheduler chooses which worker runs a
+    task) and the problems it has compiled."""
+
+    def __init__(self) -> None:
+        ctx = multiprocessing.get_context("spawn")  # JAX is not fork-safe
+        self.pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=_worker_init)
+        self.problems: set[tuple[str, str, str]] = set()
+        self.future: Future[Any] | None = None
+        self.task: Any = None
+
+
+def pick_run(
+    ready: Sequence[RunSpec], own: set[tuple[str, str, str]], compiled: set[tuple[str, str, str]]
+) -> RunSpec:
+    """The next run for a free worker that has compiled the problems ``own`` (all workers
+    together: ``compiled``): an iLQR run whose solver it has, or one no worker has compiled,
+    before one another worker already compiled (a second compilation, only to keep a worker
+    busy); among those the long ones first (iLQR before baselines), then in the serial order.
+    """
+
+    def rank(spec: RunSpec) -> tuple[int, int, int]:
+        p = spec.problem
+        duplicate = p is not None and p not in own and p in compiled
+        return (int(duplicate), 0 if p is not None else 1, spec.index)
+
+    if not ready:
+        raise ValueError("pick_run: no run is ready")
+    return min(ready, key=rank)
+
+
+def _progress_bar(console: Console, enabled: bool) -> Progress:
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        disable=not enabled,
+    )
 
 
 def paper(
@@ -712,73 +931,188 @@ def paper(
     ``report.html``, per vehicle the model(s), per run the run log, metrics and figures
     (:func:`run_dir`) and per track the overlay of every controller's path. Returns the
     results dictionary (``runs``, ``paper``, ``comparison``, ``notes``, ``timings``).
+
+    Parallelism: the trainings and the runs are tasks for ``config.jobs`` worker processes
+    (spawned, JAX single-threaded in each, :data:`WORKER_XLA_FLAGS`); a vehicle's iLQR runs
+    start when its model is saved, the baselines at once. Each worker keeps its compiled
+    solvers, and a run goes preferably to a worker that has compiled its problem (:func:`pick_run`),
+    so a solver is compiled once per worker at most. Every task is seeded by the
+    configuration alone, so the results (all but :data:`TIMING_FIELDS`) do not depend on
+    ``jobs`` or on which worker ran what; ``runs`` is in the serial order. ``on_run`` is
+    called with each row as its run completes (completion order).
+
+    ``timings`` (wall seconds): ``workers_start_s``; per vehicle ``<v>_collect_s``,
+    ``<v>_train_s`` (and ``<v>_train_real_s``), ``<v>_collect_train_s`` (their sum, the
+    task's time); ``collect_s``, ``train_s`` (summed over vehicles), ``runs_s`` (the runs'
+    ``wall_s`` summed: worker time), ``models_s`` (start to the last model saved), ``runs_
+    wall_s`` (first run started to last run done; the runs overlap the trainings),
+    ``report_s`` (overlays, tables, HTML), ``total_s``; and ``jobs``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     console = console or Console()
-    rows: list[dict[str, Any]] = []
-    figures: dict[str, Sequence[Path]] = {}
-    overlays: dict[str, Path] = {}
-    timings: dict[str, float] = {}
+    timings: dict[str, float] = {"jobs": config.workers}
     notes: list[str] = []
     t_all = time.perf_counter()
+    chosen: dict[str, tuple[str, ...]] = {}
+    train_jobs: list[_TrainJob] = []
     for vehicle in config.vehicles:
-        chosen = config.controllers_for(vehicle)
-        skipped = [c for c in config.controllers if c not in chosen]
+        picked = config.controllers_for(vehicle)
+        skipped = [c for c in config.controllers if c not in picked]
         if skipped:
             note = f"{vehicle}: {', '.join(skipped)} not defined for this vehicle, skipped"
             console.print(f"[yellow]note:[/] {note}")
             notes.append(note)
-        models, chosen = _learned_models(vehicle, chosen, config, out, console, timings, notes)
-        if not chosen:
-            continue
-        cache: dict[tuple[str, ...], Any] = {}
-        for track in config.tracks.get(vehicle, ()):
-            ref = tracks.load_reference(track, vehicle=vehicle, seed=config.seed)
-            track_runs: list[tuple[str, sim.RunResult]] = []
-            for controller in chosen:
-                forms = config.formulations if controller in ILQR_CONTROLLERS else (NO_FORMULATION,)
-                for formulation in forms:
-                    t1 = time.perf_counter()
-                    name = run_label(controller, formulation)
-                    label = f"{track}: {name}"
-                    ctrl = make_controller(
-                        controller,
-                        vehicle,
-                        ref,
-                        model=models.get(controller),
-                        formulation=formulation,
-                        iterations=config.iterations,
-                        cache=cache,
+        runnable = list(picked)
+        if NNILQR in picked:
+            train_jobs.append(_TrainJob(vehicle, NNILQR, out / vehicle / "model.npz"))
+        if REAL_LOG in picked:
+            try:
+                path = real_warthog_log(config.real_data)
+            except FileNotFoundError as err:
+                note = f"{vehicle}: {REAL_LOG} skipped: {err}"
+                console.print(f"[yellow]note:[/] {note}")
+                notes.append(note)
+                runnable.remove(REAL_LOG)
+            else:
+                model_path = out / vehicle / "model-real.npz"
+                train_jobs.append(_TrainJob(vehicle, REAL_LOG, model_path, path))
+        chosen[vehicle] = tuple(runnable)
+    specs = plan_runs(config, chosen)
+    model_paths = {(j.vehicle, j.kind): j.path for j in train_jobs}
+    # a baseline needs no model: ready at once; an iLQR run when its model is saved
+    waiting = [s for s in specs if (s.vehicle, s.controller) in model_paths]
+    ready = [s for s in specs if (s.vehicle, s.controller) not in model_paths]
+    trained: set[tuple[str, str]] = set()
+    references: dict[tuple[str, str], Reference] = {}
+    outcomes: dict[int, tuple[dict[str, Any], list[Path], sim.RunResult]] = {}
+    queue: list[Any] = list(train_jobs)  # trainings first (they gate the iLQR runs)
+    t_runs0 = t_runs1 = math.nan
+    slots: list[_Slot] = []
+    try:
+        with _progress_bar(console, config.progress) as bar:
+            n_tasks = len(train_jobs) + len(specs)
+            if n_tasks:
+                t0 = time.perf_counter()
+                with _worker_environment():
+                    slots = [_Slot() for _ in range(min(config.workers, n_tasks))]
+                    started = [slot.pool.submit(_worker_ready) for slot in slots]
+                    for f in started:
+                        f.result()  # a worker that cannot start raises here
+                timings["workers_start_s"] = time.perf_counter() - t0
+            bar_train = bar.add_task("collect + train", total=len(train_jobs))
+            bar_runs = bar.add_task("closed-loop runs", total=len(specs))
+            for job in train_jobs:
+                console.print(
+                    f"[bold]{job.vehicle}[/]: "
+                    + (
+                        f"{config.minutes:g} min of simulated joystick driving, then training"
+                        if job.kind == NNILQR
+                        else f"training on the real log {job.real_log}"
                     )
-                    result, figs = run_track(
-                        vehicle,
-                        ctrl,
-                        ref,
-                        seed=config.seed,
-                        out_dir=run_dir(out, vehicle, track, controller, formulation),
-                        label=label,
-                        progress=config.progress,
-                    )
-                    row = run_row(vehicle, track, formulation, result, controller)
-                    row["wall_s"] = time.perf_counter() - t1
-                    rows.append(row)
-                    figures[f"{vehicle} {label}"] = figs
-                    track_runs.append((name, result))
+                )
+            while queue or ready or waiting or any(s.future for s in slots):
+                for slot in slots:
+                    if slot.future is not None:
+                        continue
+                    if queue:
+                        job = queue.pop(0)
+                        slot.task = job
+                        slot.future = slot.pool.submit(_train_job, job, config)
+                    elif ready:
+                        compiled = set().union(*(s.problems for s in slots))
+                        spec = pick_run(ready, slot.problems, compiled)
+                        ready.remove(spec)
+                        key = (spec.vehicle, spec.track)
+                        if key not in references:
+                            references[key] = tracks.load_reference(
+                                spec.track, vehicle=spec.vehicle, seed=config.seed
+                            )
+                        if spec.problem is not None:
+                            slot.problems.add(spec.problem)
+                        if math.isnan(t_runs0):
+                            t_runs0 = time.perf_counter()
+                        slot.task = spec
+                        slot.future = slot.pool.submit(
+                            _run_job,
+                            spec,
+                            references[key],
+                            model_paths.get((spec.vehicle, spec.controller)),
+                            config,
+                            out,
+                        )
+                busy = [s.future for s in slots if s.future is not None]
+                if not busy:
+                    raise RuntimeError(f"paper: runs wait for a model never trained: {waiting}")
+                wait(busy, return_when=FIRST_COMPLETED)
+                for slot in slots:
+                    if slot.future is None or not slot.future.done():
+                        continue
+                    task, res = slot.task, slot.future.result()
+                    slot.future = slot.task = None
+                    if isinstance(task, _TrainJob):
+                        v = task.vehicle
+                        if task.kind == NNILQR:
+                            timings[f"{v}_collect_s"] = res["collect_s"]
+                            timings[f"{v}_train_s"] = res["train_s"]
+                            timings[f"{v}_collect_train_s"] = res["wall_s"]
+                            timings[f"{v}_collect_train_cpu_s"] = res["cpu_s"]
+                        else:
+                            timings[f"{v}_train_real_s"] = res["wall_s"]
+                            timings[f"{v}_train_real_cpu_s"] = res["cpu_s"]
+                        timings["models_s"] = time.perf_counter() - t_all
+                        console.print(f"  {v} {task.kind}: trained: {res['text']}")
+                        bar.advance(bar_train)
+                        trained.add((v, task.kind))
+                        now = [s for s in waiting if (s.vehicle, s.controller) in trained]
+                        waiting = [s for s in waiting if s not in now]
+                        ready.extend(now)
+                        continue
+                    row, figs, result = res
+                    outcomes[task.index] = res
+                    t_runs1 = time.perf_counter()
+                    bar.advance(bar_runs)
                     if on_run is not None:
                         on_run(row)
                     console.print(
-                        f"  {label}: {'completed' if row['completed'] else row['reason']}, "
+                        f"  {row['vehicle']} {task.label}: "
+                        f"{'completed' if row['completed'] else row['reason']}, "
                         f"ACE {row['ace']:.2f} m (GPS {row['ace_measured']:.2f}), MCE "
                         f"{row['mce']:.2f} m, AVE {row['ave']:.2f} m/s, solve p50 "
                         f"{row['solve_ms_p50']:.1f} ms ({row['wall_s']:.0f} s)"
                     )
-            overlays[f"{vehicle} {track}"] = plot_overlay(
-                track_runs, ref, out / vehicle / track / "paths.png", f"{vehicle} {track}"
-            )
-    timings["total_s"] = time.perf_counter() - t_all
+    finally:
+        for slot in slots:
+            slot.pool.shutdown(wait=True, cancel_futures=True)
+    t_report = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    figures: dict[str, Sequence[Path]] = {}
+    overlays: dict[str, Path] = {}
+    by_track: dict[tuple[str, str], list[tuple[str, sim.RunResult]]] = {}
+    for spec in specs:
+        row, figs, result = outcomes[spec.index]
+        rows.append(row)
+        figures[f"{spec.vehicle} {spec.label}"] = figs
+        by_track.setdefault((spec.vehicle, spec.track), []).append((spec.name, result))
+    for (vehicle, track), track_runs in by_track.items():
+        overlays[f"{vehicle} {track}"] = plot_overlay(
+            track_runs,
+            references[(vehicle, track)],
+            out / vehicle / track / "paths.png",
+            f"{vehicle} {track}",
+        )
     paths = report.write_results(rows, out, notes=notes)
     report.write_html(rows, figures, out, overlays=overlays, notes=notes)
+    t_end = time.perf_counter()
+    timings["collect_s"] = sum(timings.get(f"{v}_collect_s", 0.0) for v in config.vehicles)
+    timings["train_s"] = sum(
+        timings.get(f"{v}_{k}", 0.0) for v in config.vehicles for k in ("train_s", "train_real_s")
+    )
+    timings["runs_s"] = sum(r["wall_s"] for r in rows)
+    timings["runs_cpu_s"] = sum(r["cpu_s"] for r in rows)
+    timings["runs_wall_s"] = 0.0 if math.isnan(t_runs0) else t_runs1 - t_runs0
+    timings["report_s"] = t_end - t_report
+    timings["total_s"] = t_end - t_all
     results = json.loads(paths["results"].read_text())
     results["timings"] = timings
     paths["results"].write_text(json.dumps(results, indent=2) + "\n")
