@@ -10,9 +10,10 @@ Each step of :class:`MPC`:
 3. builds the error state and the params pytree, and warm-starts iLQR from the previous plan
    shifted by the periods elapsed since it was made (one in a fixed-rate loop; more when a
    live loop skipped measurements), with a small fixed iteration budget
-   (``MPCConfig.iterations``). Error state, params, solve and shift are ONE jit-compiled
-   function (:func:`fused_step`, compiled once per problem and settings): a step makes one
-   call into XLA and one transfer back, instead of dozens of small eager operations;
+   (``MPCConfig.iterations``). Error state, params and solve are ONE jit-compiled function
+   (:func:`fused_step`, compiled once per problem and settings): a step makes one call into
+   XLA and one transfer back, instead of dozens of small eager operations (the plan is
+   shifted in numpy afterwards);
 4. on a usable solve (converged or out of iterations with a finite cost) applies its first
    command; on a failed one applies the previous plan shifted (fallback); after
    ``max_failures`` consecutive failures, or when the vehicle is off the path (cross-track or
@@ -262,8 +263,7 @@ by identity, so one compilation per problem object and settings).
 Args: ``(problem, settings, pose [3], model_state [n_m], point [6] = (s, x, y, heading,
 curvature, speed) of the projection, steer [] (ignored without a steering state), accel [],
 u_prev [m] (ignored without a control-rate penalty), lever [], window [K, 6], model_params,
-U0 [N, m],
-mu0 [], lower [N, m], upper [N, m])``. Returns a :class:`StepOutput`.
+U0 [N, m], mu0 [], lower [N, m], upper [N, m])``. Returns a :class:`StepOutput`.
 """
 
 
@@ -315,7 +315,6 @@ class MPC:
         self.window_ds = max(travel / (config.window_points - 1), config.min_window_ds)
         self._offsets = np.arange(config.window_points) * self.window_ds
         self._needs_steer = "phi" in problem.state_names
-        self._smooth = problem.weights.smooth
         N, m = config.horizon, problem.m
         self._lower_N = jnp.broadcast_to(jnp.asarray(self.lower, jnp.float64), (N, m))
         self._upper_N = jnp.broadcast_to(jnp.asarray(self.upper, jnp.float64), (N, m))
