@@ -7,6 +7,9 @@ Usage::
 
 What it measures (written to ``benchmarks/results/bench_train.json`` with machine info):
 
+0. ``nnilqr paper``'s training step, timed per vehicle: 60 minutes of simulated joystick
+   driving on the plant (``--simulated-minutes``), then the fit with the paper run's defaults:
+   collect and fit wall time, samples/s, epochs to the early stop. Needs no real data.
 1. Warthog TAMU paired log (``warthog_dynamics_data``): training time and throughput of
    :func:`nnilqr.dynamics.fit` on the whole log (~25k pairs, the issue's <= 60 s target), and
    the held-out validation table (MLP vs ARX vs persistence) for both target forms
@@ -45,6 +48,7 @@ from rich.console import Console
 from rich.table import Table
 
 from nnilqr.dynamics import FitConfig, block_split, fit
+from nnilqr.experiments import PaperConfig, train_on_simulated_driving
 from nnilqr.validation import ValidationTable, validate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -380,12 +384,48 @@ def summary_table(results: dict[str, Any]) -> Table:
     return t
 
 
+def train_simulated(vehicle: str, minutes: float, epochs: int, progress: bool) -> dict[str, Any]:
+    """Section 0: ``nnilqr paper``'s training step alone, timed: drive the plant with the
+    simulated joystick for ``minutes`` and fit the MLP (the paper's defaults, seed 0).
+
+    Returns:
+        collect and fit wall seconds, pairs, samples/s, epochs run, early stop.
+    """
+    timings: dict[str, float] = {}
+    c0 = time.process_time()
+    _, summ, log = train_on_simulated_driving(
+        vehicle, minutes, 0, epochs, progress=progress, timings=timings
+    )
+    out = {
+        "vehicle": vehicle,
+        "minutes": minutes,
+        "log_rows": int(log.t.shape[0]),
+        "collect_wall_s": timings.get("collect_s"),
+        "train_wall_s": timings.get("train_s"),
+        "process_cpu_s": time.process_time() - c0,
+        **summ.to_dict(history=False),
+    }
+    console.print(
+        f"{vehicle}: {minutes:g} simulated min: collect {out['collect_wall_s']:.1f} s, "
+        f"fit {out['train_wall_s']:.1f} s ({summ.epochs_run} epochs, best {summ.best_epoch}, "
+        f"early stop {summ.stopped_early}, {summ.samples_per_s:,.0f} samples/s)"
+    )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--smoke", action="store_true", help="tiny synthetic data, 2 epochs")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/bench_train.json")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--skip-drive", action="store_true")
+    ap.add_argument(
+        "--simulated-minutes",
+        type=float,
+        default=60.0,
+        help="simulated joystick driving per vehicle for the throughput section "
+        "(what `nnilqr paper` trains on; 0 skips it)",
+    )
     ap.add_argument(
         "--loader",
         choices=("auto", "fallback"),
@@ -399,15 +439,20 @@ def main(argv: list[str] | None = None) -> int:
     res: dict[str, Any] = {"machine": machine_info(), "smoke": args.smoke}
     t_start = time.perf_counter()
 
+    if args.simulated_minutes > 0 or args.smoke:
+        minutes = 0.5 if args.smoke else args.simulated_minutes
+        epochs = 2 if args.smoke else PaperConfig().epochs
+        for vehicle in ("gem",) if args.smoke else ("gem", "warthog"):
+            res[f"simulated_{vehicle}"] = train_simulated(vehicle, minutes, epochs, progress)
     if args.smoke:
         p = synthetic()
         cfg = FitConfig(epochs=2, batch_size=64, block_seconds=3.0, patience=2, rollout_steps=4)
         res["synthetic"] = run_holdout("synthetic", p, cfg, progress, block_seconds=3.0)
         res["train"] = {"pairs": res["synthetic"]["train_pairs"], **res["synthetic"]["fit"]}
+    elif not REAL.is_dir():
+        console.print(f"[yellow]real logs not found at {REAL}: their sections skipped[/]")
+        res["real_logs"] = f"skipped: {REAL} not found"
     else:
-        if not REAL.is_dir():
-            console.print(f"[red]real logs not found at {REAL}[/]")
-            return 2
         cfg = FitConfig()
         wpath = next((REAL / "warthog_tamu").glob("warthog_dynamics_data__*.csv"))
         w = load_with_logs([wpath], "warthog-paired", "warthog") or load_warthog_paired(wpath)

@@ -24,6 +24,9 @@ def test_bench_train_smoke(tmp_path):
     assert res["smoke"] is True
     assert res["machine"]["cores"] >= 1 and res["machine"]["nnilqr"]
     assert res["train"]["epochs_run"] == 2
+    sim = res["simulated_gem"]  # nnilqr paper's training step, timed on half a minute
+    assert sim["minutes"] == 0.5 and sim["epochs_run"] == 2 and sim["log_rows"] > 100
+    assert sim["collect_wall_s"] > 0 and sim["train_wall_s"] > 0 and sim["samples_per_s"] > 0
     table = res["synthetic"]["table"]
     assert set(table) == {"v", "w"}
     for out_name in table:

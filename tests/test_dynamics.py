@@ -289,6 +289,61 @@ def test_jacobian_matches_central_differences(activation, delta):
         np.testing.assert_allclose(B, Bj, rtol=1e-12, atol=1e-12)
 
 
+def _sq_fast(w, nrm, x, u, act):
+    return jnp.sum(dyn.mlp_step(w, nrm, x, u, act) ** 2)
+
+
+def _sq_plain(w, nrm, x, u, act):
+    return jnp.sum(dyn.mlp_apply(w, nrm, x, u, activation=act) ** 2)
+
+
+@pytest.mark.parametrize(("activation", "delta"), [("relu", True), ("tanh", False)])
+def test_mlp_step_derivatives_equal_the_plain_function(activation, delta):
+    """mlp_step's analytic JVP rule: the same Jacobians as central differences and as autodiff
+    of mlp_apply, forward and reverse, inside a larger function (extra zero tangents, as the
+    controller's error state has), and the same gradient with respect to the weights."""
+    model = random_model(2, activation, delta)
+    w, nrm, act = model.weights, model.normalizer, model.activation
+    plain = lambda x, u: dyn.mlp_apply(w, nrm, x, u, activation=act)  # noqa: E731
+    fast = lambda x, u: dyn.mlp_step(w, nrm, x, u, act)  # noqa: E731
+
+    def outer(step):  # a state of 4 with the model's 2 inside, as a tracking problem uses it
+        return lambda z, u: jnp.concatenate([step(z[1:3] * 1.5, u), z[:1] * z[3:] + u[:1]])
+
+    rng = np.random.default_rng(1)
+    eps = 1e-6
+    for _ in range(4):
+        z = jnp.asarray(rng.normal(size=4) * 2)
+        u = jnp.asarray(rng.normal(size=3) * 2)
+        np.testing.assert_allclose(outer(fast)(z, u), outer(plain)(z, u), rtol=1e-14)
+        for jac in (jax.jacfwd, jax.jacrev):
+            got = jax.jit(jac(outer(fast), argnums=(0, 1)))(z, u)
+            ref = jax.jit(jac(outer(plain), argnums=(0, 1)))(z, u)
+            for a, b in zip(got, ref, strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+        def f(zz, u=u):
+            return np.asarray(outer(fast)(zz, u))
+
+        A_fd = np.stack([(f(z + eps * e) - f(z - eps * e)) / (2 * eps) for e in np.eye(4)], 1)
+        np.testing.assert_allclose(jax.jacfwd(outer(fast))(z, u), A_fd, rtol=1e-6, atol=1e-7)
+
+        x2 = z[1:3]
+        g_fast = jax.grad(_sq_fast)(w, nrm, x2, u, act)
+        g_plain = jax.grad(_sq_plain)(w, nrm, x2, u, act)
+        leaves = zip(
+            jax.tree_util.tree_leaves(g_fast), jax.tree_util.tree_leaves(g_plain), strict=True
+        )
+        for a, b in leaves:
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    # batched points take the plain function's derivative
+    X, U = jnp.asarray(rng.normal(size=(5, 2))), jnp.asarray(rng.normal(size=(5, 3)))
+    tx = jnp.asarray(rng.normal(size=(5, 2)))
+    _, t_fast = jax.jvp(lambda x: dyn.mlp_step(w, nrm, x, U, act), (X,), (tx,))
+    _, t_plain = jax.jvp(lambda x: dyn.mlp_apply(w, nrm, x, U, activation=act), (X,), (tx,))
+    np.testing.assert_allclose(t_fast, t_plain, rtol=1e-12, atol=1e-12)
+
+
 def test_predict_and_jacobian_batched_equal_unbatched(lag_fit):
     model = lag_fit[0]
     rng = np.random.default_rng(5)

@@ -212,6 +212,27 @@ def test_box_qp_satisfies_kkt_and_matches_scipy():
         assert g @ x + 0.5 * x @ H @ x <= ref.fun + 1e-9
 
 
+def test_box_qp_stops_when_the_newton_step_lands_on_the_optimum():
+    """One iteration when the first Newton step is the answer (interior optimum from zero, or a
+    warm start on the right active set); the result equals a cold solve's."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        M = rng.normal(size=(3, 3))
+        H = M @ M.T + 0.5 * np.eye(3)
+        x_star = rng.uniform(-0.5, 0.5, 3)
+        g = -H @ x_star
+        res = _box_qp(H, g, -np.ones(3), np.ones(3), None)
+        assert int(res.iterations) == 1
+        np.testing.assert_allclose(res.x, x_star, atol=1e-10)
+        # bounds active: a cold start needs more than one step; a warm start at its answer one
+        lo, hi = -0.2 * np.ones(3), 0.2 * np.ones(3)
+        cold = _box_qp(H, g, lo, hi, None)
+        warm = _box_qp(H, g, lo, hi, cold.x)
+        assert int(warm.iterations) == 1
+        np.testing.assert_allclose(warm.x, cold.x, atol=1e-10)
+        np.testing.assert_array_equal(warm.free, cold.free)
+
+
 def test_box_qp_flags_indefinite_free_block():
     H = np.diag([1.0, -1.0])
     res = _box_qp(H, np.array([1.0, 0.0]), -np.ones(2), np.ones(2), None)

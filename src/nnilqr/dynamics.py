@@ -28,6 +28,7 @@ This module is a foundation: it trains on arrays and imports nothing else of ``n
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -41,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.custom_derivatives import SymbolicZero
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
@@ -60,6 +62,7 @@ __all__ = [
     "load",
     "mlp_apply",
     "mlp_jacobian",
+    "mlp_step",
     "save",
 ]
 
@@ -181,6 +184,94 @@ def mlp_jacobian(
     J = normalizer.out_std[:, None] * (W.T @ J + normalizer.linear.T @ J0)
     A = J[:, :n] + jnp.diag(normalizer.delta_mask)
     return A, J[:, n:]
+
+
+def _mlp_value_and_jacobian(
+    weights: Sequence[tuple[Any, Any]],
+    normalizer: Normalizer,
+    x: jax.Array,
+    u: jax.Array,
+    activation: str,
+) -> tuple[jax.Array, jax.Array]:
+    """:func:`mlp_apply` and its Jacobian ``d x_next / d (x, u)`` ``[n, n+m]`` in one pass."""
+    act, dact = ACTIVATIONS[activation]
+    n = x.shape[-1]
+    z = (jnp.concatenate([x, u]) - normalizer.in_mean) / normalizer.in_std
+    h = z
+    J = (1.0 / normalizer.in_std)[None, :] * weights[0][0].T  # d a_0 / d (x, u) [h_0, n+m]
+    for i, (W, b) in enumerate(weights[:-1]):
+        a = h @ W + b
+        if i > 0:
+            J = W.T @ J
+        J = dact(a)[:, None] * J
+        h = act(a)
+    W, b = weights[-1]
+    y = (h @ W + b + z @ normalizer.linear) * normalizer.out_std + normalizer.out_mean
+    J = normalizer.out_std[:, None] * (W.T @ J + normalizer.linear.T / normalizer.in_std[None, :])
+    J = J.at[:, :n].add(jnp.diag(normalizer.delta_mask))
+    return normalizer.delta_mask * x + y, J
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def mlp_step(
+    weights: Sequence[tuple[Any, Any]],
+    normalizer: Normalizer,
+    x: jax.Array,
+    u: jax.Array,
+    activation: str = "relu",
+) -> jax.Array:
+    """:func:`mlp_apply` for one point (``x [n]``, ``u [m]`` -> ``[n]``) with an analytic
+    forward-mode derivative, for the controller's linearizations.
+
+    ``jax.jacfwd`` of :func:`mlp_apply` pushes every tangent of the caller (13 for the GEM's
+    error state and command) through the hidden layers; this rule forms ``d x_next / d (x, u)``
+    once per point (``n + m`` columns, 5 for the GEM) and multiplies the tangents by it.
+    Tangents of the weights, when a caller has any, are propagated exactly (by the plain
+    function's JVP), so the function stays correct for any differentiation. At a ReLU kink
+    the inactive side's derivative (0) is taken, as in :func:`mlp_jacobian`.
+    """
+    return mlp_apply(weights, normalizer, x, u, activation=activation)
+
+
+def _mlp_step_jvp(activation: str, primals: tuple, tangents: tuple) -> tuple:
+    weights, normalizer, x, u = primals
+    t_weights, t_norm, t_x, t_u = tangents
+    is_zero = lambda t: isinstance(t, SymbolicZero)  # noqa: E731
+    x = jnp.asarray(x)
+    u = jnp.asarray(u)
+    if x.ndim != 1 or u.ndim != 1:  # batched call: the plain function's JVP
+        inst = jax.tree_util.tree_map(
+            lambda t, p: jnp.zeros_like(p) if is_zero(t) else t,
+            tangents,
+            primals,
+            is_leaf=is_zero,
+        )
+        return jax.jvp(lambda *a: mlp_apply(*a, activation=activation), primals, inst)
+    y, J = _mlp_value_and_jacobian(weights, normalizer, x, u, activation)
+    n = x.shape[0]
+    t_out = jnp.zeros_like(y)
+    if not is_zero(t_x):
+        t_out = t_out + J[:, :n] @ t_x
+    if not is_zero(t_u):
+        t_out = t_out + J[:, n:] @ t_u
+    leaves = jax.tree_util.tree_leaves((t_weights, t_norm), is_leaf=is_zero)
+    if not all(is_zero(t) for t in leaves):
+        inst = jax.tree_util.tree_map(
+            lambda t, p: jnp.zeros_like(p) if is_zero(t) else t,
+            (t_weights, t_norm),
+            (weights, normalizer),
+            is_leaf=is_zero,
+        )
+        _, t_w = jax.jvp(
+            lambda w, nrm: mlp_apply(w, nrm, x, u, activation=activation),
+            (weights, normalizer),
+            inst,
+        )
+        t_out = t_out + t_w
+    return y, t_out
+
+
+mlp_step.defjvp(_mlp_step_jvp, symbolic_zeros=True)
 
 
 @jax.tree_util.register_dataclass

@@ -452,12 +452,15 @@ def box_qp(
     def q(z: Array) -> Array:
         return g @ z + 0.5 * z @ H @ z
 
+    def optimal(x: Array, grad: Array) -> tuple[Array, Array]:
+        free = ~_clamped(x, grad, lower, upper)
+        return free, jnp.max(jnp.abs(jnp.where(free, grad, 0.0))) <= tolerance * scale
+
     def body(state: tuple[Array, Array, Array, Array]) -> tuple[Array, Array, Array, Array]:
         it, x, _, ok = state
         grad = g + H @ x
-        free = ~_clamped(x, grad, lower, upper)
+        free, small = optimal(x, grad)
         gfree = jnp.where(free, grad, 0.0)
-        small = jnp.max(jnp.abs(gfree)) <= tolerance * scale
         L, ok_l = _masked_cholesky(H, free)
         dx = jnp.where(free, -_cho_solve(L, gfree), 0.0)
         f0 = q(x)
@@ -469,8 +472,13 @@ def box_qp(
         ok_ls = qs <= f0 + 1e-4 * ((xs - x[None, :]) @ grad)
         accepted = jnp.any(ok_ls)
         xn = xs[jnp.argmax(ok_ls)]
-        stop = small | ~ok_l | ~accepted
-        x_new = jnp.where(stop, x, xn)
+        # the optimality test of the new point is done here, not at the next iteration's
+        # start: a Newton step that lands on the optimum (the usual case once the active set
+        # is right, e.g. from a warm start) ends the loop after one iteration instead of two
+        _, small_n = optimal(xn, g + H @ xn)
+        moved = ~small & ok_l & accepted
+        x_new = jnp.where(moved, xn, x)
+        stop = ~moved | small_n
         return it + 1, x_new, stop, ok & (ok_l | small)
 
     def cond(state: tuple[Array, Array, Array, Array]) -> Array:

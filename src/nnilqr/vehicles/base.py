@@ -178,7 +178,7 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
     Raises:
         ValueError: the model's states or commands are not the vehicle's.
     """
-    from nnilqr.dynamics import mlp_apply
+    from nnilqr.dynamics import mlp_step
 
     if tuple(model.state_names) != spec.state_names or tuple(model.control_names) != (
         spec.control_names
@@ -192,6 +192,6 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
 
     def model_step(xm: Any, u: Any, model_params: Any) -> Any:
         weights, normalizer = model_params
-        return mlp_apply(weights, normalizer, xm, u, activation=activation)
+        return mlp_step(weights, normalizer, xm, u, activation)
 
     return model_step, (model.weights, model.normalizer)
