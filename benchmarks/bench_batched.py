@@ -16,6 +16,12 @@ Throughput is MPC solves per second of wall time and per second of process CPU t
 machine is shared; CPU time is the figure to compare). One process, one XLA thread: a second
 core would at best double the CPU-time figure (two processes, one batch each).
 
+4. Closed loops, where vmap does not fit (the plants are MuJoCo / commonroad, not JAX): S
+   scenarios (GNSS noise seeds) of T control periods each, ``sim.run`` with the plant, the
+   estimator and the MPC, in a spawn process pool of 1 worker (one at a time) and of 2 (the
+   machine's cores); each worker compiles its solver once, before the clock starts. Reported:
+   MPC steps per second of wall time, the workers' CPU seconds, the solve-time median.
+
     python benchmarks/bench_batched.py [--smoke] [--out benchmarks/results/bench_batched.json]
 """
 
@@ -33,8 +39,10 @@ import argparse
 import dataclasses
 import functools
 import json
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -45,9 +53,10 @@ from rich.console import Console
 from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_mpc import TRACK, VEHICLES, build_mpc, learned_model, machine_info
-from nnilqr import ilqr, tracks
+from bench_mpc import TRACK, VEHICLES, build_mpc, learned_model, machine_info, sim_config_for_steps
+from nnilqr import dynamics, ilqr, sim, tracks
 from nnilqr.mpc import MPC
+from nnilqr.vehicles import get as get_vehicle
 from nnilqr.vehicles.tracking import PathPoint
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_batched.json"
@@ -174,6 +183,73 @@ def bench_vehicle(
     return rows
 
 
+#: tracking problems built in this (worker) process, so its solver compiles once
+_PROBLEMS: dict[Any, Any] = {}
+
+
+def closed_loop_task(vehicle: str, model_path: str, seed: int, steps: int, N: int) -> dict:
+    """Worker task: one closed loop of ``steps`` periods (``sim.run``: plant, GNSS, EKF, MPC
+    with N and 3 iterations) with GNSS noise ``seed``; its MPC steps, wall and CPU seconds."""
+    mod = get_vehicle(vehicle)
+    model = dynamics.load(model_path)
+    ref = tracks.load_reference(TRACK[vehicle], vehicle=vehicle, seed=0)
+    mpc = build_mpc(vehicle, model, ref, N, 3, cache=_PROBLEMS)
+    t0, c0 = time.perf_counter(), time.process_time()
+    result = sim.run(
+        tracks.default_plant(vehicle),
+        mpc,
+        ref,
+        mod.MODEL_STATE_NAMES,
+        seed=seed,
+        config=sim_config_for_steps(ref, steps, mod.SPEC.dt),
+    )
+    log = result.log
+    return {
+        "steps": len(log),
+        "wall_s": time.perf_counter() - t0,
+        "cpu_s": time.process_time() - c0,
+        "solve_ms": [float(v) for v in log["solve_ms"].to_numpy()[1:]],
+        "fallback_steps": int(log["fallback"].sum()),
+    }
+
+
+def closed_loop_pool(
+    vehicle: str, model_path: str, scenarios: int, steps: int, N: int, jobs_list: list[int]
+) -> list[dict[str, Any]]:
+    """Section 4 (module docstring): rows for each worker count in ``jobs_list``."""
+    ctx = multiprocessing.get_context("spawn")  # JAX is not fork-safe
+    pools = [ProcessPoolExecutor(1, mp_context=ctx) for _ in range(max(jobs_list))]
+    rows = []
+    try:
+        t0 = time.perf_counter()  # start and compile every worker: a short loop each
+        warm = [p.submit(closed_loop_task, vehicle, model_path, 10_000 + i, 3, N)
+                for i, p in enumerate(pools)]  # fmt: skip
+        for f in warm:
+            f.result()
+        warm_s = time.perf_counter() - t0
+        for jobs in jobs_list:
+            t0 = time.perf_counter()
+            futures = [pools[i % jobs].submit(closed_loop_task, vehicle, model_path, i, steps, N)
+                       for i in range(scenarios)]  # fmt: skip
+            out = [f.result() for f in futures]
+            wall = time.perf_counter() - t0
+            n = sum(r["steps"] for r in out)
+            solve = np.concatenate([r["solve_ms"] for r in out]) if n else np.zeros(0)
+            rows.append(
+                {"vehicle": vehicle, "N": N, "mode": f"closed loops, {jobs}-process pool",
+                 "jobs": jobs, "scenarios": scenarios, "steps_per_scenario": steps,
+                 "mpc_steps": n, "wall_s": wall, "worker_cpu_s": sum(r["cpu_s"] for r in out),
+                 "mpc_steps_per_s_wall": n / wall,
+                 "solve_ms_p50": float(np.median(solve)) if solve.size else float("nan"),
+                 "fallback_steps": sum(r["fallback_steps"] for r in out),
+                 "workers_start_and_compile_s": warm_s}
+            )  # fmt: skip
+    finally:
+        for p in pools:
+            p.shutdown()
+    return rows
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark, print the table, write the JSON; returns the JSON document."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -203,8 +279,31 @@ def main(argv: list[str] | None = None) -> dict:
             f"{r['solves_per_s_cpu']:.0f}", f"{r['max_rel_cost_diff_vs_single']:.1e}",
         )  # fmt: skip
     console.print(table)
+    loops = []
+    scen, steps = (2, 5) if args.smoke else (8, 200)
+    for vehicle in args.vehicles:
+        _, info = learned_model(vehicle, minutes, epochs)
+        console.print(f"{vehicle}: {scen} closed loops of {steps} steps, process pools")
+        loops += closed_loop_pool(vehicle, info["path"], scen, steps, N, [1, 2])
+    table = Table(title="Closed loops (plant, GNSS, EKF, MPC) in a process pool, N, 3 iterations")
+    cols = "vehicle N workers scenarios mpc_steps wall_s steps/s_wall worker_cpu_s solve_p50_ms"
+    for c in cols.split():
+        table.add_column(c.replace("_", " "), justify="right", no_wrap=True)
+    for r in loops:
+        table.add_row(
+            r["vehicle"], str(r["N"]), str(r["jobs"]), str(r["scenarios"]), str(r["mpc_steps"]),
+            f"{r['wall_s']:.1f}", f"{r['mpc_steps_per_s_wall']:.0f}",
+            f"{r['worker_cpu_s']:.1f}", f"{r['solve_ms_p50']:.1f}",
+        )  # fmt: skip
+    console.print(table)
     machine["load_average_end"] = list(os.getloadavg())
-    doc = {"benchmark": "bench_batched", "smoke": args.smoke, "machine": machine, "rows": rows}
+    doc = {
+        "benchmark": "bench_batched",
+        "smoke": args.smoke,
+        "machine": machine,
+        "rows": rows,
+        "closed_loops": loops,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     console.print(f"wrote {args.out}")

@@ -94,3 +94,8 @@ def test_bench_batched_smoke(tmp_path, model_cache):
     for r in doc["rows"]:
         assert r["solves"] >= 1 and r["solves_per_s_cpu"] > 0
         assert r["max_rel_cost_diff_vs_single"] < 1e-6  # vmap solves the same problems
+    loops = doc["closed_loops"]
+    assert [r["jobs"] for r in loops] == [1, 2]
+    for r in loops:  # every scenario ran its periods on the plant, none fell back
+        assert r["mpc_steps"] >= r["scenarios"] * (r["steps_per_scenario"] - 1)
+        assert r["mpc_steps_per_s_wall"] > 0 and r["fallback_steps"] == 0

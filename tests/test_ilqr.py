@@ -248,6 +248,32 @@ def test_box_qp_flags_indefinite_free_block():
 
 @HYP
 @given(
+    m=st.integers(1, 5),
+    seed=st.integers(0, 2**31 - 1),
+    shift=st.floats(-2.0, 2.0),
+    bits=st.integers(0, 31),
+)
+def test_masked_inverse_matches_numpy_and_flags_indefinite(m, seed, shift, bits):
+    """The adjugate inverse (m <= 3) and the Cholesky one (m > 3) of H on a free block equal
+    numpy's inverse of the masked matrix; not ok (and NaN) when that block is not PD."""
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(m, m))
+    H = M @ M.T / m + shift * np.eye(m)
+    free = np.array([(bits >> i) & 1 == 1 for i in range(m)])
+    inv, ok = jax.jit(ilqr._masked_inverse)(jnp.asarray(H), jnp.asarray(free))
+    Hm = np.where(free[:, None] & free[None, :], H, np.eye(m))
+    eig = np.linalg.eigvalsh(Hm)
+    if np.all(eig > 1e-3):
+        assert bool(ok)
+        ref = np.linalg.inv(Hm)
+        np.testing.assert_allclose(inv, ref, rtol=1e-8, atol=1e-9 * np.abs(ref).max())
+    elif np.any(eig < -1e-9):
+        assert not bool(ok)
+        assert not np.all(np.isfinite(np.asarray(inv)))
+
+
+@HYP
+@given(
     m=st.integers(1, 6),
     seed=st.integers(0, 2**31 - 1),
     shift=st.floats(-2.0, 2.0),

@@ -359,7 +359,7 @@ class BoxQPResult(NamedTuple):
 
     x: Array  # [m] minimiser
     free: Array  # [m] bool, False where x is at a bound with the gradient pointing outward
-    chol: Array  # [m, m] lower Cholesky factor of H on the free block, identity elsewhere
+    inverse: Array  # [m, m] inverse of H on the free block, identity elsewhere
     ok: Array  # [] bool, H was positive definite on every free block met
     iterations: Array  # [] projected-Newton iterations
 
@@ -409,11 +409,46 @@ def _cho_solve(L: Array, B: Array) -> Array:
     return jnp.stack(x)
 
 
-def _masked_cholesky(H: Array, free: Array) -> tuple[Array, Array]:
-    """Cholesky factor of ``H`` restricted to ``free`` (identity on the other rows/columns)."""
-    both = free[:, None] & free[None, :]
-    L = _cholesky(jnp.where(both, H, jnp.eye(H.shape[0], dtype=H.dtype)))
-    return L, jnp.all(jnp.isfinite(L))
+def _inverse_small(H: Array) -> tuple[Array, Array]:
+    """Inverse of a symmetric ``H [m, m]``, ``m <= 3``, by its adjugate; ``ok`` = positive
+    definite (Sylvester: every leading principal minor > 0). NaN entries when not ``ok``.
+
+    One division per matrix: inside a scan step, XLA:CPU gives every division or square root
+    with several users a kernel of its own (~0.5 us each), which a Cholesky factor and two
+    triangular solves pay a dozen times over.
+    """
+    m = H.shape[0]
+    if m == 1:
+        det = H[0, 0]
+        ok = det > 0
+        adj = jnp.ones((1, 1), H.dtype)
+    elif m == 2:
+        a, b, d = H[0, 0], H[0, 1], H[1, 1]
+        det = a * d - b * b
+        ok = (a > 0) & (det > 0)
+        adj = jnp.stack([jnp.stack([d, -b]), jnp.stack([-b, a])])
+    else:
+        a, b, c = H[0, 0], H[0, 1], H[0, 2]
+        e, f, i = H[1, 1], H[1, 2], H[2, 2]
+        A, B, C = e * i - f * f, c * f - b * i, b * f - c * e
+        E, F, I = a * i - c * c, b * c - a * f, a * e - b * b
+        det = a * A + b * B + c * C
+        ok = (a > 0) & (I > 0) & (det > 0)
+        adj = jnp.stack([jnp.stack([A, B, C]), jnp.stack([B, E, F]), jnp.stack([C, F, I])])
+    inv = adj * jnp.where(ok, 1.0 / jnp.where(ok, det, 1.0), jnp.nan)
+    return inv, ok
+
+
+def _masked_inverse(H: Array, free: Array) -> tuple[Array, Array]:
+    """Inverse of ``H [m, m]`` restricted to ``free`` (identity on the other rows/columns) and
+    whether that block is positive definite (NaN entries when not)."""
+    m = H.shape[0]
+    eye = jnp.eye(m, dtype=H.dtype)
+    Hm = jnp.where(free[:, None] & free[None, :], H, eye)
+    if m <= 3:
+        return _inverse_small(Hm)
+    L = _cholesky(Hm)
+    return _cho_solve(L, eye), jnp.all(jnp.isfinite(L))
 
 
 def _clamped(x: Array, grad: Array, lower: Array, upper: Array) -> Array:
@@ -443,7 +478,7 @@ def box_qp(
             ``lower <= 0 <= upper`` only if ``x0`` is None and 0 should be feasible).
         x0: ``[m]`` warm start (clipped into the box); zeros if None.
     Returns:
-        :class:`BoxQPResult`; ``chol`` and ``free`` are those of the returned ``x``.
+        :class:`BoxQPResult`; ``inverse`` and ``free`` are those of the returned ``x``.
     """
     H = _sym(H)
     x = jnp.clip(jnp.zeros_like(g) if x0 is None else x0, lower, upper)
@@ -461,8 +496,8 @@ def box_qp(
         grad = g + H @ x
         free, small = optimal(x, grad)
         gfree = jnp.where(free, grad, 0.0)
-        L, ok_l = _masked_cholesky(H, free)
-        dx = jnp.where(free, -_cho_solve(L, gfree), 0.0)
+        Hinv, ok_l = _masked_inverse(H, free)
+        dx = jnp.where(free, -(Hinv @ gfree), 0.0)
         f0 = q(x)
         # projected Armijo search, every step size at once (m is small: one fused evaluation
         # instead of a nested loop), the largest accepted step taken
@@ -488,8 +523,8 @@ def box_qp(
         cond, body, (jnp.asarray(0), x, jnp.asarray(False), jnp.asarray(True))
     )
     free = ~_clamped(x, g + H @ x, lower, upper)
-    L, ok_f = _masked_cholesky(H, free)
-    return BoxQPResult(x=x, free=free, chol=L, ok=ok & ok_f, iterations=it)
+    Hinv, ok_f = _masked_inverse(H, free)
+    return BoxQPResult(x=x, free=free, inverse=Hinv, ok=ok & ok_f, iterations=it)
 
 
 # ----------------------------------------------------------------------------- passes
@@ -532,48 +567,74 @@ def backward_pass(
         :class:`BackwardPassResult`.
     """
     N, n, m = d.fu.shape
+    nm = n + m
     if k_init is None:
         k_init = jnp.zeros((N, m), d.fu.dtype)
 
-    # per-step blocks that do not depend on the recursion, for all steps at once:
-    # F = [f_x f_u] [N, n, n+m] and F'F (the mu term of Q_uu and Q_ux)
+    # per-step blocks that do not depend on the recursion, for all steps at once: F = [f_x f_u]
+    # [N, n, n+m], the u rows of F'F (the mu term of Q_uu and Q_ux), and the cost's Hessian
+    # and gradient in the same (x, u) blocks
     F = jnp.concatenate([d.fx, d.fu], axis=2)
-    FtF = jnp.einsum("tki,tkj->tij", F, F)
+    FtF_u = jnp.einsum("tki,tkj->tij", d.fu, F)  # [N, m, n+m]
+    Lq = jnp.concatenate(
+        [
+            jnp.concatenate([d.lxx, jnp.swapaxes(d.lux, 1, 2)], axis=2),
+            jnp.concatenate([d.lux, d.luu], axis=2),
+        ],
+        axis=1,
+    )  # [N, n+m, n+m]
+    lq = jnp.concatenate([d.lx, d.lu], axis=1)  # [N, n+m]
+    eye_n = jnp.eye(n, dtype=F.dtype)
 
-    def step(carry: tuple[Array, Array, Array, Array], inp: tuple[Array, ...]):
-        Vx, Vxx, lam, ok = carry
-        Ft, FtFt, lx, lu, lxx, lux, luu, lo, hi, k0 = inp
-        # one product each for the first- and second-order terms: [Q_x; Q_u] and the Q block
-        g = Ft.T @ jnp.stack([Vx, lam], axis=1)  # [n+m, 2]: F'V_x and F'lambda
-        W = Ft.T @ (Vxx @ Ft)  # [n+m, n+m]: F'V_xx F
-        Qx = lx + g[:n, 0]
-        Qu = lu + g[n:, 0]
-        Qxx = lxx + W[:n, :n]
-        Quu = _sym(luu + W[n:, n:])
-        Qux = lux + W[n:, :n]
-        Quu_r = _sym(Quu + mu * FtFt[n:, n:])
-        Qux_r = Qux + mu * FtFt[n:, :n]
+    # The recursion is written with few, larger products: XLA:CPU runs a scan step as a
+    # sequence of kernels, each costing ~0.2 us of dispatch whatever its size, so the number
+    # of operations per step, not their arithmetic, is what the backward pass costs here.
+    def step(P: Array, inp: tuple[Array, ...]):
+        # P [n, n+2] = [V_xx | V_x | lambda] (lambda: the open-loop adjoint, for the gradient)
+        Ft, Mu, Lt, lt, lo, hi, k0 = inp
+        A = P[:, :n] @ Ft  # V_xx F [n, n+m]
+        B = Ft.T @ jnp.concatenate([A, P[:, n:]], axis=1)  # [F'V_xx F | F'V_x | F'lambda]
+        Q = _sym(Lt + B[:, :nm])  # [[Q_xx Q_xu] [Q_ux Q_uu]]
+        q = lt + B[:, nm]  # [Q_x; Q_u]
+        Qu, Quu, Qux = q[n:], Q[n:, n:], Q[n:, :n]
+        Quu_r = _sym(Quu + mu * Mu[:, n:])
+        Qux_r = Qux + mu * Mu[:, :n]
         if box:
             res = box_qp(Quu_r, Qu, lo, hi, k0, qp_max_iterations, qp_tolerance)
-            k, free, L, ok_t = res.x, res.free, res.chol, res.ok
+            k, free, ok_t = res.x, res.free, res.ok
+            K = jnp.where(free[:, None], -(res.inverse @ jnp.where(free[:, None], Qux_r, 0)), 0)
         else:
-            free = jnp.ones((m,), bool)
-            L, ok_t = _masked_cholesky(Quu_r, free)
-            k = -_cho_solve(L, Qu)
-        K = jnp.where(free[:, None], -_cho_solve(L, jnp.where(free[:, None], Qux_r, 0)), 0)
-        QuuK = Quu @ jnp.concatenate([K, k[:, None]], axis=1)  # [m, n+1]
-        Vx_new = Qx + K.T @ (QuuK[:, n] + Qu) + Qux.T @ k
-        KtQux = K.T @ Qux
-        Vxx_new = _sym(Qxx + K.T @ QuuK[:, :n] + KtQux + KtQux.T)
-        gu = lu + g[n:, 1]
-        lam_new = lx + g[:n, 1]
-        dv = jnp.stack([k @ Qu, 0.5 * k @ Quu_r @ k])
-        return (Vx_new, Vxx_new, lam_new, ok & ok_t), (k, K, dv, gu)
+            Hinv, ok_t = _masked_inverse(Quu_r, jnp.ones((m,), bool))
+            Kk = -(Hinv @ jnp.concatenate([Qux_r, Qu[:, None]], axis=1))
+            K, k = Kk[:, :n], Kk[:, n]
+        # value update with the unregularised blocks: with T = [[I, 0], [K, k]] [n+m, n+1],
+        # T'Q T holds V_xx (top left), the K'Q_uu k + Q_xu k part of V_x and k'Q_uu k
+        T = jnp.concatenate(
+            [jnp.concatenate([eye_n, jnp.zeros((n, 1), F.dtype)], axis=1),
+             jnp.concatenate([K, k[:, None]], axis=1)],
+            axis=0,
+        )  # fmt: skip
+        V = T.T @ jnp.concatenate([Q @ T, q[:, None]], axis=1)  # [n+1, n+2]
+        Vxx_new = _sym(V[:n, :n])
+        Vx_new = V[:n, n] + V[:n, n + 1]  # Q_x + K'Q_u + Q_xu k + K'Q_uu k
+        lam_new = lt[:n] + B[:n, nm + 1]
+        gu = lt[n:] + B[n:, nm + 1]
+        dv1 = V[n, n + 1]  # k'Q_u
+        dv2 = 0.5 * (V[n, n] + mu * (k @ Mu[:, n:] @ k))  # k'Q_uu_reg k / 2
+        out = jnp.concatenate(
+            [k, K.reshape(-1), jnp.stack([dv1, dv2, ok_t.astype(F.dtype)]), gu]
+        )  # fmt: skip
+        return jnp.concatenate([Vxx_new, Vx_new[:, None], lam_new[:, None]], axis=1), out
 
-    init = (d.vx, _sym(d.vxx), d.vx, jnp.asarray(True))
-    xs = (F, FtF, d.lx, d.lu, d.lxx, d.lux, d.luu, du_lower, du_upper, k_init)
-    (_, _, _, ok), (k, K, dv, gu) = lax.scan(step, init, xs, reverse=True)
-    ok = ok & jnp.all(jnp.isfinite(k)) & jnp.all(jnp.isfinite(K))
+    P0 = jnp.concatenate([_sym(d.vxx), d.vx[:, None], d.vx[:, None]], axis=1)
+    xs = (F, FtF_u, Lq, lq, du_lower, du_upper, k_init)
+    _, out = lax.scan(step, P0, xs, reverse=True)
+    k = out[:, :m]
+    K = out[:, m : m + m * n].reshape(N, m, n)
+    dv = out[:, m + m * n : m + m * n + 2]
+    ok_steps = out[:, m + m * n + 2] > 0.5
+    gu = out[:, m + m * n + 3 :]
+    ok = jnp.all(ok_steps) & jnp.all(jnp.isfinite(k)) & jnp.all(jnp.isfinite(K))
     return BackwardPassResult(
         k=k, K=K, dV1=jnp.sum(dv[:, 0]), dV2=jnp.sum(dv[:, 1]), ok=ok, gradient=gu
     )
