@@ -248,6 +248,18 @@ def test_figure_eight_crossing_keeps_branch() -> None:
     assert np.all(np.diff(proj.s) > 0)
 
 
+def test_projection_of_a_pose_in_another_frame_is_a_clear_error() -> None:
+    """A pose in degrees against a path in metres, or in another UTM zone, is reported with
+    the pose and the path's extent (it used to overflow the KD-tree into an IndexError)."""
+    ref = Reference.from_xy(*circle(126), np.full(126, 5.0), closed=True)
+    for x in (2e8, 1e200, -3e9):
+        with pytest.raises(PathError, match=r"pose 0 at .* outside the path's extent"):
+            ref.project(x, 0.0, 0.0)
+    with pytest.raises(PathError, match="pose 2 at"):
+        ref.project_many([0.0, 1.0, 5e8], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    ref.project(5e6, 0.0, 0.0)  # far but plausible (UTM-sized offsets): projected
+
+
 def test_project_many_matches_project_and_wraps_laps() -> None:
     ref = Reference.from_xy(*circle(126), np.full(126, 5.0), closed=True)
     s_true = np.linspace(1.0, 2.5 * ref.length, 800)

@@ -111,6 +111,9 @@ __all__ = [
 _TWO_PI = 2.0 * math.pi
 _MIN_POINTS = 4
 _MAX_GRID = 2_000_000
+#: a pose farther than this from the path's bounding box cannot be a vehicle on it (2.5x the
+#: Earth's circumference): a frame or unit mix-up, reported instead of projected
+MAX_POSE_DISTANCE = 1e8
 
 
 class PathError(ValueError):
@@ -929,6 +932,11 @@ class Reference:
         return sxy, dxy, sh, sk, sv, trend
 
     @cached_property
+    def _extent(self) -> tuple[float, float, float, float]:
+        """``(x_min, x_max, y_min, y_max)`` of the path's points, m."""
+        return float(self.x.min()), float(self.x.max()), float(self.y.min()), float(self.y.max())
+
+    @cached_property
     def _tree(self) -> cKDTree:
         return cKDTree(np.column_stack([self.x, self.y]))
 
@@ -1112,6 +1120,16 @@ class Reference:
             raise PathError(f"window must be finite and > 0 m, got {window!r}")
         if s0 is not None and not math.isfinite(s0):
             raise PathError(f"s_prev must be finite, got {s0!r}")
+        x0, x1, y0, y1 = self._extent
+        far = np.maximum(np.maximum(x0 - px, px - x1), np.maximum(y0 - py, py - y1))
+        if np.any(far > MAX_POSE_DISTANCE):
+            i = int(np.argmax(far > MAX_POSE_DISTANCE))
+            raise PathError(
+                f"pose {i} at ({px[i]:.6g}, {py[i]:.6g}) m is {far[i]:.3g} m outside the path's "
+                f"extent (x {x0:.6g}..{x1:.6g}, y {y0:.6g}..{y1:.6g}): poses and path must be "
+                "in the same local metric frame (is one of them in degrees, or in another UTM "
+                "zone?)"
+            )
         coarse = np.empty(n)
         if s0 is None:
             _, k = self._tree.query([px[0], py[0]])
