@@ -20,7 +20,8 @@ For the GEM and the Warthog (learned MLP, cached by ``bench_mpc.learned_model``)
    objective and constraint violation are recorded too). Ratio = nnilqr time / peer time.
 
 Times are wall and process CPU per solve (median over repeats); the machine is shared, so the
-load average is recorded. Skips with a message (and writes a JSON saying so) when CasADi is not
+load average is recorded. Each (vehicle, N) case runs in a fresh spawned process (one process
+compiling every case's solvers exhausted the kernel's memory maps, ``vm.max_map_count``). Skips with a message (and writes a JSON saying so) when CasADi is not
 importable (``pip install -e '.[bench]'``).
 
     python benchmarks/bench_peers.py [--smoke] [--out benchmarks/results/bench_peers.json]
@@ -41,8 +42,10 @@ import dataclasses
 import functools
 import json
 import math
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -461,6 +464,43 @@ def summarize(rows: list[dict[str, Any]], vehicle: str, N: int) -> list[dict[str
     return out
 
 
+def run_case(
+    vehicle: str,
+    N: int,
+    n_problems: int,
+    steps: int,
+    repeats: int,
+    minutes: float,
+    epochs: int,
+    ipopt_caps: tuple[int, ...],
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """One (vehicle, N) case (run in its own process): record ``n_problems`` warm MPC problems
+    in a closed loop of ``steps``, check the CasADi transcription, solve them with every
+    solver. Returns ``(rows, transcription check)``.
+
+    Raises:
+        RuntimeError: the CasADi transcription differs from the JAX problem.
+    """
+    model, _ = learned_model(vehicle, minutes, epochs)
+    calls = record_problems(vehicle, model, N, 3, steps)
+    pick = np.unique(np.linspace(0, len(calls) - 1, n_problems).round().astype(int))
+    calls = [calls[i] for i in pick]
+    mod = get_vehicle(vehicle)
+    problem, _ = mod.tracking_problem(model, 128, "frenet")
+    t0 = time.perf_counter()
+    cp = casadi_problem(problem, model)
+    err = check_transcription(problem, cp, calls)
+    if not err < 1e-8:
+        raise RuntimeError(f"CasADi transcription differs from JAX by {err:.3g}")
+    solvers = casadi_solvers(cp, problem.n, problem.m, N, ipopt_caps)
+    build_s = time.perf_counter() - t0
+    rows = compare(problem, calls, solvers, repeats)
+    for r in rows:
+        r.update(vehicle=vehicle, N=N)
+    check = {"vehicle": vehicle, "N": N, "max_abs_diff": err, "casadi_build_s": build_s}
+    return rows, check
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark, print the table, write the JSON; returns the JSON document."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -488,29 +528,19 @@ def main(argv: list[str] | None = None) -> dict:
     minutes, epochs = (0.5, 2) if args.smoke else (5.0, 40)
     ipopt_caps = (3,) if args.smoke else (3, 20)
     summary, all_rows, checks = [], [], []
+    # every (vehicle, N) case in a fresh process: one process compiling every case's XLA
+    # solvers and CasADi functions ran out of memory maps (vm.max_map_count) on N = 100
+    ctx = multiprocessing.get_context("spawn")
     for vehicle in args.vehicles:
-        model, _ = learned_model(vehicle, minutes, epochs)
+        learned_model(vehicle, minutes, epochs)  # train (or find) the model once, here
         for N in horizons:
             console.print(f"{vehicle} N={N}: closed loop, recording the solves")
-            calls = record_problems(vehicle, model, N, 3, steps)
-            pick = np.unique(np.linspace(0, len(calls) - 1, n_problems).round().astype(int))
-            calls = [calls[i] for i in pick]
-            mod = get_vehicle(vehicle)
-            problem, _ = mod.tracking_problem(model, 128, "frenet")
-            t0 = time.perf_counter()
-            cp = casadi_problem(problem, model)
-            err = check_transcription(problem, cp, calls)
-            if not err < 1e-8:
-                raise RuntimeError(f"CasADi transcription differs from JAX by {err:.3g}")
-            solvers = casadi_solvers(cp, problem.n, problem.m, N, ipopt_caps)
-            build_s = time.perf_counter() - t0
-            checks.append(
-                {"vehicle": vehicle, "N": N, "max_abs_diff": err, "casadi_build_s": build_s}
-            )
-            console.print(f"  transcription max |casadi - jax| = {err:.2e}; solving")
-            rows = compare(problem, calls, solvers, repeats)
-            for r in rows:
-                r.update(vehicle=vehicle, N=N)
+            with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+                rows, check = pool.submit(
+                    run_case, vehicle, N, n_problems, steps, repeats, minutes, epochs, ipopt_caps
+                ).result()
+            console.print(f"  transcription max |casadi - jax| = {check['max_abs_diff']:.2e}")
+            checks.append(check)
             all_rows += rows
             summary += summarize(rows, vehicle, N)
     table = Table(title="Identical recorded MPC problems (warm start from the loop), 3 iterations")
