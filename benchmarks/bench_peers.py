@@ -21,8 +21,9 @@ For the GEM and the Warthog (learned MLP, cached by ``bench_mpc.learned_model``)
 
 Times are wall and process CPU per solve (median over repeats); the machine is shared, so the
 load average is recorded. Each (vehicle, N) case runs in a fresh spawned process (one process
-compiling every case's solvers exhausted the kernel's memory maps, ``vm.max_map_count``). Skips with a message (and writes a JSON saying so) when CasADi is not
-importable (``pip install -e '.[bench]'``).
+compiling every case's solvers exhausted the kernel's memory maps, ``vm.max_map_count``).
+Skips with a message (and writes a JSON saying so) when CasADi is not importable
+(``pip install -e '.[bench]'``).
 
     python benchmarks/bench_peers.py [--smoke] [--out benchmarks/results/bench_peers.json]
 """
