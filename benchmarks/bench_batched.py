@@ -250,6 +250,16 @@ def closed_loop_pool(
     return rows
 
 
+def _table(title: str, columns: str, cells: list[tuple[str, ...]]) -> Table:
+    """A right-aligned rich table; ``columns`` space-separated (``_`` shown as a space)."""
+    table = Table(title=title)
+    for c in columns.split():
+        table.add_column(c.replace("_", " "), justify="right", no_wrap=True)
+    for row in cells:
+        table.add_row(*row)
+    return table
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the benchmark, print the table, write the JSON; returns the JSON document."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -268,34 +278,32 @@ def main(argv: list[str] | None = None) -> dict:
         console.print(f"{vehicle}: {B_max} scenarios, N={N}")
         cold = 3 if args.smoke else 30  # smoke: the warm settings, one compilation less
         rows += bench_vehicle(vehicle, N, B_max, batch_sizes, minutes, epochs, cold)
-    table = Table(title="MPC solves per second, box bounds, 3 iterations, 1 process, 1 XLA thread")
-    cols = "vehicle N mode batch solves compile_s solves/s_wall solves/s_cpu max_rel_cost_diff"
-    for c in cols.split():
-        table.add_column(c.replace("_", " "), justify="right", no_wrap=True)
-    for r in rows:
-        table.add_row(
-            r["vehicle"], str(r["N"]), r["mode"], str(r["batch"]), str(r["solves"]),
-            f"{r['compile_s']:.1f}", f"{r['solves_per_s_wall']:.0f}",
-            f"{r['solves_per_s_cpu']:.0f}", f"{r['max_rel_cost_diff_vs_single']:.1e}",
-        )  # fmt: skip
-    console.print(table)
+    console.print(
+        _table(
+            "MPC solves per second, box bounds, 3 iterations, 1 process, 1 XLA thread",
+            "vehicle N mode batch solves compile_s solves/s_wall solves/s_cpu max_rel_cost_diff",
+            [(r["vehicle"], str(r["N"]), r["mode"], str(r["batch"]), str(r["solves"]),
+              f"{r['compile_s']:.1f}", f"{r['solves_per_s_wall']:.0f}",
+              f"{r['solves_per_s_cpu']:.0f}", f"{r['max_rel_cost_diff_vs_single']:.1e}")
+             for r in rows],
+        )
+    )  # fmt: skip
     loops = []
     scen, steps = (2, 5) if args.smoke else (8, 200)
     for vehicle in args.vehicles:
         _, info = learned_model(vehicle, minutes, epochs)
         console.print(f"{vehicle}: {scen} closed loops of {steps} steps, process pools")
         loops += closed_loop_pool(vehicle, info["path"], scen, steps, N, [1, 2])
-    table = Table(title="Closed loops (plant, GNSS, EKF, MPC) in a process pool, N, 3 iterations")
-    cols = "vehicle N workers scenarios mpc_steps wall_s steps/s_wall worker_cpu_s solve_p50_ms"
-    for c in cols.split():
-        table.add_column(c.replace("_", " "), justify="right", no_wrap=True)
-    for r in loops:
-        table.add_row(
-            r["vehicle"], str(r["N"]), str(r["jobs"]), str(r["scenarios"]), str(r["mpc_steps"]),
-            f"{r['wall_s']:.1f}", f"{r['mpc_steps_per_s_wall']:.0f}",
-            f"{r['worker_cpu_s']:.1f}", f"{r['solve_ms_p50']:.1f}",
-        )  # fmt: skip
-    console.print(table)
+    console.print(
+        _table(
+            "Closed loops (plant, GNSS, EKF, MPC) in a process pool, N, 3 iterations",
+            "vehicle N workers scenarios mpc_steps wall_s steps/s_wall worker_cpu_s solve_p50_ms",
+            [(r["vehicle"], str(r["N"]), str(r["jobs"]), str(r["scenarios"]),
+              str(r["mpc_steps"]), f"{r['wall_s']:.1f}", f"{r['mpc_steps_per_s_wall']:.0f}",
+              f"{r['worker_cpu_s']:.1f}", f"{r['solve_ms_p50']:.1f}")
+             for r in loops],
+        )
+    )  # fmt: skip
     machine["load_average_end"] = list(os.getloadavg())
     doc = {
         "benchmark": "bench_batched",

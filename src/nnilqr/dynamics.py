@@ -150,42 +150,6 @@ def mlp_apply(
     return normalizer.delta_mask * x + y
 
 
-def mlp_jacobian(
-    weights: Sequence[tuple[Any, Any]],
-    normalizer: Normalizer,
-    x: ArrayLike,
-    u: ArrayLike,
-    *,
-    activation: str = "relu",
-) -> tuple[jax.Array, jax.Array]:
-    """Analytic Jacobians of :func:`mlp_apply` at one point, chained through the layers.
-
-    Args:
-        weights, normalizer, activation: as for :func:`mlp_apply`.
-        x: state ``[n]``.
-        u: command ``[m]``.
-
-    Returns:
-        ``(A [n, n], B [n, m])`` with ``A = d x_{t+1} / d x_t`` and ``B = d x_{t+1} / d u_t``.
-        At a ReLU kink the derivative of the inactive side (0) is taken.
-    """
-    act, dact = ACTIVATIONS[activation]
-    x = jnp.asarray(x)
-    u = jnp.asarray(u)
-    n = x.shape[-1]
-    h = (jnp.concatenate([x, u]) - normalizer.in_mean) / normalizer.in_std
-    J0 = jnp.diag(1.0 / normalizer.in_std)  # d z / d (x, u), [n + m, n + m]
-    J = J0
-    for W, b in weights[:-1]:
-        a = h @ W + b
-        J = dact(a)[:, None] * (W.T @ J)
-        h = act(a)
-    W, _ = weights[-1]
-    J = normalizer.out_std[:, None] * (W.T @ J + normalizer.linear.T @ J0)
-    A = J[:, :n] + jnp.diag(normalizer.delta_mask)
-    return A, J[:, n:]
-
-
 def _mlp_value_and_jacobian(
     weights: Sequence[tuple[Any, Any]],
     normalizer: Normalizer,
@@ -210,6 +174,32 @@ def _mlp_value_and_jacobian(
     J = normalizer.out_std[:, None] * (W.T @ J + normalizer.linear.T / normalizer.in_std[None, :])
     J = J.at[:, :n].add(jnp.diag(normalizer.delta_mask))
     return normalizer.delta_mask * x + y, J
+
+
+def mlp_jacobian(
+    weights: Sequence[tuple[Any, Any]],
+    normalizer: Normalizer,
+    x: ArrayLike,
+    u: ArrayLike,
+    *,
+    activation: str = "relu",
+) -> tuple[jax.Array, jax.Array]:
+    """Analytic Jacobians of :func:`mlp_apply` at one point, chained through the layers.
+
+    Args:
+        weights, normalizer, activation: as for :func:`mlp_apply`.
+        x: state ``[n]``.
+        u: command ``[m]``.
+
+    Returns:
+        ``(A [n, n], B [n, m])`` with ``A = d x_{t+1} / d x_t`` and ``B = d x_{t+1} / d u_t``.
+        At a ReLU kink the derivative of the inactive side (0) is taken.
+    """
+    x = jnp.asarray(x)
+    u = jnp.asarray(u)
+    _, J = _mlp_value_and_jacobian(weights, normalizer, x, u, activation)
+    n = x.shape[-1]
+    return J[:, :n], J[:, n:]
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
