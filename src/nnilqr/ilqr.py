@@ -468,9 +468,10 @@ def box_qp(
     """Minimise ``g.x + x.H.x / 2`` subject to ``lower <= x <= upper`` by projected Newton.
 
     Each iteration: the clamped set is the controls at a bound whose gradient points outward;
-    a Newton step on the free block (Cholesky of ``H_ff``) is followed by a projected Armijo
-    backtracking search. Stops when the free gradient is below ``tolerance * (1 + max|g|)``,
-    when no step decreases the objective, or after ``max_iterations``.
+    a Newton step on the free block (``H_ff`` inverted by its adjugate for m <= 3, by Cholesky
+    above) is followed by a projected Armijo backtracking search. Stops when the free gradient
+    is below ``tolerance * (1 + max|g|)``, when no step decreases the objective, or after
+    ``max_iterations``.
 
     Args:
         H: ``[m, m]`` symmetric Hessian (positive definite on the free block for ``ok``).
