@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -444,6 +445,59 @@ def test_load_errors_name_the_file(lag_fit, tmp_path):
         dyn.load(badshape)
     with pytest.raises(ValueError, match=r"\.npz"):
         dyn.save(lag_fit[0], tmp_path / "m.json")
+
+
+@pytest.mark.parametrize(
+    ("array", "value", "match"),
+    [
+        ("W0", np.nan, r"'W0'.*non-finite"),
+        ("b1", np.inf, r"'b1'.*non-finite"),
+        ("norm_linear", -np.inf, r"'norm_linear'.*non-finite"),
+        ("norm_in_mean", np.nan, r"'norm_in_mean'.*non-finite"),
+        ("norm_in_std", 0.0, r"'norm_in_std'.*std.*<= 0"),
+        ("norm_in_std", -1.0, r"'norm_in_std'.*std.*<= 0"),
+        ("norm_out_std", 0.0, r"'norm_out_std'.*std.*<= 0"),
+        ("norm_out_std", np.inf, r"'norm_out_std'.*non-finite"),
+    ],
+)
+def test_load_refuses_nonfinite_or_degenerate_arrays(tmp_path, array, value, match):
+    good = dyn.save(random_model(0), tmp_path / "good.npz")
+    z = dict(np.load(good))
+    bad = np.array(z[array], dtype=np.float64)
+    bad.reshape(-1)[0] = value
+    path = tmp_path / "bad.npz"
+    np.savez(path, **{**z, array: bad})
+    with pytest.raises(dyn.ModelFileError, match=rf"bad\.npz.*{match}") as err:
+        dyn.load(path)
+    assert "\n" not in str(err.value)
+
+
+def test_save_is_atomic_and_can_refuse_to_overwrite(tmp_path, monkeypatch):
+    model = random_model(0)
+    path = dyn.save(model, tmp_path / "sub" / "m.npz")
+    before = path.read_bytes()
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # not a private temp file's 0600
+    with pytest.raises(FileExistsError, match=r"m\.npz"):
+        dyn.save(random_model(1), path, overwrite=False)
+    assert path.read_bytes() == before
+
+    # a save that fails while writing leaves the old file intact and no temporary behind
+    def broken(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", broken)
+    with pytest.raises(OSError, match="disk full"):
+        dyn.save(random_model(1), path)
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in path.parent.iterdir()) == ["m.npz"]
+    dyn.save(random_model(1), path)  # overwrite=True is the default
+    assert path.read_bytes() != before
+    assert sorted(p.name for p in path.parent.iterdir()) == ["m.npz"]
+    fresh = dyn.save(model, tmp_path / "new.npz", overwrite=False)
+    np.testing.assert_array_equal(dyn.load(fresh).weights[0][0], model.weights[0][0])
 
 
 def test_model_construction_checks_shapes():

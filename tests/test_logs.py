@@ -12,9 +12,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from nnilqr.logs import (
+    DUPLICATE_BLOCK_ROWS,
     FORMATS,
-    GEM,
-    WARTHOG,
+    PLAUSIBLE_BOUNDS,
     CleaningOptions,
     CleaningReport,
     Dataset,
@@ -29,6 +29,10 @@ from nnilqr.logs import (
     to_dataset,
     write_parquet,
 )
+from nnilqr.vehicles import get as get_vehicle
+
+WARTHOG = get_vehicle("warthog").dataset_spec
+GEM = get_vehicle("gem").dataset_spec
 
 # ----------------------------------------------------------------------------------------------
 # helpers / synthetic fixtures
@@ -801,6 +805,19 @@ def test_load_dataset_several_files(tmp_path: Path) -> None:
     assert len(reps) == 2 and all(r.resampled["pairs"] == 39 for r in reps)
     assert len(ds) == 78 and ds.n_segments == 2 and ds.source.count(";") == 1
     assert ds.state_names == ("v", "w") and ds.control_names == ("v_cmd", "w_cmd")
+    # one session per file by default, named by the file; the session id follows take()
+    assert ds.sessions == ("g0", "g1") and ds.session.tolist() == [0] * 39 + [1] * 39
+    assert ds.take(ds.session_of("g1")).session.tolist() == [1] * 39
+    same, _ = load_dataset(
+        paths, "csv", WARTHOG.state_names, WARTHOG.control_names, WARTHOG.dt,
+        mapping=GENERIC_MAP, time="time", labels=["day", "day"],
+    )  # fmt: skip
+    assert same.sessions == ("day",) and set(same.session.tolist()) == {0}
+    with pytest.raises(LogError, match="labels"):
+        load_dataset(paths, "csv", WARTHOG.state_names, WARTHOG.control_names, WARTHOG.dt,
+                     mapping=GENERIC_MAP, time="time", labels=["one"])  # fmt: skip
+    with pytest.raises(LogError, match="no session"):
+        ds.session_of("g2")
     with pytest.raises(LogError, match=r"missing channel\(s\) \['steer_rate'"):
         load_dataset(paths, "csv", GEM.state_names, GEM.control_names, GEM.dt,
                      mapping=GENERIC_MAP, time="time")  # fmt: skip
@@ -902,6 +919,215 @@ def test_fuzzed_text_never_crashes(tmp_path: Path, lines: list[str]) -> None:
     assert rep.rows_read == sum(1 for ln in lines if ln.strip())
     check_accounting(rep, log)
     assert np.all(np.isfinite(log["v"])) and np.all(np.isfinite(log.t))
+
+
+# ----------------------------------------------------------------------------------------------
+# hostile inputs: implausible values, clock resets, broken files, duplicated blocks
+# ----------------------------------------------------------------------------------------------
+
+
+def test_implausible_values_removed_counted_and_never_paired(tmp_path: Path) -> None:
+    t = np.arange(2000) * 0.05
+    rows = generic_rows(t)
+    glitch = np.arange(7, 2000, 100)  # 1 % of the rows: v = 1e6 m/s
+    for k in glitch:
+        rows[k] = fmt_row(t[k], 1e6, 0.01 * t[k], 1.0, 0.0)
+    rows[555] = fmt_row(t[555], 1.0, 1e300, 1.0, 0.0)  # one absurd yaw rate
+    rows[1234] = fmt_row(t[1234], 1.0, 0.0, 1.0, -25.0)  # a 25 rad/s turn command
+    path = write_csv(tmp_path / "glitch.csv", "time,speed,yaw,vc,wc", rows)
+    log, rep = read_log(path, "csv", mapping=GENERIC_MAP, time="time")
+    check_accounting(rep, log)
+    assert dict(rep.implausible) == {"v": 20, "w": 1, "w_cmd": 1}
+    assert rep.implausible_rows == rep.removed["implausible"] == 22
+    assert np.abs(log["v"]).max() < 100 and np.abs(log["w"]).max() < 20
+    assert "implausible rows" in str(rep) and "22" in str(rep)
+    assert any("v: 20 of 2000 values outside" in n for n in rep.notes)
+    # each removed row leaves a hole: no training pair steps over it
+    ds, (rep2,) = load_dataset(
+        path, "csv", *vars(WARTHOG).values(), mapping=GENERIC_MAP, time="time"
+    )
+    assert rep2.implausible_rows == 22
+    assert np.all(np.abs(ds.x) < 200) and np.all(np.abs(ds.x_next) < 200)
+    assert np.allclose(ds.x_next[:, 0] - ds.x[:, 0], 0.1 * 0.05)  # true neighbours only
+    # the table is documented and can be overridden or switched off per channel
+    assert PLAUSIBLE_BOUNDS["v"] == (-100.0, 100.0) and PLAUSIBLE_BOUNDS["throttle"][1] == 1.05
+    _, rep3 = read_log(
+        path, "csv", mapping=GENERIC_MAP, time="time", bounds={"v": None, "w_cmd": (-30, 30)}
+    )
+    assert dict(rep3.implausible) == {"w": 1} and rep3.implausible_rows == 1
+    _, rep4 = read_log(path, "csv", mapping=GENERIC_MAP, time="time", bounds={"v": (0, 5)})
+    assert rep4.implausible["v"] > 20  # the ramp passes 5 m/s
+    for bad in ({"v": (1.0, -1.0)}, {"v": "fast"}, {"v": (math.nan, 1.0)}):
+        with pytest.raises(ValueError, match="bounds"):
+            CleaningOptions(bounds=bad)
+
+
+def test_implausible_pedal_commands(tmp_path: Path) -> None:
+    v = np.linspace(0, 3, 40)
+    pedal = np.full(len(v) - 1, 0.3)
+    pedal[[5, 20]] = [-0.5, 3.0]
+    rows = [fmt_row(v[k], pedal[k], 0.0, v[k + 1]) for k in range(len(v) - 1)]
+    log, rep = read_log(write_csv(tmp_path / "mod.csv", "vx,pedal_c,brake_c,v_out", rows))
+    check_accounting(rep, log)
+    assert dict(rep.implausible) == {"throttle": 2} and log["throttle"].max() == 0.3
+
+
+def write_reset_streams(
+    tmp_path: Path, cmd_reset: bool = True
+) -> tuple[Path, Path, np.ndarray, np.ndarray]:
+    """Two recording periods with the clock set back 30 s in between: the second period's
+    stamps overlap the first's. Commands are 1.x m/s in the first period, 3.x in the second."""
+    t0 = 1_600_000_000.0
+    to = np.concatenate([t0 + np.arange(800) * 0.05, t0 + 10.0 + np.arange(800) * 0.05])
+    tc = np.concatenate([t0 + 0.01 + np.arange(640) * 0.0625, t0 + 10.01 + np.arange(640) * 0.0625])
+    vc = np.concatenate([1.0 + 0.001 * np.arange(640), 3.0 + 0.001 * np.arange(640)])
+    if not cmd_reset:
+        tc = np.concatenate([tc[:640], tc[640:] + 40.0])
+    odom = write_csv(tmp_path / "r_odom__x.csv", "v,w,t", [fmt_row(0.5, 0.1, t) for t in to])
+    cmd = write_csv(
+        tmp_path / "r_cmd__x.csv", "v_c,w_c,t_c",
+        [fmt_row(a, -a, t) for a, t in zip(vc, tc, strict=True)],
+    )  # fmt: skip
+    return odom, cmd, to, vc
+
+
+def test_warthog_streams_clock_reset_pairs_within_each_period(tmp_path: Path) -> None:
+    odom, _, _, vc = write_reset_streams(tmp_path)
+    log, rep = read_log(odom)
+    check_accounting(rep, log)
+    assert rep.time_faults["clock_resets"] == 1 and log.n_segments == 2
+    first, second = log.segments()
+    # every odometry row holds a command of its own period, the last one at or before it
+    assert np.all((first["v_cmd"] >= 1.0) & (first["v_cmd"] < 2.0))
+    assert np.all(second["v_cmd"] >= 3.0)
+    for seg, tcp, vcp in ((first, 0, vc[:640]), (second, 10.0, vc[640:])):
+        tc = 1_600_000_000.0 + tcp + 0.01 + np.arange(640) * 0.0625
+        i = np.searchsorted(tc, seg.t, side="right") - 1
+        assert np.array_equal(seg["v_cmd"], vcp[i])
+    # the report says how many rows a single sorted clock would have mixed, and where
+    assert rep.flags["clock_reset_rows"] > 100
+    note = next(n for n in rep.notes if n.startswith("clock reset 1"))
+    assert "odometry data row 800" in note and "command data row 640" in note
+    assert f"{rep.flags['clock_reset_rows']} odometry rows" in note
+    assert "clock_resets 1" in str(rep)
+    # the second period's first odometry sample precedes its first command: no command yet
+    assert rep.dropouts["no_command"] == 2
+    # a reset in only one of the two files cannot be paired: a one-line error naming both
+    tmp2 = tmp_path / "one"
+    tmp2.mkdir()
+    odom2, _, _, _ = write_reset_streams(tmp2, cmd_reset=False)
+    with pytest.raises(LogError, match=r"r_odom__x\.csv: 1 clock reset.*r_cmd__x\.csv has 0") as e:
+        read_log(odom2)
+    assert "\n" not in str(e.value)
+
+
+def test_parquet_missing_channel_is_a_logerror(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    t = np.arange(50) * 0.05
+    log = Log(
+        t=t, channels={"v": t, "w": 0 * t, "v_cmd": 1 + 0 * t, "w_cmd": 0 * t},
+        units={"v": "m/s", "w": "rad/s", "v_cmd": "m/s", "w_cmd": "rad/s"},
+        segment=np.zeros(50, int), source="mem",
+    )  # fmt: skip
+    full = write_parquet(log, tmp_path / "full.parquet")
+    table = pq.read_table(full)
+    cut = tmp_path / "cut.parquet"
+    pq.write_table(table.drop(["w"]), cut)
+    for call in (
+        lambda: read_log(cut),
+        lambda: load_dataset(cut, "auto", *vars(WARTHOG).values()),
+        lambda: read_parquet(cut),
+    ):
+        with pytest.raises(LogError, match=r"cut\.parquet: missing column\(s\) \['w'\].*50 rows"):
+            call()
+    generic = tmp_path / "generic.parquet"
+    pq.write_table(table.replace_schema_metadata(None).drop(["w_cmd"]), generic)
+    with pytest.raises(LogError, match=r"generic\.parquet: missing column\(s\) \['w_cmd'\]"):
+        read_log(generic, mapping={"v": "v", "w": "w", "w_cmd": "w_cmd"}, time="t")
+    garbled = tmp_path / "garbled.parquet"
+    pq.write_table(table.replace_schema_metadata({b"nnilqr": b"{not json"}), garbled)
+    with pytest.raises(LogError, match=r"garbled\.parquet: garbled nnilqr metadata"):
+        read_log(garbled)
+
+
+@pytest.mark.parametrize(
+    ("body", "match"),
+    [
+        ([], r"0 row\(s\) after the header"),
+        (["a,b,c,d,e,f,g", "x,y,z,q,r,s,t"], r"2 row\(s\) after the header.*2 with text"),
+        (["1,2,3"], r"1 row\(s\) after the header, 1 with a field count other than .* 7"),
+        ([f"nan,0,{k},0,{k + 1},0,0.05" for k in range(3)], r"3 read, 3 with a non-finite"),
+    ],
+)
+def test_paired_file_without_usable_rows(tmp_path: Path, body: list[str], match: str) -> None:
+    path = write_csv(tmp_path / "paired.csv", PAIRED_HEADER, body)
+    for call in (
+        lambda: read_log(path),
+        lambda: load_dataset(path, "warthog-paired", *vars(WARTHOG).values()),
+    ):
+        with pytest.raises(LogError, match=rf"paired\.csv: no usable .*{match}") as err:
+            call()
+        assert "\n" not in str(err.value)
+
+
+def test_byte_order_mark_and_quoted_fields(tmp_path: Path) -> None:
+    v = np.linspace(0.0, 1.0, 30)
+    rows = [fmt_row(1.0, 0.0, v[k], 0.0, v[k + 1], 0.0, 0.05) for k in range(29)]
+    plain = write_csv(tmp_path / "plain.csv", PAIRED_HEADER, rows)
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())
+    assert detect_format(bom) == "warthog-paired"
+    ref, _ = read_log(plain)
+    log, rep = read_log(bom)
+    assert rep.malformed_lines == 0 and np.array_equal(log["v"], ref["v"])
+    quoted = tmp_path / "quoted.csv"
+    head = ",".join(f'"{c}"' for c in PAIRED_HEADER.split(","))
+    quoted.write_text(
+        "\n".join([head, *(",".join(f'"{x}"' for x in r.split(",")) for r in rows)]) + "\n",
+        encoding="utf-8-sig",
+    )
+    assert detect_format(quoted) == "warthog-paired"
+    log, rep = read_log(quoted)
+    assert rep.malformed_lines == 0 and np.array_equal(log["v"], ref["v"])
+    # a quoted field holding the separator is one field
+    g = tmp_path / "g.csv"
+    g.write_text('time,speed,note\n0.0,1.0,"a, b"\n0.1,2.0,"c"\n0.2,3.0,x\n')
+    log, rep = read_log(g, mapping={"v": "speed"}, time="time", min_rows=2)
+    assert rep.malformed_lines == 0 and log["v"].tolist() == [1.0, 2.0, 3.0]
+    unterminated = tmp_path / "u.csv"
+    unterminated.write_text('time,speed\n0.0,"1.0\n0.1,2.0\n')
+    with pytest.raises(LogError, match=r"u\.csv"):
+        read_log(unterminated, mapping={"v": "speed"}, time="time")
+
+
+def test_duplicated_block_removed_and_counted(tmp_path: Path) -> None:
+    t = np.arange(3000) * 0.05
+    rows = generic_rows(t)
+    block = rows[500:1700]  # 1,200 rows repeated later in the file, stamps and values
+    path = write_csv(
+        tmp_path / "dup.csv", "time,speed,yaw,vc,wc", rows[:2000] + block + rows[2000:]
+    )
+    log, rep = read_log(path, "csv", mapping=GENERIC_MAP, time="time")
+    check_accounting(rep, log)
+    assert rep.duplicate_blocks == 1 and rep.duplicate_block_rows == 1200
+    assert rep.removed["duplicate_block"] == 1200
+    assert log.n_rows == 3000 and np.array_equal(log.t, t)
+    assert "duplicate blocks" in str(rep) and any("duplicated block" in n for n in rep.notes)
+    # a shorter repeat is not a duplicated block (the time step back still breaks the segment)
+    short = rows[500 : 500 + DUPLICATE_BLOCK_ROWS - 1]
+    p2 = write_csv(tmp_path / "short.csv", "time,speed,yaw,vc,wc", rows[:2000] + short)
+    _, rep2 = read_log(p2, "csv", mapping=GENERIC_MAP, time="time")
+    assert rep2.duplicate_block_rows == 0 and rep2.time_faults["backwards"] == 1
+    # without time stamps (row-index time) the repeated values are found the same way
+    n = 2600
+    rng = np.random.default_rng(1)
+    lat = 30.62 + 1e-6 * np.cumsum(rng.random(n))
+    gem = [fmt_row(lat[k], -96.33, 0, 2.0 + np.sin(k / 50), 0.3, 0.1, 0.2, 0.0) for k in range(n)]
+    p3 = write_csv(tmp_path / "gem.csv", GEM_HEADER, gem[:1500] + gem[100:1300] + gem[1500:])
+    log3, rep3 = read_log(p3)
+    check_accounting(rep3, log3)
+    assert rep3.duplicate_block_rows == 1200 and log3.n_segments == 2
 
 
 # ----------------------------------------------------------------------------------------------

@@ -31,6 +31,8 @@ import dataclasses
 import functools
 import json
 import math
+import os
+import secrets
 import time
 import zipfile
 from collections.abc import Callable, Sequence
@@ -51,6 +53,7 @@ __all__ = [
     "ArxModel",
     "FitConfig",
     "MLPModel",
+    "MLPStep",
     "ModelFileError",
     "Normalizer",
     "Split",
@@ -262,6 +265,32 @@ def _mlp_step_jvp(activation: str, primals: tuple, tangents: tuple) -> tuple:
 
 
 mlp_step.defjvp(_mlp_step_jvp, symbolic_zeros=True)
+
+
+@dataclass(frozen=True)
+class MLPStep:
+    """:func:`mlp_step` as a tracking problem's ``model_step(xm [n], u [m], model_params) ->
+    xm_next [n]`` with ``model_params = (weights, normalizer)``.
+
+    A named callable rather than a closure so that a compiled backend (``ilqr_numba``) can
+    recognise the model as this MLP and read its activation.
+
+    Attributes:
+        activation: hidden activation, a key of :data:`ACTIVATIONS`.
+    """
+
+    activation: str = "relu"
+
+    def __post_init__(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(
+                f"MLPStep: activation {self.activation!r} unknown, use one of {sorted(ACTIVATIONS)}"
+            )
+
+    def __call__(self, xm: Any, u: Any, model_params: Any) -> jax.Array:
+        """Next model state ``[n]`` from ``xm [n]``, ``u [m]``, ``(weights, normalizer)``."""
+        weights, normalizer = model_params
+        return mlp_step(weights, normalizer, xm, u, self.activation)
 
 
 @jax.tree_util.register_dataclass
@@ -1114,15 +1143,57 @@ class ModelFileError(ValueError):
     """A model file that is missing a part, corrupt, or of another format/version."""
 
 
+def _check_values(path: Path, arrays: dict[str, NDArray[Any]], layers: int) -> None:
+    """Refuse weights that cannot give a finite model: a non-numeric or non-finite weight,
+    bias or normalizer entry, or a whitening standard deviation that is not positive (the
+    inputs are divided by ``in_std``; ``out_std`` zero would make the model constant)."""
+    names = [f"{p}{i}" for i in range(layers) for p in ("W", "b")]
+    names += [f"norm_{k}" for k in _NORM_KEYS]
+    for name in names:
+        a = arrays[name]
+        if a.dtype.kind not in "fiu":
+            raise ModelFileError(f"{path}: array {name!r} has dtype {a.dtype}, not numbers")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise ModelFileError(
+                f"{path}: array {name!r} has {int(bad.sum())} non-finite value(s) of {a.size} "
+                f"(first at index {tuple(int(i) for i in np.argwhere(bad)[0])})"
+            )
+    for name in ("norm_in_std", "norm_out_std"):
+        a = arrays[name]
+        low = ~(a > 0)
+        if low.any():
+            raise ModelFileError(
+                f"{path}: array {name!r} has {int(low.sum())} whitening std(s) <= 0 of {a.size} "
+                f"(values {a[low][:4].tolist()}): the model cannot be normalised"
+            )
+
+
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std", "delta_mask", "linear")
 
 
-def save(model: MLPModel, path: str | Path) -> Path:
+def save(model: MLPModel, path: str | Path, *, overwrite: bool = True) -> Path:
     """Write ``model`` to one ``.npz``: arrays ``W{i}``, ``b{i}``, ``norm_*`` and ``metadata``
-    (a JSON string with names, units, dt, activation, the model's metadata). Returns the path."""
+    (a JSON string with names, units, dt, activation, the model's metadata). Returns the path.
+
+    The file is written atomically: to a temporary file in the same folder, then renamed over
+    ``path`` (``os.replace``), so a reader never sees a half-written model and an interrupted
+    save leaves the previous file as it was.
+
+    Args:
+        model: the model to write.
+        path: destination, ending in ``.npz`` (parent folders are created).
+        overwrite: when False, an existing ``path`` raises ``FileExistsError`` (naming it).
+
+    Raises:
+        ValueError: ``path`` does not end in ``.npz``.
+        FileExistsError: ``path`` exists and ``overwrite`` is False.
+    """
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"save: model files end in .npz, got {path}")
+    if not overwrite and path.exists():
+        raise FileExistsError(f"{path}: model file exists (pass overwrite=True to replace it)")
     header = {
         "format": FORMAT,
         "state_names": list(model.state_names),
@@ -1142,8 +1213,20 @@ def save(model: MLPModel, path: str | Path) -> Path:
         arrays[f"norm_{k}"] = np.asarray(getattr(model.normalizer, k))
     arrays["metadata"] = np.array(json.dumps(header, sort_keys=True))
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("wb") as fh:
-        np.savez(fh, **arrays)
+    # a fresh name in the same folder (same file system, so the rename is atomic); opened
+    # with "x" so the file gets the usual permissions (umask), unlike tempfile.mkstemp's 0600
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with tmp.open("xb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if not overwrite and path.exists():  # created meanwhile by someone else
+            raise FileExistsError(f"{path}: model file exists (pass overwrite=True to replace it)")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -1152,8 +1235,10 @@ def load(path: str | Path) -> MLPModel:
 
     Raises:
         FileNotFoundError: no such file (the message names it).
-        ModelFileError: not an npz, no/garbled metadata, another format, missing arrays or
-            shapes that do not match the names (the message names the file and the part).
+        ModelFileError: not an npz, no/garbled metadata, another format, missing arrays,
+            shapes that do not match the names, non-finite weights or normalizer entries, or a
+            whitening standard deviation (``in_std``, ``out_std``) that is not positive (the
+            message names the file and the array).
     """
     path = Path(path)
     if not path.is_file():
@@ -1195,6 +1280,7 @@ def load(path: str | Path) -> MLPModel:
                 raise ModelFileError(
                     f"{path}: norm_{k} has shape {getattr(norm, k).shape}, expected {shape}"
                 )
+        _check_values(path, arrays, layers)
         return MLPModel(
             weights=weights,
             normalizer=norm,

@@ -31,11 +31,16 @@ angle (or its command where nothing is measured); ``steer_rate`` rad/s road-whee
 
 Cleaning, in order (``CleaningOptions`` holds the knobs)
 --------------------------------------------------------
-1. Lines that do not parse (wrong field count, text in a numeric column) are ``malformed`` and
-   start a new segment; a repeated header line is a file restart (``repeated_headers``) and
+1. CSV files are read with pandas' reader (quoted fields, a UTF-8 byte-order mark). Lines that
+   do not parse (wrong field count, text in a numeric column) are ``malformed`` and start a new
+   segment; a repeated header line is a file restart (``repeated_headers``) and starts a new
+   segment. A run of at least ``DUPLICATE_BLOCK_ROWS`` (1,000) rows that repeats an earlier run
+   of the file row for row (same stamps and values) is removed (``duplicate_block_rows``) and
    starts a new segment.
 2. Rows with a non-finite value in any channel or in time are removed (``nonfinite``, counted
-   per channel; a row is removed once however many of its values are bad).
+   per channel; a row is removed once however many of its values are bad). Rows with a value
+   outside its channel's plausible range (``PLAUSIBLE_BOUNDS``, ``CleaningOptions.bounds``)
+   are removed (``implausible``, counted per channel) and break the segment.
 3. Time going backwards by more than ``reorder_window`` starts a new segment
    (``time_faults["backwards"]``); smaller backward steps are out-of-order arrivals and are put
    back in time order (``time_faults["reordered"]`` rows moved, none removed).
@@ -53,7 +58,9 @@ zeros, samples with no command), always counted.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import io
 import itertools
 import json
 import math
@@ -71,9 +78,9 @@ __all__ = [
     "ANGLE_CHANNELS",
     "CHANNELS",
     "COMMAND_CHANNELS",
+    "DUPLICATE_BLOCK_ROWS",
     "FORMATS",
-    "GEM",
-    "WARTHOG",
+    "PLAUSIBLE_BOUNDS",
     "CleaningOptions",
     "CleaningReport",
     "Dataset",
@@ -295,6 +302,39 @@ class Log:
 # ----------------------------------------------------------------------------------------------
 
 
+#: Physically plausible range (low, high) per channel, in the channel's unit. A row with a value
+#: outside is removed and counted (``implausible``): a sensor glitch, a wrong unit or a corrupt
+#: file, never data to train on. The bounds are generous on purpose (several times what any
+#: logged vehicle reaches: the IAC car 21 m/s, the Warthog 5 m/s and 4 rad/s): they catch
+#: glitches, not hard driving. Pedals get 5 % slack for calibration offsets; ``steer_rate``
+#: allows the GEM log's raw differencing (18 rad/s). Channels not listed (``heading``, which a
+#: generic file may hold unwrapped, ``brake_pressure``, ...) are not checked. Override or
+#: disable (None) per channel with ``CleaningOptions(bounds={channel: (low, high) | None})``.
+PLAUSIBLE_BOUNDS: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {
+        "v": (-100.0, 100.0),
+        "v_cmd": (-100.0, 100.0),
+        "vy": (-100.0, 100.0),
+        "w": (-20.0, 20.0),
+        "w_cmd": (-20.0, 20.0),
+        "w_wheels": (-20.0, 20.0),
+        "throttle": (-0.05, 1.05),
+        "brake": (-0.05, 1.05),
+        "steer": (-1.6, 1.6),
+        "steer_wheel": (-50.0, 50.0),
+        "steer_rate": (-50.0, 50.0),
+        "steer_rate_cmd": (-50.0, 50.0),
+        "wheel_left": (-1000.0, 1000.0),
+        "wheel_right": (-1000.0, 1000.0),
+        "ax": (-100.0, 100.0),
+        "x": (-1e8, 1e8),
+        "y": (-1e8, 1e8),
+        "lat": (-90.0, 90.0),
+        "lon": (-180.0, 180.0),
+    }
+)
+
+
 @dataclass(frozen=True)
 class CleaningOptions:
     """Knobs of the generic cleaning (see the module docstring for the order of the steps).
@@ -309,12 +349,16 @@ class CleaningOptions:
             ``warthog-paired``, whose exact one-step pairs come in short runs).
         reorder_window: backward time steps up to this size (s) are out-of-order arrivals and
             are re-sorted; larger ones are segment breaks. None: the format's default (0).
+        bounds: channel -> (low, high) plausible range, or None to check nothing on that
+            channel; merged over :data:`PLAUSIBLE_BOUNDS`. Rows with a value outside are
+            removed (``implausible``) and the segment breaks there.
     """
 
     max_gap: float | None = None
     gap_factor: float = 3.5
     min_rows: int | None = None
     reorder_window: float | None = None
+    bounds: Mapping[str, tuple[float, float] | None] | None = None
 
     def __post_init__(self) -> None:
         if self.max_gap is not None and not (math.isfinite(self.max_gap) and self.max_gap > 0):
@@ -327,6 +371,33 @@ class CleaningOptions:
             math.isfinite(self.reorder_window) and self.reorder_window >= 0
         ):
             raise ValueError(f"reorder_window must be >= 0, got {self.reorder_window}")
+        if self.bounds is not None:
+            checked: dict[str, tuple[float, float] | None] = {}
+            for name, b in dict(self.bounds).items():
+                if b is None:
+                    checked[str(name)] = None
+                    continue
+                try:
+                    lo, hi = (float(x) for x in b)
+                except (TypeError, ValueError):
+                    raise ValueError(
+                        f"bounds[{name!r}] must be (low, high) or None, got {b!r}"
+                    ) from None
+                if math.isnan(lo) or math.isnan(hi) or lo > hi:
+                    raise ValueError(f"bounds[{name!r}]: need low <= high, got ({lo}, {hi})")
+                checked[str(name)] = (lo, hi)
+            object.__setattr__(self, "bounds", MappingProxyType(checked))
+
+    def channel_bounds(self) -> dict[str, tuple[float, float]]:
+        """The plausible range of every checked channel: :data:`PLAUSIBLE_BOUNDS` with
+        ``bounds`` applied (a None entry removes the channel)."""
+        out = dict(PLAUSIBLE_BOUNDS)
+        for name, b in (self.bounds or {}).items():
+            if b is None:
+                out.pop(name, None)
+            else:
+                out[name] = b
+        return out
 
 
 _CLEANING_KEYS = tuple(f.name for f in dataclasses.fields(CleaningOptions))
@@ -346,6 +417,12 @@ class CleaningReport:
         nonfinite: channel -> number of non-finite values found.
         nonfinite_rows: rows removed because at least one value was non-finite.
         duplicates: rows removed as exact repeats of the previous row.
+        duplicate_block_rows: rows removed because they repeat, row for row, an earlier run of
+            at least :data:`DUPLICATE_BLOCK_ROWS` rows of the file (same stamps and values).
+        duplicate_blocks: how many such runs were removed.
+        implausible: channel -> number of finite values outside its plausible range
+            (:data:`PLAUSIBLE_BOUNDS`, ``CleaningOptions.bounds``).
+        implausible_rows: rows removed because at least one value was implausible.
         time_faults: ``backwards`` (segment breaks), ``gaps`` (segment breaks), ``zero_dt``
             (rows removed), ``reordered`` (rows moved back into time order, none removed);
             formats may add their own informational counts (``warthog-paired``: rows whose
@@ -382,9 +459,13 @@ class CleaningReport:
     time_source: str = ""
     notes: tuple[str, ...] = ()
     resampled: Mapping[str, float] | None = None
+    duplicate_block_rows: int = 0
+    duplicate_blocks: int = 0
+    implausible: Mapping[str, int] = field(default_factory=dict)
+    implausible_rows: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("nonfinite", "time_faults", "dropouts", "flags"):
+        for name in ("nonfinite", "time_faults", "dropouts", "flags", "implausible"):
             object.__setattr__(
                 self, name, MappingProxyType({k: int(v) for k, v in getattr(self, name).items()})
             )
@@ -406,6 +487,8 @@ class CleaningReport:
             "repeated_headers": self.repeated_headers,
             "nonfinite": self.nonfinite_rows,
             "duplicates": self.duplicates,
+            "duplicate_block": self.duplicate_block_rows,
+            "implausible": self.implausible_rows,
             "zero_dt": self.time_faults.get("zero_dt", 0),
             "short_segments": self.short_segment_rows,
         }
@@ -414,6 +497,7 @@ class CleaningReport:
 
     def _rows(self) -> list[tuple[str, str]]:
         nf = {k: v for k, v in self.nonfinite.items() if v}
+        imp = {k: v for k, v in self.implausible.items() if v}
         rows = [
             ("file", Path(self.file).name),
             ("format", self.format),
@@ -423,6 +507,11 @@ class CleaningReport:
             ("repeated headers", str(self.repeated_headers)),
             ("non-finite rows", f"{self.nonfinite_rows} {nf if nf else ''}".strip()),
             ("duplicates", str(self.duplicates)),
+            (
+                "duplicate blocks",
+                f"{self.duplicate_blocks} ({self.duplicate_block_rows} rows)",
+            ),
+            ("implausible rows", f"{self.implausible_rows} {imp if imp else ''}".strip()),
             ("time faults", ", ".join(f"{k} {v}" for k, v in self.time_faults.items())),
             ("dropouts", ", ".join(f"{k} {v}" for k, v in self.dropouts.items()) or "0"),
             ("short segments", f"{self.short_segments} ({self.short_segment_rows} rows)"),
@@ -493,6 +582,8 @@ class _Raw:
     malformed: int = 0
     repeated_headers: int = 0
     duplicates: int = 0
+    duplicate_block_rows: int = 0
+    duplicate_blocks: int = 0
     nonfinite: Counter = field(default_factory=Counter)
     nonfinite_rows: int = 0
     dropouts: Counter = field(default_factory=Counter)
@@ -507,7 +598,8 @@ class _Raw:
     def remove(
         self, drop: np.ndarray, reason: str = "", kind: str = "dropout", hole: bool | None = None
     ) -> None:
-        """Remove rows ``drop`` [N] bool and count them under ``kind`` (dropout: ``reason``).
+        """Remove rows ``drop`` [N] bool and count them under ``kind`` (dropout: ``reason``;
+        or ``duplicate``, ``duplicate_block``, ``nonfinite``).
 
         A segment break on a removed row moves to the next kept row; with ``hole`` (default for
         dropouts) every removed row breaks the segment after it, so no pair spans it.
@@ -519,6 +611,8 @@ class _Raw:
             self.dropouts[reason] += n
         elif kind == "duplicate":
             self.duplicates += n
+        elif kind == "duplicate_block":
+            self.duplicate_block_rows += n
         elif kind == "nonfinite":
             self.nonfinite_rows += n
         else:
@@ -567,7 +661,28 @@ def _clean(raw: _Raw, path: str, fmt: str, opts: CleaningOptions) -> tuple[Log, 
         nonfinite["t"] += int(np.count_nonzero(~fin_t))
     keep = fin_t & fin.all(axis=1)
     nonfinite_rows = raw.nonfinite_rows + int(np.count_nonzero(~keep))
-    brk = _carry_breaks(brk, keep)[keep]
+    # 2b. physically implausible values: removed, and no pair may span the hole they leave
+    implausible: Counter = Counter()
+    outside = np.zeros(n, bool)
+    limits = opts.channel_bounds()
+    for j, c in enumerate(names):
+        if c not in limits:
+            continue
+        lo, hi = limits[c]
+        out = fin[:, j] & ((V[:, j] < lo) | (V[:, j] > hi))
+        k = int(np.count_nonzero(out))
+        if k:
+            implausible[c] += k
+            outside |= out
+            if k >= 0.01 * n:
+                raw.notes.append(
+                    f"{c}: {k} of {n} values outside the plausible range [{lo:g}, {hi:g}] "
+                    f"{raw.units.get(c, _unit(c))}: a wrong unit or scale? (bounds= to change)"
+                )
+    outside &= keep
+    implausible_rows = int(np.count_nonzero(outside))
+    keep &= ~outside
+    brk = _carry_breaks(brk, keep, outside)[keep]
     t, V = t[keep], V[keep]
     if len(t):
         brk[0] = True
@@ -615,6 +730,11 @@ def _clean(raw: _Raw, path: str, fmt: str, opts: CleaningOptions) -> tuple[Log, 
     short = [p for p in pieces if len(p[0]) < min_rows]
     kept = [p for p in pieces if len(p[0]) >= min_rows]
     rows_kept = sum(len(p[0]) for p in kept)
+    if raw.duplicate_blocks:
+        raw.notes.append(
+            f"{raw.duplicate_blocks} duplicated block(s) of >= {DUPLICATE_BLOCK_ROWS} rows "
+            f"repeating earlier rows of the file: {raw.duplicate_block_rows} rows removed"
+        )
     report = CleaningReport(
         file=path,
         format=fmt,
@@ -624,6 +744,10 @@ def _clean(raw: _Raw, path: str, fmt: str, opts: CleaningOptions) -> tuple[Log, 
         nonfinite=dict(nonfinite),
         nonfinite_rows=nonfinite_rows,
         duplicates=duplicates,
+        duplicate_block_rows=raw.duplicate_block_rows,
+        duplicate_blocks=raw.duplicate_blocks,
+        implausible=dict(implausible),
+        implausible_rows=implausible_rows,
         time_faults=dict(tf),
         dropouts=dict(raw.dropouts),
         flags=dict(raw.flags),
@@ -670,80 +794,178 @@ class _Table:
     rows_read: int
     malformed: int
     repeated_headers: int
+    duplicate_block_rows: int = 0
+    duplicate_blocks: int = 0
 
 
-def _header_names(line: str) -> list[str]:
-    return [c.strip() for c in line.strip().lstrip("#").strip().split(",")]
+#: A run of at least this many consecutive rows that repeats, row for row, an earlier run of the
+#: same file (same time stamps and values) is a duplicated block: removed and counted.
+DUPLICATE_BLOCK_ROWS = 1000
+
+_PANDAS_CSV = {
+    "header": None,
+    "dtype": str,
+    "keep_default_na": False,
+    "skip_blank_lines": True,
+    "encoding": "utf-8-sig",
+    "encoding_errors": "replace",
+    "index_col": False,
+    "engine": "python",  # pads short lines with NaN (the C engine pads with ""), quotes handled
+}
 
 
-def _first_line(path: Path) -> str:
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            if line.strip():
-                return line
-    raise LogError(f"{path}: empty file (no header line)")
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split())
+
+
+def _csv_cells(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Every non-blank line of CSV bytes as string fields, by pandas' reader (quoted fields,
+    a UTF-8 byte-order mark). Returns cells [L, W] (object; NaN past a line's last field) and
+    the number of fields of each line [L]."""
+    import pandas as pd
+
+    width = max((ln.count(b",") for ln in data.splitlines()), default=0) + 1
+    try:
+        df = pd.read_csv(io.BytesIO(data), names=list(range(width)), **_PANDAS_CSV)
+    except pd.errors.EmptyDataError:
+        return np.empty((0, width), dtype=object), np.zeros(0, dtype=np.int64)
+    except (pd.errors.ParserError, ValueError, csv.Error) as err:
+        raise LogError(f"{path}: not a readable CSV file ({_one_line(err)})") from None
+    cells = df.to_numpy(dtype=object)
+    present = ~df.isna().to_numpy()
+    last = width - np.argmax(present[:, ::-1], axis=1)
+    return cells, np.where(present.any(axis=1), last, 0).astype(np.int64)
+
+
+def _header_fields(fields: Sequence[Any]) -> list[str]:
+    names = [str(c).strip() for c in fields]
+    if names:
+        names[0] = names[0].lstrip("#").strip()
+    return names
+
+
+def _csv_header(path: Path) -> tuple[list[str], bool]:
+    """Column names from the first non-blank line of a CSV (quotes and a UTF-8 byte-order mark
+    handled; a leading ``#`` dropped) and whether that line starts with ``#``."""
+    try:
+        with open(path, "rb") as fh:
+            line = next((ln for ln in fh if ln.strip() and ln.strip() != b"\xef\xbb\xbf"), b"")
+    except OSError as err:
+        raise LogError(f"{path}: cannot read ({_one_line(err)})") from None
+    if not line:
+        raise LogError(f"{path}: empty file (no header line)")
+    cells, nfields = _csv_cells(path, line)
+    if not len(cells):
+        raise LogError(f"{path}: empty file (no header line)")
+    first = cells[0, : int(nfields[0])]
+    return _header_fields(first), str(first[0]).lstrip().startswith("#")
+
+
+def _floats(col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """String cells [N] -> float64 values [N] (an empty cell is NaN) and a [N] bool mask of
+    cells that are not numbers."""
+    out = np.full(len(col), math.nan)
+    bad = np.zeros(len(col), bool)
+    for i, c in enumerate(col):
+        s = str(c).strip()
+        if s:
+            try:
+                out[i] = float(s)
+            except ValueError:
+                bad[i] = True
+    return out, bad
+
+
+def _duplicate_blocks(values: np.ndarray, min_rows: int) -> tuple[np.ndarray, int]:
+    """Rows [N] bool in runs of >= ``min_rows`` consecutive rows of ``values`` [N, k] that repeat,
+    row for row, an earlier run (the k-th row of the run equals the k-th row of the earlier one,
+    all distinct), and the number of such runs. Values compare bit for bit (NaN-aware)."""
+    n = len(values)
+    if n < 2 * min_rows:
+        return np.zeros(n, bool), 0
+    rows = np.ascontiguousarray(values, dtype=np.float64)
+    keys = rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel()
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    src = first[inverse.ravel()]  # index of the first row with the same values
+    repeat = src < np.arange(n)
+    cont = np.zeros(n, bool)
+    cont[1:] = repeat[1:] & repeat[:-1] & (src[1:] == src[:-1] + 1)
+    start = repeat & ~cont
+    run = np.cumsum(start)
+    lengths = np.bincount(run[repeat], minlength=run.max() + 1) if repeat.any() else np.zeros(1)
+    long = lengths >= min_rows
+    long[0] = False
+    mask = repeat & long[run]
+    return mask, int(np.count_nonzero(long))
 
 
 def _read_table(path: Path, usecols: Sequence[str], optional: Sequence[str] = ()) -> _Table:
-    """Parse a CSV line by line, keeping ``usecols`` (+ present ``optional``) as float64."""
+    """Parse a CSV (pandas' reader: quoted fields and a UTF-8 byte-order mark are handled),
+    keeping ``usecols`` (+ present ``optional``) as float64.
+
+    A line with another number of fields than the header, or text in a kept column, is
+    malformed; a line equal to the header is a repeated header; both start a new chunk
+    (``brk``). Runs of ``DUPLICATE_BLOCK_ROWS`` rows repeating an earlier run are removed
+    (counted, and the next row starts a chunk).
+    """
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        data = path.read_bytes()
     except OSError as err:
-        raise LogError(f"{path}: cannot read ({err})") from None
-    lines = text.splitlines()
-    h = next((i for i, s in enumerate(lines) if s.strip()), None)
-    if h is None:
+        raise LogError(f"{path}: cannot read ({_one_line(err)})") from None
+    cells, nfields = _csv_cells(path, data)
+    if not len(cells):
         raise LogError(f"{path}: empty file (no header line)")
-    header_line = lines[h].strip()
-    header = _header_names(header_line)
+    nf = int(nfields[0])
+    header = _header_fields(cells[0, :nf])
     missing = [c for c in usecols if c not in header]
     if missing:
         raise LogError(f"{path}: missing column(s) {missing}; header has {header}")
     want = list(usecols) + [c for c in optional if c in header and c not in usecols]
     idx = [header.index(c) for c in want]
-    nf = len(header)
-    hnorm = ",".join(header).replace(" ", "")
-    rows: list[list[float]] = []
-    brk: list[bool] = []
-    line_index: list[int] = []
-    malformed = repeated = 0
-    pending = True
-    k = 0
-    for line in lines[h + 1 :]:
-        s = line.strip()
-        if not s:
-            continue
-        if s == header_line or s.lstrip("#").replace(" ", "") == hnorm:
-            repeated += 1
-            pending = True
-            continue
-        parts = s.split(",")
-        if len(parts) != nf:
-            malformed += 1
-            k += 1
-            pending = True
-            continue
-        try:
-            vals = [float(p) if (p := parts[i].strip()) else math.nan for i in idx]
-        except ValueError:
-            malformed += 1
-            k += 1
-            pending = True
-            continue
-        rows.append(vals)
-        brk.append(pending)
-        line_index.append(k)
-        pending = False
-        k += 1
-    arr = np.array(rows, dtype=float).reshape(len(rows), len(want))
+    body, nb = cells[1:], nfields[1:]
+    n = len(body)
+    first = [str(c).strip().lstrip("#").strip() for c in body[:, 0]] if n else []
+    hdr = np.zeros(n, bool)
+    for i in np.flatnonzero((nb == nf) & (np.array(first, dtype=object) == header[0])):
+        hdr[i] = all(str(c).strip() == h for c, h in zip(body[i, 1:nf], header[1:], strict=True))
+    wrong_count = (nb != nf) & ~hdr
+    malformed = wrong_count.copy()
+    ok = ~hdr & ~malformed
+    vals = np.full((n, len(want)), math.nan)
+    text: dict[str, int] = {}
+    for j, col in enumerate(idx):
+        v, bad = _floats(body[ok, col])
+        vals[ok, j] = v
+        malformed[np.flatnonzero(ok)[bad]] = True
+        if bad.any():
+            text[want[j]] = int(np.count_nonzero(bad))
+    ok = ~hdr & ~malformed
+    if not ok.any():
+        raise LogError(
+            f"{path}: no usable data rows: {n} row(s) after the header, "
+            f"{int(np.count_nonzero(wrong_count))} with a field count other than the header's "
+            f"{nf}, {int(np.count_nonzero(malformed & ~wrong_count))} with text in a numeric "
+            f"column{f' {text}' if text else ''}, {int(np.count_nonzero(hdr))} repeated "
+            f"header(s); columns used {want}"
+        )
+    brk = np.concatenate([[True], ~ok[:-1]]) if n else np.zeros(0, bool)
+    line_index = np.cumsum(~hdr) - 1
+    dup, blocks = _duplicate_blocks(vals[ok], DUPLICATE_BLOCK_ROWS)
+    keep = np.zeros(n, bool)
+    keep[np.flatnonzero(ok)[~dup]] = True
+    hole = np.zeros(n, bool)
+    hole[np.flatnonzero(ok)[dup]] = True
+    brk = _carry_breaks(brk | ~ok, keep, hole)
     return _Table(
         header=header,
-        cols={c: arr[:, j] for j, c in enumerate(want)},
-        brk=np.array(brk, dtype=bool),
-        line_index=np.array(line_index, dtype=np.int64),
-        rows_read=len(rows) + malformed + repeated,
-        malformed=malformed,
-        repeated_headers=repeated,
+        cols={c: vals[keep, j] for j, c in enumerate(want)},
+        brk=brk[keep],
+        line_index=line_index[keep].astype(np.int64),
+        rows_read=n,
+        malformed=int(np.count_nonzero(malformed)),
+        repeated_headers=int(np.count_nonzero(hdr)),
+        duplicate_block_rows=int(np.count_nonzero(dup)),
+        duplicate_blocks=blocks,
     )
 
 
@@ -757,6 +979,8 @@ def _raw_from_table(tab: _Table, t: np.ndarray, channels: dict[str, np.ndarray],
         rows_read=tab.rows_read,
         malformed=tab.malformed,
         repeated_headers=tab.repeated_headers,
+        duplicate_block_rows=tab.duplicate_block_rows,
+        duplicate_blocks=tab.duplicate_blocks,
         **kw,
     )
 
@@ -847,7 +1071,7 @@ def _read_parquet_generic(path: Path, mapping: Mapping[str, str] | None, options
     try:
         table = pq.read_table(path)
     except Exception as err:
-        raise LogError(f"{path}: not a readable Parquet file ({err})") from None
+        raise LogError(f"{path}: not a readable Parquet file ({_one_line(err)})") from None
     missing = [c for c in use if c not in table.column_names]
     if missing:
         raise LogError(f"{path}: missing column(s) {missing}; has {table.column_names}")
@@ -856,11 +1080,21 @@ def _read_parquet_generic(path: Path, mapping: Mapping[str, str] | None, options
         try:
             cols[c] = np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=float)
         except (TypeError, ValueError):
-            raise LogError(f"{path}: column {c!r} is not numeric") from None
+            raise LogError(
+                f"{path}: column {c!r} is not numeric ({table.column(c).type}, "
+                f"{table.num_rows} rows)"
+            ) from None
     n = table.num_rows
+    dup, blocks = _duplicate_blocks(
+        np.column_stack([cols[c] for c in use]).reshape(n, len(use)), DUPLICATE_BLOCK_ROWS
+    )
+    keep = ~dup
+    brk = _carry_breaks(np.zeros(n, bool), keep, dup)[keep]
+    cols = {c: v[keep] for c, v in cols.items()}
     tab = _Table(
-        header=table.column_names, cols=cols, brk=np.zeros(n, bool),
-        line_index=np.arange(n), rows_read=n, malformed=0, repeated_headers=0,
+        header=table.column_names, cols=cols, brk=brk, line_index=np.flatnonzero(keep),
+        rows_read=n, malformed=0, repeated_headers=0,
+        duplicate_block_rows=int(np.count_nonzero(dup)), duplicate_blocks=blocks,
     )  # fmt: skip
     return _generic_raw(cols, tab, m, scale, tcol, tscale, rdt, units)
 
@@ -933,6 +1167,12 @@ def _read_warthog_paired(path: Path, mapping: Any, options: dict) -> _Raw:
             bad |= nf
     raw.remove(bad, kind="nonfinite", hole=True)
     ch, brk, n = raw.channels, raw.brk, len(raw.t)
+    if not n:
+        raise LogError(
+            f"{path}: no usable rows: {raw.rows_read} read, {raw.nonfinite_rows} with a "
+            f"non-finite value {dict(raw.nonfinite)}, {raw.duplicates} duplicates, "
+            f"{raw.malformed} malformed, {raw.duplicate_block_rows} in duplicated blocks"
+        )
     d = ch["_dt"]
     lo, hi = step * (1.0 - step_tol), step * (1.0 + step_tol)
     is_step = (d >= lo) & (d <= hi)
@@ -999,24 +1239,56 @@ def _consecutive_same(channels: Mapping[str, np.ndarray]) -> np.ndarray:
     return same
 
 
-def _stream(path: Path, vcol: str, wcol: str, tcol: str) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Read a (value, value, time) stream: sorted, finite, unique stamps -> t [N], V [N, 2]."""
+def _clock_periods(t: np.ndarray, reset: float) -> np.ndarray:
+    """Period id [N] of each sample of a stream in file order: a step back in time of more than
+    ``reset`` seconds (a clock reset, a restarted recording) starts the next period. Samples
+    with a non-finite stamp take the period of the sample before them."""
+    fin = np.flatnonzero(np.isfinite(t))
+    start = np.zeros(len(t), np.int64)
+    if len(fin) > 1:
+        start[fin[1:][np.diff(t[fin]) < -reset]] = 1
+    return np.cumsum(start)
+
+
+@dataclass
+class _Period:
+    """One clock period of a stream: stamps t [M] sorted and unique, values V [M, k]."""
+
+    t: np.ndarray
+    V: np.ndarray
+    first_row: int  # data row (file order) where the period starts
+
+
+def _stream(
+    path: Path, vcol: str, wcol: str, tcol: str, reset: float
+) -> tuple[list[_Period], dict]:
+    """Read a (value, value, time) stream, split into clock periods at backward time steps
+    longer than ``reset`` s; within a period, finite rows sorted by stamp (small out-of-order
+    arrivals), the last of equal stamps kept."""
     tab = _read_table(path, [vcol, wcol, tcol])
     t = tab.cols[tcol]
     V = np.column_stack([tab.cols[vcol], tab.cols[wcol]])
     ok = np.isfinite(t) & np.isfinite(V).all(1)
-    stats = {"rows_read": tab.rows_read, "malformed": tab.malformed, "nonfinite": int((~ok).sum())}
-    t, V = t[ok], V[ok]
-    order = np.argsort(t, kind="stable")
-    stats["reordered"] = int(np.count_nonzero(order != np.arange(len(t))))
-    t, V = t[order], V[order]
-    if len(t) > 1:
-        last = np.append(np.diff(t) != 0, True)  # keep the last of equal stamps
-        stats["same_stamp"] = int(np.count_nonzero(~last))
-        t, V = t[last], V[last]
-    if not len(t):
+    stats = {
+        "rows_read": tab.rows_read, "malformed": tab.malformed, "nonfinite": int((~ok).sum()),
+        "duplicate_block_rows": tab.duplicate_block_rows, "reordered": 0, "same_stamp": 0,
+    }  # fmt: skip
+    period = _clock_periods(np.where(ok, t, np.nan), reset)
+    periods = []
+    for p in range(int(period[-1]) + 1 if len(period) else 0):
+        rows = np.flatnonzero(ok & (period == p))
+        if not rows.size:
+            continue
+        tp, Vp = t[rows], V[rows]
+        order = np.argsort(tp, kind="stable")
+        stats["reordered"] += int(np.count_nonzero(order != np.arange(len(tp))))
+        tp, Vp = tp[order], Vp[order]
+        last = np.append(np.diff(tp) != 0, True)  # keep the last of equal stamps
+        stats["same_stamp"] += int(np.count_nonzero(~last))
+        periods.append(_Period(tp[last], Vp[last], int(tab.line_index[rows[0]])))
+    if not periods:
         raise LogError(f"{path}: no usable rows in stream ({stats})")
-    return t, V, stats
+    return periods, stats
 
 
 def _hold(ts: np.ndarray, V: np.ndarray, t: np.ndarray, timeout: float) -> tuple[np.ndarray, ...]:
@@ -1059,6 +1331,22 @@ def _companion(
     )
 
 
+def _mixed_rows(
+    t: np.ndarray, period: np.ndarray, cmd: Sequence[_Period], r: int, timeout: float
+) -> int:
+    """Odometry rows [of periods r and r+1] that one global sort of both periods' commands
+    would hold a command from the other period (what a clock reset would mix)."""
+    rows = np.flatnonzero((period == r) | (period == r + 1))
+    tc = np.concatenate([cmd[r].t, cmd[r + 1].t])
+    side = np.concatenate([np.zeros(len(cmd[r].t), int), np.ones(len(cmd[r + 1].t), int)])
+    order = np.argsort(tc, kind="stable")
+    tc, side = tc[order], side[order]
+    i = np.searchsorted(tc, t[rows], side="right") - 1
+    ok = (i >= 0) & np.isfinite(t[rows])
+    ok[ok] &= (t[rows][ok] - tc[i[ok]]) <= timeout
+    return int(np.count_nonzero(ok & (side[np.clip(i, 0, None)] != period[rows] - r)))
+
+
 def _read_warthog_streams(path: Path, mapping: Any, options: dict) -> _Raw:
     """TAMU Warthog separate streams: odometry ``v, w, t`` (20 Hz) and cmd_vel ``v_c, w_c, t_c``
     (~16 Hz), epoch seconds. ``path`` may be either file; the other is found by replacing
@@ -1067,10 +1355,20 @@ def _read_warthog_streams(path: Path, mapping: Any, options: dict) -> _Raw:
     force at each odometry sample). Odometry samples with no command yet, or whose command is
     older than ``cmd_timeout`` (0.5 s: cmd_vel normally arrives every ~60 ms), are removed
     (``dropouts["no_command"]``) and break the segment.
+
+    Clock resets: time stepping back by more than ``clock_reset`` (0.25 s, four command
+    periods; smaller backward steps in the command stream are out-of-order arrivals, re-sorted)
+    splits both streams into periods, and odometry of period k is paired only with commands of
+    period k, never with those of another period that happen to carry nearby stamps. Both
+    files must show the same number of resets (else a LogError naming both). Each reset is
+    counted in ``time_faults["clock_resets"]``, starts a new segment, and gets a note with its
+    rows and how many odometry rows a single sorted clock would have paired with a command from
+    the other period (their total in ``flags["clock_reset_rows"]``).
     """
-    _check_options("warthog-streams", options, ("cmd", "odom", "cmd_timeout"))
+    _check_options("warthog-streams", options, ("cmd", "odom", "cmd_timeout", "clock_reset"))
     timeout = _positive("warthog-streams", "cmd_timeout", options.get("cmd_timeout", 0.5))
-    header = _header_names(_first_line(path))
+    reset = _positive("warthog-streams", "clock_reset", options.get("clock_reset", 0.25))
+    header, _ = _csv_header(path)
     if "t_c" in header:
         cmd_path = path
         odom_path = _companion(
@@ -1086,17 +1384,50 @@ def _read_warthog_streams(path: Path, mapping: Any, options: dict) -> _Raw:
             path, "warthog-streams", options.get("cmd"), "cmd", [("odom", "cmd"), ("odom", "twist")]
         )
     tab = _read_table(odom_path, ["v", "w", "t"])
-    tc, C, cstats = _stream(cmd_path, "v_c", "w_c", "t_c")
+    cmd, cstats = _stream(cmd_path, "v_c", "w_c", "t_c", reset)
     raw = _raw_from_table(
         tab, tab.cols["t"], {"v": tab.cols["v"], "w": tab.cols["w"]},
         time_source=f"odometry stamps {odom_path.name} (epoch s)",
     )  # fmt: skip
-    held, valid = _hold(tc, C, raw.t, timeout)
+    period = _clock_periods(raw.t, reset)
+    n_odom = int(period[-1]) + 1
+    if n_odom != len(cmd):
+        at = [int(tab.line_index[i]) for i in np.flatnonzero(np.diff(period)) + 1]
+        raise LogError(
+            f"{odom_path}: {n_odom - 1} clock reset(s) (time back by more than {reset:g} s, at "
+            f"data rows {at}) but {cmd_path} has {len(cmd) - 1} (at data rows "
+            f"{[p.first_row for p in cmd[1:]]}): cannot tell which commands belong to which "
+            f"odometry; split the files at the resets or set clock_reset ({len(raw.t)} odometry "
+            f"rows, {cstats['rows_read']} command rows)"
+        )
+    held = np.full((len(raw.t), 2), np.nan)
+    valid = np.zeros(len(raw.t), bool)
+    for p, c in enumerate(cmd):  # commands are held only within their own clock period
+        rows = np.flatnonzero(period == p)
+        held[rows], valid[rows] = _hold(c.t, c.V, raw.t[rows], timeout)
     raw.channels["v_cmd"], raw.channels["w_cmd"] = held[:, 0], held[:, 1]
     raw.units.update(v_cmd="m/s", w_cmd="rad/s")
+    starts = np.flatnonzero(np.diff(period)) + 1
+    raw.brk[starts] = True
+    mixed_total = 0
+    for r, row in enumerate(starts):
+        mixed = _mixed_rows(raw.t, period, cmd, r, timeout)
+        mixed_total += mixed
+        prev = raw.t[:row][np.isfinite(raw.t[:row])]
+        before = float(prev[-1]) if prev.size else math.nan
+        raw.notes.append(
+            f"clock reset {r + 1}: odometry data row {int(tab.line_index[row])} "
+            f"(t {before:.3f} -> {raw.t[row]:.3f} s), command data row {cmd[r + 1].first_row}; "
+            f"{mixed} odometry rows would take a command from the other side of the reset "
+            "if the streams were sorted as one: each side is paired with its own commands"
+        )
+    if len(starts):
+        raw.time_faults["clock_resets"] += len(starts)
+        raw.flags["clock_reset_rows"] += mixed_total
     raw.remove(~valid & np.isfinite(raw.t), "no_command")
     raw.notes.append(
-        f"commands from {cmd_path.name}: {cstats}; zero-order hold, timeout {timeout} s"
+        f"commands from {cmd_path.name}: {cstats}; zero-order hold within each clock period, "
+        f"timeout {timeout} s"
     )
     raw.meta.update(odom_file=str(odom_path), cmd_file=str(cmd_path))
     return raw
@@ -1263,7 +1594,7 @@ def _read_drive_slip(path: Path, mapping: Any, options: dict) -> _Raw:
     r = _positive("drive-slip", "radius", options.get("radius", 0.3))
     b = _positive("drive-slip", "baseline", options.get("baseline", 1.08))
     dt = _positive("drive-slip", "dt", options.get("dt", 0.05))
-    header = _header_names(_first_line(path))
+    header, _ = _csv_header(path)
     vx = "icp_vel_x" if "icp_vel_x_0" in header else "icp_vx"
     wz = "icp_vel_yaw" if "icp_vel_yaw_0" in header else "icp_omega"
     steps = sorted(int(m.group(1)) for h in header if (m := re.fullmatch(r"cmd_left_(\d+)", h)))
@@ -1293,6 +1624,7 @@ def _read_drive_slip(path: Path, mapping: Any, options: dict) -> _Raw:
         t=t, channels=chans, units={k: units.get(k, _unit(k)) for k in chans},
         brk=brk.reshape(-1), rows_read=tab.rows_read * K - tab.repeated_headers * (K - 1),
         malformed=tab.malformed, repeated_headers=tab.repeated_headers,
+        duplicate_block_rows=tab.duplicate_block_rows * K, duplicate_blocks=tab.duplicate_blocks,
         time_source=f"synthetic: window x 10 s + step x {dt} s", synthetic_time=True,
         samples_per_line=K,
     )  # fmt: skip
@@ -1427,7 +1759,8 @@ def _read_bag(path: Path, mapping: Mapping[str, str] | None, options: dict) -> _
         reader = AnyReader(_bag_paths(path), default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as err:
-        raise LogError(f"{path}: not a readable ROS bag ({type(err).__name__}: {err})") from None
+        why = f"{type(err).__name__}: {_one_line(err)}"
+        raise LogError(f"{path}: not a readable ROS bag ({why})") from None
     try:
         conns = reader.connections
         kinds = {c.topic: c.msgtype.replace("/msg/", "/") for c in conns}
@@ -1469,7 +1802,8 @@ def _read_bag(path: Path, mapping: Mapping[str, str] | None, options: dict) -> _
     except LogError:
         raise
     except Exception as err:
-        raise LogError(f"{path}: failed reading bag ({type(err).__name__}: {err})") from None
+        why = f"{type(err).__name__}: {_one_line(err)}"
+        raise LogError(f"{path}: failed reading bag ({why})") from None
     finally:
         reader.close()
     clock = options.get("clock") or odom or next(iter(specs))
@@ -1553,20 +1887,44 @@ def read_parquet(path: str | Path) -> Log:
     try:
         table = pq.read_table(path)
     except Exception as err:
-        raise LogError(f"{path}: not a readable Parquet file ({err})") from None
+        raise LogError(f"{path}: not a readable Parquet file ({_one_line(err)})") from None
     md = table.schema.metadata or {}
     if _PARQUET_KEY not in md:
         raise LogError(
             f"{path}: Parquet file has no nnilqr metadata; read it with format='parquet'"
         )
-    info = json.loads(md[_PARQUET_KEY])
+    try:
+        info = json.loads(md[_PARQUET_KEY])
+        names = [str(c) for c in info["channels"]]
+        units, source, meta = dict(info["units"]), str(info["source"]), dict(info["meta"])
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
+        why = f"{type(err).__name__}: {_one_line(err)}"
+        raise LogError(f"{path}: garbled nnilqr metadata ({why})") from None
+    missing = [c for c in ("t", "segment", *names) if c not in table.column_names]
+    if missing:
+        raise LogError(
+            f"{path}: missing column(s) {missing} that its nnilqr metadata lists; has "
+            f"{table.column_names} ({table.num_rows} rows)"
+        )
+    cols = {}
+    for c in ("t", "segment", *names):
+        try:
+            cols[c] = np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=float)
+        except (TypeError, ValueError):
+            raise LogError(
+                f"{path}: column {c!r} is not numeric ({table.column(c).type}, "
+                f"{table.num_rows} rows)"
+            ) from None
+    seg = cols["segment"]
+    if not np.all(np.isfinite(seg) & (seg == np.round(seg))):
+        raise LogError(f"{path}: column 'segment' holds non-integer ids ({table.num_rows} rows)")
     return Log(
-        t=table.column("t").to_numpy(),
-        channels={k: table.column(k).to_numpy() for k in info["channels"]},
-        units=info["units"],
-        segment=table.column("segment").to_numpy(),
-        source=info["source"],
-        meta=info["meta"],
+        t=cols["t"],
+        channels={k: cols[k] for k in names},
+        units=units,
+        segment=seg.astype(np.int64),
+        source=source,
+        meta=meta,
     )
 
 
@@ -1645,10 +2003,10 @@ def detect_format(path: str | Path) -> str:
         try:
             md = pq.read_schema(path).metadata or {}
         except Exception as err:
-            raise LogError(f"{path}: unreadable Parquet file ({err})") from None
+            raise LogError(f"{path}: unreadable Parquet file ({_one_line(err)})") from None
         return "nnilqr-parquet" if _PARQUET_KEY in md else "parquet"
-    line = _first_line(path)
-    h = set(_header_names(line))
+    names, hashed = _csv_header(path)
+    h = set(names)
     if {"v_c", "w_c", "v", "w", "v_out", "w_out", "dt"} <= h:
         return "warthog-paired"
     if h in ({"v", "w", "t"}, {"v_c", "w_c", "t_c"}):
@@ -1663,7 +2021,7 @@ def detect_format(path: str | Path) -> str:
         return "drive-slip"
     if {"ros_time", "cmd_vel_x", "cmd_vel_omega"} <= h:
         return "drive-raw"
-    if line.lstrip().startswith("#") and {"time(s)", "vx(m/s)", "omega(rad/s)"} <= h:
+    if hashed and {"time(s)", "vx(m/s)", "omega(rad/s)"} <= h:
         return "iac"
     shown = sorted(h)[:12]
     raise LogError(
@@ -1823,6 +2181,10 @@ class Dataset:
         state_names: n names; control_names: m names.
         dt: step, seconds. source: file(s) the pairs came from.
         units: channel -> unit for every state and control.
+        session: [K] int session id of each pair (a driving session, one per log file by
+            default; empty means all 0), an index into ``sessions``.
+        sessions: the session labels (at least ``max(session) + 1`` of them; default
+            ``(source,)``).
     """
 
     x: np.ndarray
@@ -1835,11 +2197,23 @@ class Dataset:
     dt: float
     source: str = ""
     units: Mapping[str, str] = field(default_factory=dict)
+    session: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sessions: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         x, u, xn = _readonly(self.x), _readonly(self.u), _readonly(self.x_next)
         seg, t = _readonly(self.segment, np.int64), _readonly(self.t)
         K = x.shape[0]
+        ses = np.asarray(self.session, np.int64)
+        if ses.size == 0:
+            ses = np.zeros(K, np.int64)
+        if ses.shape != (K,) or (K and ses.min() < 0):
+            raise ValueError(f"Dataset: session {ses.shape} must be [{K}] ids >= 0")
+        labels = tuple(self.sessions) or (self.source,)
+        if K and int(ses.max()) >= len(labels):
+            raise ValueError(f"Dataset: session ids up to {int(ses.max())}, {len(labels)} labels")
+        object.__setattr__(self, "session", _readonly(ses, np.int64))
+        object.__setattr__(self, "sessions", tuple(str(v) for v in labels))
         n, m = len(self.state_names), len(self.control_names)
         if x.shape != (K, n) or xn.shape != (K, n) or u.shape != (K, m):
             raise ValueError(
@@ -1874,8 +2248,14 @@ class Dataset:
         """The pairs at ``idx`` [K'] (bool mask or indices, kept in order)."""
         return dataclasses.replace(
             self, x=self.x[idx], u=self.u[idx], x_next=self.x_next[idx],
-            segment=self.segment[idx], t=self.t[idx],
+            segment=self.segment[idx], t=self.t[idx], session=self.session[idx],
         )  # fmt: skip
+
+    def session_of(self, label: str) -> np.ndarray:
+        """``[K]`` True for the pairs of the session labelled ``label``."""
+        if label not in self.sessions:
+            raise LogError(f"no session {label!r}; the dataset has {list(self.sessions)}")
+        return self.session == self.sessions.index(label)
 
     @staticmethod
     def concatenate(parts: Sequence[Dataset]) -> Dataset:
@@ -1893,15 +2273,24 @@ class Dataset:
                     f"{p0.control_names} {p0.dt}"
                 )
         segs, off = [], 0
+        labels: list[str] = []
+        sess = []
         for p in parts:
             segs.append(p.segment + off)
             off += int(p.segment.max()) + 1 if len(p) else 0
+            ids = []
+            for lab in p.sessions:
+                if lab not in labels:
+                    labels.append(lab)
+                ids.append(labels.index(lab))
+            sess.append(np.asarray(ids, np.int64)[p.session])
         return Dataset(
             x=np.concatenate([p.x for p in parts]), u=np.concatenate([p.u for p in parts]),
             x_next=np.concatenate([p.x_next for p in parts]), segment=np.concatenate(segs),
             t=np.concatenate([p.t for p in parts]), state_names=p0.state_names,
             control_names=p0.control_names, dt=p0.dt,
             source=";".join(p.source for p in parts), units=dict(p0.units),
+            session=np.concatenate(sess), sessions=tuple(labels),
         )  # fmt: skip
 
 
@@ -1918,12 +2307,6 @@ class DatasetSpec:
             raise ValueError("DatasetSpec: state_names and control_names must be non-empty")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"DatasetSpec: dt must be positive, got {self.dt}")
-
-
-#: The paper's Warthog model: x = (v, w), u = (v_cmd, w_cmd), 20 Hz.
-WARTHOG = DatasetSpec(("v", "w"), ("v_cmd", "w_cmd"), 0.05)
-#: The paper's GEM model: x = (v, steer_rate), u = (throttle, brake, steer_rate_cmd), 30 Hz.
-GEM = DatasetSpec(("v", "steer_rate"), ("throttle", "brake", "steer_rate_cmd"), 1.0 / 30.0)
 
 
 def to_dataset(
@@ -1982,31 +2365,45 @@ def to_dataset(
 def load_dataset(
     paths: str | Path | Sequence[str | Path],
     format: str = "auto",
-    state_names: Sequence[str] = WARTHOG.state_names,
-    control_names: Sequence[str] = WARTHOG.control_names,
-    dt: float = WARTHOG.dt,
+    state_names: Sequence[str] | None = None,
+    control_names: Sequence[str] | None = None,
+    dt: float | None = None,
     *,
     mapping: Mapping[str, str] | None = None,
     progress: bool = False,
+    labels: Sequence[str] | None = None,
     **options: Any,
 ) -> tuple[Dataset, list[CleaningReport]]:
     """Read, clean, resample to ``dt`` and pair several files into one :class:`Dataset`.
 
     Args:
         paths: one path or several (all in ``format``; ``"auto"`` detects each).
-        state_names, control_names, dt: see :data:`WARTHOG`, :data:`GEM`.
+        state_names, control_names, dt: the model's channels and step (a vehicle's
+            ``VehicleDef.dataset_spec``).
         mapping, **options: passed to :func:`read_log` (cleaning options included).
         progress: show a rich progress bar over the files.
+        labels: one session label per path (files with the same label form one session);
+            default: each file's name without its suffix.
 
     Returns:
         (dataset, reports): pairs from all files (segments renumbered, ``source`` lists the
-        files) and one :class:`CleaningReport` per file with ``resampled`` filled in.
+        files, ``session``/``sessions`` the labels) and one :class:`CleaningReport` per file
+        with ``resampled`` filled in.
     """
+    if state_names is None or control_names is None or dt is None:
+        raise LogError(
+            "load_dataset: give state_names, control_names and dt (a vehicle's dataset_spec)"
+        )
     if isinstance(paths, (str, Path)):
         paths = [paths]
     paths = list(paths)
     if not paths:
         raise LogError("load_dataset: no paths given")
+    if labels is None:
+        labels = [Path(p).stem for p in paths]
+    labels = [str(v) for v in labels]
+    if len(labels) != len(paths):
+        raise LogError(f"load_dataset: {len(labels)} labels for {len(paths)} paths")
     parts, reports = [], []
     it: Any = paths
     prog = None
@@ -2022,7 +2419,7 @@ def load_dataset(
             sel = list(dict.fromkeys((*state_names, *control_names)))
             u = resample(log.select(sel), dt)
             ds = to_dataset(u, state_names, control_names)
-            parts.append(ds)
+            parts.append(dataclasses.replace(ds, sessions=(labels[len(parts)],)))
             info = u.meta["resample"]
             reports.append(
                 dataclasses.replace(
