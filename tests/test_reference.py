@@ -12,10 +12,13 @@ from hypothesis import strategies as st
 from scipy.integrate import cumulative_trapezoid
 
 from nnilqr.reference import (
+    CleanOptions,
     FitOptions,
     LocalFrame,
     PathError,
     Reference,
+    clean_path,
+    progress_window,
     wrap_angle,
 )
 
@@ -624,3 +627,101 @@ def test_real_gem_gps_path(real_data) -> None:
     la, lo = ref.to_latlon(ref.x[[0, -1]], ref.y[[0, -1]])
     assert abs(la[0] - lat[0]) * 111_000 < 1.0 and abs(la[1] - lat[-1]) * 111_000 < 1.0
     assert abs(lo[0] - lon[0]) * 96_000 < 1.0 and abs(lo[1] - lon[-1]) * 96_000 < 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# recorded paths: cleaning, cusps, self-crossings, bounded projection
+
+
+def _trochoid_loops() -> Reference:
+    """A path with two small loops, each crossing itself (~9 m of path per loop)."""
+    t = np.linspace(-np.pi, 3 * np.pi, 400)
+    x, y = 2.0 * t - 3.2 * np.sin(t), -3.2 * np.cos(t)
+    return Reference.from_xy(x, y, np.ones_like(x))
+
+
+def test_clean_path_merges_stops_and_drops_duplicates() -> None:
+    x = np.r_[np.arange(0.0, 10.0, 0.5), 10.0 + 0.3 * np.cos(np.arange(8)), 10.5, 11.0, 11.0]
+    y = np.r_[np.zeros(20), 0.3 * np.sin(np.arange(8)), 0.0, 0.0, 0.0]
+    v = np.r_[np.ones(20), np.full(8, 0.02), 1.0, 1.0, 1.0]
+    cleaned = clean_path(x, y, v)
+    rep = cleaned.report
+    assert rep.n_input == 31
+    assert rep.stops.tolist() == [[20, 27]] and rep.n_jitter_merged == 7
+    assert rep.duplicate_rows.tolist() == [30] and rep.n_duplicates == 1
+    assert rep.n_kept == 31 - 7 - 1 == len(cleaned.x)
+    i = int(np.flatnonzero(cleaned.rows == 20)[0])  # the stop: one point at its centroid
+    assert cleaned.x[i] == pytest.approx(np.mean(x[20:28])) and cleaned.direction[i] == 0
+    assert "7 stationary rows merged into 1 stops (rows 20-27)" in rep.summary()
+    assert "1 duplicate points dropped" in rep.summary()
+    assert len(rep.segments) == 1 and rep.cusp_rows.size == 0 and not rep.crossings
+
+
+def test_clean_path_splits_a_reversal_into_directed_segments() -> None:
+    # forward 10 m east, back 4 m (negative speed), then forward north-west
+    fwd = np.arange(0.0, 10.01, 0.5)
+    back = 10.0 - np.arange(0.5, 4.01, 0.5)
+    x = np.r_[fwd, back, np.full(10, 6.0) - 0.3 * np.arange(1, 11)]
+    y = np.r_[np.zeros(fwd.size + back.size), 0.5 * np.arange(1, 11)]
+    v = np.r_[np.ones(fwd.size), -np.ones(back.size), np.ones(10)]
+    rep = clean_path(x, y, v).report
+    assert rep.n_reverse_rows == back.size
+    # the turn back (a heading flip) and the end of the reversal (the speed's sign)
+    assert rep.cusp_rows.tolist() == [20, 28] and rep.cusp_s[0] == pytest.approx(10.0)
+    dirs = [g.direction for g in rep.segments]
+    assert dirs == [1, -1, 1]
+    assert rep.segments[0].s_end == pytest.approx(10.0) and rep.segments[1].length == 4.0
+    with pytest.raises(PathError, match=r"s = 10\.00 m \(row 20\)"):
+        clean_path(x, y, v, options=CleanOptions(reversals="error"))
+    with pytest.raises(PathError, match="reversals"):
+        CleanOptions(reversals="drop")
+
+
+def test_clean_path_finds_self_crossings() -> None:
+    ref = _trochoid_loops()
+    t = ref.table(0.5)
+    rep = clean_path(t.x, t.y, t.speed).report
+    assert len(rep.crossings) >= 2 and rep.cusp_rows.size == 0
+    assert all(c.distance < 2.0 for c in rep.crossings)
+    # the branches meeting at a crossing lie a loop (~9-10 m) apart along the path
+    assert 8.0 < rep.min_crossing_gap < 12.0
+    assert "self-crossings" in rep.summary()
+
+
+def test_bounded_projection_stays_on_its_branch_through_a_loop() -> None:
+    ref = _trochoid_loops()
+    s = np.arange(0.5, ref.length - 0.5, 0.05)  # 1 m/s at 20 Hz
+    r = ref.sample(s)
+    off = 0.5  # half a metre left of the path: inside a loop the other branch is nearer
+    px, py = r.x - off * np.sin(r.heading), r.y + off * np.cos(r.heading)
+    wide = ref.project_many(px, py, r.heading, s0=s[0], window=10.0)
+    assert np.max(np.abs(wide.s - s)) > 5.0  # a 10 m search jumps to the other branch
+    w = progress_window(10.0, 1.0, 0.05)
+    assert w == pytest.approx(1.1)
+    p = ref.project_many(px, py, r.heading, s0=s[0], window=w)
+    assert np.max(np.abs(p.s - s)) < 1e-4
+    assert np.max(np.abs(p.heading_error)) < 1e-4
+    assert progress_window(10.0, 50.0, 1.0) == 10.0  # never wider than the window given
+    assert progress_window(10.0, math.nan, 0.05) == 10.0
+    assert progress_window(10.0, 0.0, 0.05) == 1.0  # turning on the spot: the slack only
+
+
+def test_real_paths_cleaned(real_data) -> None:
+    rellis = real_data / "warthog_rellis"
+    df = pd.read_csv(rellis / "env_ranger__real_waypoints.csv", header=None)
+    rep = clean_path(df[0], df[1], df[3]).report
+    assert rep.n_input == 2135
+    # turning on the spot at s ~ 643 m: one stop (plus its tail), then a cusp
+    assert rep.stops[0].tolist() == [1084, 1102] and rep.n_jitter_merged == 23
+    assert rep.cusp_rows.tolist() == [1109, 1671, 1842, 1984, 1988]
+    assert rep.cusp_s[0] == pytest.approx(643.0, abs=1.0)
+    assert [g.direction for g in rep.segments] == [1, 1, 1, 1, -1, 1]
+    assert rep.segments[0].length == pytest.approx(643.0, abs=1.0)
+    assert rep.n_reverse_rows == 4 and len(rep.crossings) > 100  # overlapping laps
+    # the hangar path: its th is ~pi off the travel direction, its speeds positive: forward
+    df = pd.read_csv(rellis / "warthog_real__new_hanger_waypoints.csv")
+    cleaned = clean_path(df.x, df.y, df.v)
+    rep = cleaned.report
+    assert rep.stops.tolist() == [[0, 4], [136, 137]]
+    k = cleaned.longest()
+    assert rep.segments[k].direction == 1 and 72.0 < rep.segments[k].length < 76.0

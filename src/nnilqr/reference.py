@@ -84,6 +84,7 @@ This module is a foundation: it imports nothing from nnilqr.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -97,14 +98,21 @@ from scipy.optimize import brentq, elementwise
 from scipy.spatial import cKDTree
 
 __all__ = [
+    "CleanOptions",
+    "CleanedPath",
     "CleaningReport",
     "FitOptions",
     "LocalFrame",
     "PathError",
+    "PathReport",
+    "PathSegment",
     "Projection",
     "RefSample",
     "Reference",
     "ReferenceTable",
+    "SelfCrossing",
+    "clean_path",
+    "progress_window",
     "wrap_angle",
 ]
 
@@ -378,6 +386,441 @@ def _check_inputs(arrays: dict[str, np.ndarray]) -> int:
     for k, v in arrays.items():
         _check_finite(k, v)
     return next(iter(lengths.values()))
+
+
+# ----------------------------------------------------------------------------------------------
+# recorded paths: cleaning, cusps, self-crossings
+
+
+@dataclass(frozen=True)
+class CleanOptions:
+    """How :func:`clean_path` reads a recorded path (each default with its reason).
+
+    Attributes:
+        stationary_speed: |v| below this [m/s] is barely moving: such rows carry no direction
+            and consecutive ones within ``jitter_radius`` are one stop. Default 0.3 (a Warthog
+            or GEM creeping slower than that is standing still or turning on the spot).
+        jitter_radius: radius [m] of a stop: consecutive slow rows within it of the stop's
+            first row are merged into one point at their centroid. Default 2.0 (a GNSS
+            antenna a metre off the axle of a robot spinning on the spot, plus the receiver's
+            wander).
+        duplicate_distance: consecutive points closer than this [m] are one; the later ones
+            are dropped and their speeds averaged into the first. Default 0.01.
+        cusp_angle: a turn between consecutive chords above this [rad] is a cusp (the path
+            turns back on itself). Default 150 deg (sharp corners of 120-150 deg, driven at
+            walking pace, are kept as corners).
+        crossing_distance: two stretches of path closer than this [m], at least
+            ``crossing_gap`` apart along the path, are a self-crossing. Default 2.0.
+        crossing_gap: arc-length separation [m] below which near points are neighbours, not a
+            crossing; None: ``4 * crossing_distance``. Default None.
+        reversals: ``"split"`` (default): cusps split the path into segments with a
+            direction; ``"error"``: a cusp raises :class:`PathError` naming its arc length.
+    """
+
+    stationary_speed: float = 0.3
+    jitter_radius: float = 2.0
+    duplicate_distance: float = 0.01
+    cusp_angle: float = math.radians(150.0)
+    crossing_distance: float = 2.0
+    crossing_gap: float | None = None
+    reversals: str = "split"
+
+    def __post_init__(self) -> None:
+        for name in ("stationary_speed", "jitter_radius", "duplicate_distance"):
+            val = getattr(self, name)
+            if not (math.isfinite(val) and val >= 0):
+                raise PathError(f"CleanOptions.{name} must be finite and >= 0, got {val!r}")
+        if not (math.isfinite(self.cusp_angle) and 0 < self.cusp_angle <= math.pi):
+            raise PathError(
+                f"CleanOptions.cusp_angle must be in (0, pi] rad, got {self.cusp_angle!r}"
+            )
+        if not (math.isfinite(self.crossing_distance) and self.crossing_distance > 0):
+            raise PathError(
+                f"CleanOptions.crossing_distance must be finite and > 0 m, got "
+                f"{self.crossing_distance!r}"
+            )
+        if self.crossing_gap is not None and not (
+            math.isfinite(self.crossing_gap) and self.crossing_gap > 0
+        ):
+            raise PathError(f"CleanOptions.crossing_gap must be > 0 m, got {self.crossing_gap!r}")
+        if self.reversals not in ("split", "error"):
+            raise PathError(
+                f"CleanOptions.reversals must be 'split' or 'error', got {self.reversals!r}"
+            )
+
+    @property
+    def gap(self) -> float:
+        """The arc-length separation [m] that makes near points a crossing."""
+        return 4.0 * self.crossing_distance if self.crossing_gap is None else self.crossing_gap
+
+
+@dataclass(frozen=True)
+class PathSegment:
+    """A stretch of a cleaned path driven in one direction, between cusps.
+
+    Attributes:
+        start, stop: indices into the cleaned arrays, ``start`` inclusive, ``stop`` exclusive
+            (neighbouring segments share their cusp point).
+        first_row, last_row: input rows of its first and last points.
+        direction: +1 driven forward along the point order, -1 backward (negative speeds).
+        s_start, s_end: chord arc length [m] of its ends along the cleaned path.
+    """
+
+    start: int
+    stop: int
+    first_row: int
+    last_row: int
+    direction: int
+    s_start: float
+    s_end: float
+
+    @property
+    def length(self) -> float:
+        """Chord length of the segment [m]."""
+        return self.s_end - self.s_start
+
+
+@dataclass(frozen=True)
+class SelfCrossing:
+    """Two stretches of a path closer than ``CleanOptions.crossing_distance``.
+
+    Attributes:
+        s_a, s_b: chord arc lengths [m] of the closest pair of points, s_a < s_b.
+        row_a, row_b: the input rows nearest to them.
+        distance: their distance [m].
+    """
+
+    s_a: float
+    s_b: float
+    row_a: int
+    row_b: int
+    distance: float
+
+    @property
+    def gap(self) -> float:
+        """Arc length between the two stretches [m]: a projection searching wider can jump."""
+        return self.s_b - self.s_a
+
+
+@dataclass(frozen=True, eq=False)
+class PathReport:
+    """What :func:`clean_path` merged, dropped and found; ``summary()`` gives one line.
+
+    Arc lengths are chord lengths along the cleaned points from the first one [m].
+
+    Attributes:
+        n_input: rows given.
+        n_kept: points after cleaning.
+        n_jitter_merged: slow rows merged into stops (a stop of k rows counts k - 1).
+        stops: [n_stops, 2] first and last input row of each merged stop.
+        n_duplicates: points dropped as (near) duplicates of the previous one.
+        duplicate_rows: [n_duplicates] their input rows.
+        n_reverse_rows: rows with v <= -stationary_speed (driven backwards).
+        cusp_rows: [n_cusps] input rows where the path turns back (heading flip above
+            ``cusp_angle`` or a change of the speed's sign); cusp_s: [n_cusps] their arc lengths.
+        segments: the stretches between cusps, each with its direction.
+        crossings: where the path passes within ``crossing_distance`` of itself.
+        length: chord length of the cleaned path [m].
+    """
+
+    n_input: int
+    n_kept: int
+    n_jitter_merged: int
+    stops: np.ndarray
+    n_duplicates: int
+    duplicate_rows: np.ndarray
+    n_reverse_rows: int
+    cusp_rows: np.ndarray
+    cusp_s: np.ndarray
+    segments: tuple[PathSegment, ...]
+    crossings: tuple[SelfCrossing, ...]
+    length: float
+
+    @property
+    def min_crossing_gap(self) -> float:
+        """Smallest arc length between two stretches that nearly touch [m] (inf: none)."""
+        return min((c.gap for c in self.crossings), default=math.inf)
+
+    def summary(self) -> str:
+        """One line: rows in and kept, what was merged or dropped, cusps, segments, crossings."""
+        parts = [f"{self.n_input} rows, {self.n_kept} kept"]
+        if self.n_jitter_merged:
+            parts.append(
+                f"{self.n_jitter_merged} stationary rows merged into {len(self.stops)} stops "
+                f"(rows {_ranges(self.stops)})"
+            )
+        if self.n_duplicates:
+            parts.append(f"{self.n_duplicates} duplicate points dropped")
+        if self.n_reverse_rows:
+            parts.append(f"{self.n_reverse_rows} rows driven in reverse")
+        if self.cusp_rows.size:
+            at = ", ".join(
+                f"s = {s:.1f} m (row {r})"
+                for r, s in zip(self.cusp_rows[:6], self.cusp_s[:6], strict=True)
+            )
+            more = ", ..." if self.cusp_rows.size > 6 else ""
+            parts.append(f"{self.cusp_rows.size} cusps at {at}{more}")
+            segs = ", ".join(
+                f"{seg.s_start:.1f}-{seg.s_end:.1f} m {'fwd' if seg.direction > 0 else 'rev'}"
+                for seg in self.segments[:6]
+            )
+            more = ", ..." if len(self.segments) > 6 else ""
+            parts.append(f"{len(self.segments)} segments ({segs}{more})")
+        if self.crossings:
+            parts.append(
+                f"{len(self.crossings)} self-crossings within the crossing distance (closest "
+                f"branches {self.min_crossing_gap:.1f} m apart along the path)"
+            )
+        parts.append(f"length {self.length:.1f} m")
+        return "; ".join(parts)
+
+
+@dataclass(frozen=True, eq=False)
+class CleanedPath:
+    """A recorded path after :func:`clean_path`.
+
+    Attributes:
+        x, y: [n] positions [m] (merged stops at their centroid).
+        v: [n] speed magnitudes [m/s], >= 0 (the sign is in ``direction``).
+        direction: [n] +1 forward, -1 backward, 0 standing (a stop).
+        rows: [n] input row of each point (a stop: its first row).
+        s: [n] chord arc length from the first point [m].
+        report: counts and places of what was merged, dropped and found.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    v: np.ndarray
+    direction: np.ndarray
+    rows: np.ndarray
+    s: np.ndarray
+    report: PathReport
+
+    def segment(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions x, y [n_k] (m) and speeds v [n_k] (m/s, >= 0) of segment k."""
+        seg = self.report.segments[k]
+        sl = slice(seg.start, seg.stop)
+        return self.x[sl], self.y[sl], self.v[sl]
+
+    def longest(self, direction: int | None = 1) -> int:
+        """Index of the longest segment (of the given direction; None: any direction)."""
+        segs = self.report.segments
+        cand = [i for i, g in enumerate(segs) if direction is None or g.direction == direction]
+        if not cand:
+            raise PathError(f"the path has no segment of direction {direction}")
+        return max(cand, key=lambda i: segs[i].length)
+
+
+def _ranges(stops: np.ndarray) -> str:
+    """``"a-b, c-d, ..."`` for the first few [k, 2] row ranges."""
+    out = ", ".join(f"{a}-{b}" for a, b in stops[:5])
+    return out + (", ..." if len(stops) > 5 else "")
+
+
+def _merge_stops(
+    x: np.ndarray, y: np.ndarray, v: np.ndarray, slow: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Group rows: consecutive slow rows within radius of the group's first row are one.
+
+    Returns the group index of each row [M] and the [n_stops, 2] first/last rows of the
+    groups of two or more rows.
+    """
+    m = len(x)
+    group = np.empty(m, dtype=int)
+    stops = []
+    g, i = -1, 0
+    while i < m:
+        g += 1
+        j = i + 1
+        if slow[i]:
+            while j < m and slow[j] and math.hypot(x[j] - x[i], y[j] - y[i]) <= radius:
+                j += 1
+            if j - i > 1:
+                stops.append((i, j - 1))
+        group[i:j] = g
+        i = j
+    return group, np.asarray(stops, dtype=int).reshape(-1, 2)
+
+
+def _crossings(
+    x: np.ndarray, y: np.ndarray, s: np.ndarray, rows: np.ndarray, opts: CleanOptions
+) -> tuple[SelfCrossing, ...]:
+    """Self-crossings of the polyline x, y [n] with arc lengths s [n] (resampled finely)."""
+    r, gap = opts.crossing_distance, opts.gap
+    if s[-1] <= gap:
+        return ()
+    step = r / 4.0
+    sf = np.linspace(0.0, s[-1], max(math.ceil(s[-1] / step), 1) + 1)
+    xf, yf = np.interp(sf, s, x), np.interp(sf, s, y)
+    pairs = cKDTree(np.column_stack([xf, yf])).query_pairs(r, output_type="ndarray")
+    if pairs.size == 0:
+        return ()
+    pairs = np.sort(pairs, axis=1)
+    pairs = pairs[sf[pairs[:, 1]] - sf[pairs[:, 0]] > gap]
+    if pairs.size == 0:
+        return ()
+    dist = np.hypot(xf[pairs[:, 0]] - xf[pairs[:, 1]], yf[pairs[:, 0]] - yf[pairs[:, 1]])
+    # one crossing per cluster of pairs (both ends within 2 gap of the cluster's first pair)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    pairs, dist = pairs[order], dist[order]
+    out: list[SelfCrossing] = []
+    used = np.zeros(len(pairs), dtype=bool)
+    for i in range(len(pairs)):
+        if used[i]:
+            continue
+        a0, b0 = sf[pairs[i, 0]], sf[pairs[i, 1]]
+        member = (
+            ~used
+            & (np.abs(sf[pairs[:, 0]] - a0) <= 2 * gap)
+            & (np.abs(sf[pairs[:, 1]] - b0) <= 2 * gap)
+        )
+        used |= member
+        k = np.flatnonzero(member)[np.argmin(dist[member])]
+        sa, sb = float(sf[pairs[k, 0]]), float(sf[pairs[k, 1]])
+        ia = int(np.clip(np.searchsorted(s, sa), 0, len(s) - 1))
+        ib = int(np.clip(np.searchsorted(s, sb), 0, len(s) - 1))
+        out.append(SelfCrossing(sa, sb, int(rows[ia]), int(rows[ib]), float(dist[k])))
+    return tuple(out)
+
+
+def clean_path(
+    x: np.ndarray,
+    y: np.ndarray,
+    v: np.ndarray,
+    *,
+    options: CleanOptions | None = None,
+) -> CleanedPath:
+    """Clean a recorded path: positions x, y [M] (m, a metric frame) and speeds v [M] (m/s).
+
+    1. Stops: consecutive rows with |v| < ``stationary_speed`` within ``jitter_radius`` of the
+       stop's first row become one point at their centroid (speed: their mean |v|).
+    2. Duplicates: points within ``duplicate_distance`` of the previous kept point are dropped,
+       their speeds averaged into it.
+    3. Direction: from the point order and the speed's sign (+1 for v >= stationary_speed, -1
+       for v <= -stationary_speed, 0 at stops), never from a logged heading (a flipped
+       ``th`` column is common). Cusps: a turn between consecutive chords above
+       ``cusp_angle``, or a change of the moving direction. ``reversals="split"`` splits the
+       path there into :class:`PathSegment` s; ``"error"`` raises naming the arc length.
+    4. Self-crossings: stretches within ``crossing_distance`` of each other, at least
+       ``crossing_gap`` apart along the path (reported only; a projection must not jump
+       between them).
+
+    Nothing is removed silently: :class:`PathReport` counts and places every merged and
+    dropped row.
+
+    Raises:
+        PathError: unequal or non-finite arrays, fewer than 2 distinct points, or a cusp with
+            ``reversals="error"``.
+    """
+    opts = options if options is not None else CleanOptions()
+    px, py, pv = _as_1d("x", x), _as_1d("y", y), _as_1d("v", v)
+    m_in = _check_inputs({"x": px, "y": py, "v": pv})
+    if m_in < 2:
+        raise PathError(f"clean_path: need at least 2 rows, got {m_in}")
+    slow = np.abs(pv) < opts.stationary_speed
+    group, stops = _merge_stops(px, py, pv, slow, opts.jitter_radius)
+    counts = np.bincount(group)
+    gx, gy = np.bincount(group, px) / counts, np.bincount(group, py) / counts
+    gv = np.bincount(group, np.abs(pv)) / counts
+    first = np.r_[True, np.diff(group) > 0]
+    grows = np.flatnonzero(first)
+    gdir = np.where(pv[first] >= opts.stationary_speed, 1, 0)
+    gdir = np.where(pv[first] <= -opts.stationary_speed, -1, gdir)
+    gdir[counts > 1] = 0  # a merged stop carries no direction
+    # (near) duplicates of the previous kept point
+    keep = np.ones(len(gx), dtype=bool)
+    last = 0
+    for i in range(1, len(gx)):
+        if math.hypot(gx[i] - gx[last], gy[i] - gy[last]) <= opts.duplicate_distance:
+            keep[i] = False
+        else:
+            last = i
+    owner = np.cumsum(keep) - 1  # the kept point each group was merged into
+    n_owner = np.bincount(owner)
+    ox, oy = gx[keep], gy[keep]
+    ov = np.bincount(owner, gv) / n_owner
+    odir = gdir[keep]
+    orows = grows[keep]
+    dup_groups = np.flatnonzero(~keep)
+    duplicate_rows = grows[dup_groups]
+    n = len(ox)
+    if n < 2:
+        raise PathError(
+            f"clean_path: the {m_in} rows hold fewer than 2 distinct points (all within "
+            f"{opts.duplicate_distance} m or one stop)"
+        )
+    chord = np.hypot(np.diff(ox), np.diff(oy))
+    s = np.r_[0.0, np.cumsum(chord)]
+    # cusps: heading flips between consecutive chords, changes of the moving direction
+    hd = np.arctan2(np.diff(oy), np.diff(ox))
+    turn = np.abs(wrap_angle(np.diff(hd))) if n > 2 else np.zeros(0)
+    cusp = set((np.flatnonzero(turn > opts.cusp_angle) + 1).tolist())
+    moving = np.flatnonzero(odir != 0)
+    for j, k in itertools.pairwise(moving):
+        if odir[j] != odir[k]:
+            cusp.add(int(k - 1) if k - 1 > 0 else int(k))
+    cusp_idx = np.asarray(sorted(c for c in cusp if 0 < c < n - 1), dtype=int)
+    if cusp_idx.size and opts.reversals == "error":
+        at = ", ".join(f"s = {s[c]:.2f} m (row {orows[c]})" for c in cusp_idx[:5])
+        raise PathError(
+            f"the path turns back on itself ({cusp_idx.size} cusp(s): {at}); a reference is "
+            "driven one way: split it (CleanOptions(reversals='split')) and follow one segment"
+        )
+    bounds = np.r_[0, cusp_idx, n - 1]
+    segments = []
+    for a, b in itertools.pairwise(bounds):
+        d = odir[a : b + 1]
+        fwd, rev = int(np.sum(d > 0)), int(np.sum(d < 0))
+        segments.append(
+            PathSegment(
+                start=int(a),
+                stop=int(b) + 1,
+                first_row=int(orows[a]),
+                last_row=int(orows[b]),
+                direction=-1 if rev > fwd else 1,
+                s_start=float(s[a]),
+                s_end=float(s[b]),
+            )
+        )
+    report = PathReport(
+        n_input=m_in,
+        n_kept=n,
+        n_jitter_merged=int(np.sum(counts - 1)),
+        stops=stops,
+        n_duplicates=int(dup_groups.size),
+        duplicate_rows=duplicate_rows,
+        n_reverse_rows=int(np.sum(pv <= -opts.stationary_speed)),
+        cusp_rows=orows[cusp_idx],
+        cusp_s=s[cusp_idx],
+        segments=tuple(segments),
+        crossings=_crossings(ox, oy, s, orows, opts),
+        length=float(s[-1]),
+    )
+    for a in (ox, oy, ov, odir, orows, s):
+        a.setflags(write=False)
+    return CleanedPath(x=ox, y=oy, v=ov, direction=odir, rows=orows, s=s, report=report)
+
+
+def progress_window(
+    window: float,
+    speed: float,
+    elapsed: float,
+    *,
+    factor: float = 2.0,
+    slack: float = 1.0,
+) -> float:
+    """Search half-width [m] for the next projection: ``min(window, factor |v| dt + slack)``.
+
+    A vehicle at speed v [m/s] moves at most |v| elapsed [s] along the path between two
+    projections (the foot point faster only inside a tight turn: ``factor`` covers a
+    cross-track error up to half the turning radius); ``slack`` [m] lets a stale projection
+    catch up and covers a vehicle turning on the spot. Bounding the search so keeps the
+    projection on its branch where the path passes within a few metres of itself. A
+    non-finite speed or elapsed time gives ``window``.
+    """
+    if not (math.isfinite(speed) and math.isfinite(elapsed)):
+        return window
+    return min(window, factor * abs(speed) * max(elapsed, 0.0) + slack)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -706,6 +1149,8 @@ class Reference:
         closed: the path is a loop (s wraps modulo the length).
         frame: the local frame x, y are in (None when built from local x/y).
         report: what the fit removed and measured (None when built from tables).
+        path_report: what :func:`clean_path` merged, dropped and found in the recorded path
+            the reference was cut from (None when the path was not cleaned).
     """
 
     s: np.ndarray
@@ -717,6 +1162,7 @@ class Reference:
     closed: bool = False
     frame: LocalFrame | None = None
     report: CleaningReport | None = field(default=None, repr=False)
+    path_report: PathReport | None = field(default=None, repr=False)
 
     def __repr__(self) -> str:
         geo = f", frame=({self.frame.lat0:.7f}, {self.frame.lon0:.7f})" if self.frame else ""
