@@ -185,3 +185,35 @@ def test_validate_uses_the_stored_arx_and_checks_input(tmp_path):
     xb[3] = np.inf
     with pytest.raises(ValueError, match="non-finite"):
         val.validate(model, xb, u, x[1:], seg)
+
+
+def test_leave_one_session_out_holds_each_session_out_and_tabulates_it() -> None:
+    rng = np.random.default_rng(0)
+    K = 900
+    u = np.repeat(rng.uniform(-1, 1, (K // 15, 1)), 15, axis=0)
+    x = np.zeros((K + 1, 1))
+    for k in range(K):
+        x[k + 1] = 0.8 * x[k] + 0.2 * u[k]
+    session = np.repeat([0, 1, 2], K // 3)
+    folds = val.leave_one_session_out(
+        x[:-1], u, x[1:], session, session, ("a", "b", "c", "empty"),
+        state_names=("v",), control_names=("c",), dt=0.1, state_units=("m/s",),
+        config=dyn.FitConfig(epochs=1, hidden=(8,), block_seconds=3.0),
+    )  # fmt: skip
+    assert [f.session for f in folds] == ["a", "b", "c"]  # a session without pairs is skipped
+    assert all(f.train_pairs == 600 and f.test_pairs == 300 for f in folds)
+    assert folds[1].table.label == "held-out session b"
+    # the held-out session's data never reached its model: ARX fitted on the others only
+    arx_b = dyn.fit_arx(x[:-1][session != 1], u[session != 1], x[1:][session != 1])
+    np.testing.assert_allclose(folds[1].model.arx.A, arx_b.A, atol=1e-12)
+    buf = Console(file=None, width=200, record=True)
+    buf.print(val.loso_table(folds))
+    text = buf.export_text()
+    assert "3s MLP/ARX" in text and "v [m/s]" in text
+    assert "n/a (ARX exact)" in text  # the data are exactly linear: ARX is exact
+    assert json.loads(json.dumps(folds[0].to_json()))["session"] == "a"
+    with pytest.raises(ValueError, match="two sessions"):
+        val.leave_one_session_out(
+            x[:-1], u, x[1:], session, np.zeros(K, int), ("a",),
+            state_names=("v",), control_names=("c",), dt=0.1,
+        )  # fmt: skip

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -99,3 +100,103 @@ def _save(fig: plt.Figure, out: Path) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_validation(
+    model: Any,
+    x: ArrayLike,
+    u: ArrayLike,
+    segment: ArrayLike,
+    out: Path,
+    *,
+    coverage: Any = None,
+    horizon_s: float = 3.0,
+    seconds: float = 30.0,
+    title: str = "",
+) -> Path:
+    """What a model does on a log: open-loop rollouts against the measured signals, and where
+    the log lies in the training coverage.
+
+    Top row, one panel per state: the measured state over the first ``seconds`` of the longest
+    segment, with MLP and ARX rollouts restarted from the measured state every ``horizon_s``.
+    Bottom row: the log's (state 0, state 1) and (command 0, command 1) (or the first two
+    channels of x, u) against the training ranges (dashed box: min/max, dotted: 1-99 %),
+    samples with an OOD score above 1 in red.
+
+    Args:
+        model: an :class:`~nnilqr.dynamics.MLPModel` (with its ARX baseline).
+        x: ``[K, n]`` measured states; u: ``[K, m]``; segment: ``[K]`` (time order).
+        out: the figure file (``.png``/``.svg``/``.pdf``).
+        coverage: the model's :class:`~nnilqr.coverage.Coverage` (None: no ranges, no colours).
+    """
+    import numpy as np
+
+    from nnilqr.validation import _arx_rollout, _mlp_rollout
+
+    X, U = np.asarray(x, float), np.asarray(u, float)
+    seg = np.asarray(segment)
+    n = X.shape[1]
+    ids, counts = np.unique(seg, return_counts=True)
+    rows = np.flatnonzero(seg == ids[np.argmax(counts)])
+    rows = rows[: max(2, round(seconds / model.dt))]
+    H = max(1, round(horizon_s / model.dt))
+    starts = rows[::H][: max(1, (rows.size - 1) // H)]
+    idx = starts[:, None] + np.arange(H)[None, :]
+    idx = idx[idx[:, -1] <= rows[-1]] if idx.size else idx
+    starts = idx[:, 0] if idx.size else starts[:0]
+    fig, axes = plt.subplots(2, max(n, 2), figsize=(5 * max(n, 2), 7), squeeze=False)
+    t = (rows - rows[0]) * model.dt
+    units = list(model.state_units) or [""] * n
+    arx = model.arx
+    pm = np.asarray(_mlp_rollout(model, X[starts], U[idx])) if idx.size else None
+    pa = (
+        np.asarray(_arx_rollout(arx.A, arx.B, arx.c, X[starts], U[idx]))
+        if idx.size and arx is not None
+        else None
+    )
+    for i in range(n):
+        ax = axes[0, i]
+        ax.plot(t, X[rows, i], "k-", lw=1.2, label="measured")
+        for j in range(idx.shape[0] if idx.size else 0):
+            tt = (idx[j] + 1 - rows[0]) * model.dt
+            ax.plot(tt, pm[j, :, i], "C0-", lw=1, label="MLP rollout" if j == 0 else None)
+            if pa is not None:
+                ax.plot(tt, pa[j, :, i], "C1--", lw=1, label="ARX rollout" if j == 0 else None)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(f"{model.state_names[i]} [{units[i]}]")
+        ax.set_title(f"{model.state_names[i]}: {horizon_s:g} s rollouts")
+        ax.legend(fontsize=8)
+    Z = np.concatenate([X, U], axis=1)
+    names = [*model.state_names, *model.control_names]
+    all_units = [*units, *(list(model.control_units) or [""] * U.shape[1])]
+    pairs = (
+        [(0, 1), (n, n + 1)]
+        if n >= 2 and U.shape[1] >= 2
+        else [(0, n), (0, min(n + 1, Z.shape[1] - 1))]
+    )
+    bad = coverage.score(X, U) > 1.0 if coverage is not None else np.zeros(len(Z), bool)
+    for k, (a, b) in enumerate(pairs):
+        ax = axes[1, k]
+        ax.plot(Z[~bad, a], Z[~bad, b], ".", ms=2, color="C0", alpha=0.4, label="in coverage")
+        if bad.any():
+            ax.plot(Z[bad, a], Z[bad, b], ".", ms=2, color="C3", alpha=0.6, label="OOD score > 1")
+        if coverage is not None:
+            for lo, hi, ls in (
+                (coverage.minimum, coverage.maximum, "--"),
+                (coverage.q_low, coverage.q_high, ":"),
+            ):
+                ax.add_patch(
+                    plt.Rectangle(
+                        (lo[a], lo[b]), hi[a] - lo[a], hi[b] - lo[b], fill=False, ls=ls, color="k"
+                    )
+                )
+        ax.set_xlabel(f"{names[a]} [{all_units[a]}]")
+        ax.set_ylabel(f"{names[b]} [{all_units[b]}]")
+        ax.set_title("log vs training ranges (dashed: min-max, dotted: 1-99 %)", fontsize=9)
+        ax.legend(fontsize=8)
+    for k in range(len(pairs), axes.shape[1]):
+        axes[1, k].axis("off")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, out)

@@ -18,6 +18,9 @@ Metrics, per output (state):
   ``vmap`` over starts and ``lax.scan`` over steps. When no segment is long enough the value is
   ``nan`` (``None`` in JSON) and the table says so.
 
+:func:`leave_one_session_out` trains on all sessions but one and validates on the held-out
+one, for each session (:func:`loso_table` prints the result).
+
 Imports only :mod:`nnilqr.dynamics` of the package.
 """
 
@@ -34,14 +37,17 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nnilqr.dynamics import ArxModel, MLPModel, _check_pairs, fit_arx
+from nnilqr.dynamics import ArxModel, FitConfig, MLPModel, _check_pairs, fit, fit_arx
 
 __all__ = [
     "METRICS",
     "MODELS",
     "ArxModel",
+    "SessionFold",
     "ValidationTable",
     "fit_arx",
+    "leave_one_session_out",
+    "loso_table",
     "persistence_predict",
     "rollout",
     "rollout_starts",
@@ -204,6 +210,7 @@ class ValidationTable:
     def rich_table(self):  # -> rich.table.Table
         """A rich table: one row per output and metric, RMSE per model and the MLP's
         improvement over ARX and over persistence in percent."""
+        from rich.markup import escape
         from rich.table import Table
 
         title = self.label or "validation"
@@ -211,7 +218,7 @@ class ValidationTable:
         for col in ("output", "metric", "starts", *MODELS, "MLP vs ARX", "MLP vs persist."):
             t.add_column(col, justify="left" if col in ("output", "metric") else "right")
         for i, name in enumerate(self.output_names):
-            unit = f" [{self.units[i]}]" if self.units else ""
+            unit = escape(f" [{self.units[i]}]") if self.units else ""
             for metric in self.metrics:
                 vals = [self.values[metric][mdl][i] for mdl in MODELS]
                 best = np.nanargmin(vals) if np.isfinite(vals).any() else -1
@@ -338,3 +345,133 @@ def validate(
         label=label,
         metrics=tuple(metrics),
     )
+
+
+@dataclass(frozen=True)
+class SessionFold:
+    """One fold of :func:`leave_one_session_out`.
+
+    Attributes:
+        session: the held-out session's label.
+        train_pairs, test_pairs: pairs trained on (all other sessions) and validated on.
+        table: the :class:`ValidationTable` on the held-out session.
+        model: the model trained without it.
+    """
+
+    session: str
+    train_pairs: int
+    test_pairs: int
+    table: ValidationTable
+    model: MLPModel
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready: session, pair counts, the table and its info."""
+        return {
+            "session": self.session,
+            "train_pairs": self.train_pairs,
+            "test_pairs": self.test_pairs,
+            "table": self.table.to_json(),
+            "info": self.table.info(),
+        }
+
+
+def leave_one_session_out(
+    x: ArrayLike,
+    u: ArrayLike,
+    x_next: ArrayLike,
+    segment: ArrayLike,
+    session: ArrayLike,
+    labels: Sequence[str],
+    *,
+    state_names: Sequence[str],
+    control_names: Sequence[str],
+    dt: float,
+    state_units: Sequence[str] = (),
+    control_units: Sequence[str] = (),
+    t: ArrayLike | None = None,
+    config: FitConfig = FitConfig(),
+    horizons: Sequence[float] = (1.0, 3.0),
+    progress: Callable[[str], None] | None = None,
+) -> list[SessionFold]:
+    """Leave-one-session-out validation: for each session, fit on all the others (the same
+    :func:`~nnilqr.dynamics.fit` as training, its own early-stopping split and ARX baseline)
+    and validate on the held-out session.
+
+    Args:
+        x: ``[K, n]``; u: ``[K, m]``; x_next: ``[K, n]``; segment: ``[K]`` as for
+            :func:`validate`.
+        session: ``[K]`` int session id of each pair, an index into ``labels``.
+        labels: the session labels (sessions with no pairs are skipped).
+        state_names, control_names, dt, state_units, control_units, t, config: passed to
+            :func:`~nnilqr.dynamics.fit`.
+        horizons: rollout horizons of the tables (s).
+        progress: called with a line of text before each fold.
+
+    Returns:
+        one :class:`SessionFold` per session that has pairs, in label order.
+
+    Raises:
+        ValueError: fewer than two sessions with pairs.
+    """
+    x, u, y, seg = _check_pairs(x, u, x_next, segment)
+    ses = np.asarray(session, dtype=np.int64)
+    if ses.shape != (x.shape[0],):
+        raise ValueError(f"leave_one_session_out: session {ses.shape} must be [{x.shape[0]}]")
+    tt = None if t is None else np.asarray(t, dtype=np.float64)
+    present = [i for i in range(len(labels)) if np.any(ses == i)]
+    if len(present) < 2:
+        raise ValueError(
+            f"leave_one_session_out: needs at least two sessions with data, got {len(present)} "
+            f"({list(labels)})"
+        )
+    folds = []
+    for i in present:
+        test, train = ses == i, ses != i
+        if progress is not None:
+            progress(f"session {labels[i]!r}: training on {int(train.sum())} pairs of the others")
+        model, _ = fit(
+            x[train], u[train], y[train], seg[train],
+            state_names=state_names, control_names=control_names, dt=dt,
+            state_units=state_units, control_units=control_units,
+            t=None if tt is None else tt[train], config=config, progress=False,
+        )  # fmt: skip
+        table = validate(
+            model, x[test], u[test], y[test], seg[test], dt, horizons=horizons,
+            label=f"held-out session {labels[i]}",
+        )  # fmt: skip
+        folds.append(SessionFold(str(labels[i]), int(train.sum()), int(test.sum()), table, model))
+    return folds
+
+
+def loso_table(folds: Sequence[SessionFold], title: str = "leave-one-session-out"):  # -> Table
+    """A rich table: one row per held-out session and output, rollout RMSE (units in the
+    header) of MLP, ARX and persistence at each horizon and the MLP/ARX ratio."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(title=title)
+    first = folds[0].table
+    keys = [m for m in first.metrics if m != "one_step_rmse"]
+    for col in ("session", "pairs", "output"):
+        t.add_column(col, justify="left" if col != "pairs" else "right")
+    for key in keys:
+        h = key.removeprefix("rollout_").removesuffix("_rmse")
+        for mdl in MODELS:
+            t.add_column(f"{h} {mdl}", justify="right")
+        t.add_column(f"{h} MLP/ARX", justify="right")
+    for f in folds:
+        tab = f.table
+        for i, name in enumerate(tab.output_names):
+            unit = escape(f" [{tab.units[i]}]") if tab.units else ""
+            cells = []
+            for key in keys:
+                vals = [float(tab.values[key][mdl][i]) for mdl in MODELS]
+                cells += ["n/a" if not math.isfinite(v) else f"{v:.4f}" for v in vals]
+                exact = not vals[1] > 1e-9 * max(vals[2], 1e-300)  # as improvement()
+                r = math.nan if exact else vals[0] / vals[1]
+                cells.append(
+                    ("n/a (ARX exact)" if exact else "n/a") if not math.isfinite(r) else f"{r:.2f}"
+                )
+            t.add_row(f.session, str(f.test_pairs), name + unit, *cells)
+    t.caption = "rollout RMSE on each held-out session of a model trained on all the others"
+    return t
