@@ -1,7 +1,9 @@
 """MPC step latency in a real closed loop, clamp vs box bounds, and a profile of one step.
 
 For the GEM and the Warthog, on a learned MLP trained on simulated joystick driving (cached, see
-:func:`learned_model`), single-threaded XLA on CPU:
+:func:`learned_model`), single-threaded XLA on CPU, both solver backends side by side
+(``MPCConfig.backend``: ``"jax"``, the fused jitted step, and ``"numba"``, the compiled kernel
+of ``nnilqr.ilqr_numba``; ``--backends`` picks them):
 
 1. **Latency**: for N = 30, 60, 100 and 1, 3, 5 iLQR iterations, the MPC drives the plant in
    ``sim.run`` (GNSS, EKF, plant: warm starts come from the real previous step, not a repeated
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 import os
 
-# Single thread is faster for these sizes (issue 2); must be set before jax is imported.
+# Single thread is faster for these sizes (measured); must be set before jax is imported.
 if "intra_op_parallelism_threads" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "")
@@ -49,7 +51,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from nnilqr import dynamics, experiments, ilqr, sim, tracks
+from nnilqr import dynamics, experiments, ilqr, ilqr_numba, sim, tracks
 from nnilqr import mpc as mpc_module
 from nnilqr.mpc import MPC, MPCConfig, Observation, StepRecord
 from nnilqr.vehicles import get as get_vehicle
@@ -63,6 +65,7 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "bench_mpc.json"
 CACHE = Path(os.environ.get("NNILQR_BENCH_CACHE", "/tmp/nnilqr_bench/models"))
 TRACK = {"gem": "gem-snake", "warthog": "warthog-combination"}
 VEHICLES = ("gem", "warthog")
+BACKENDS = ("jax", "numba")
 
 
 # ----------------------------------------------------------------------------- shared helpers
@@ -159,32 +162,40 @@ def build_mpc(
     bounds: str = "box",
     formulation: str = "frenet",
     cache: dict | None = None,
+    backend: str = "jax",
 ) -> MPC:
-    """The MPC of ``experiments.make_mpc`` with a chosen horizon, budget and bound handling."""
-    mod = get_vehicle(vehicle)
-    config = MPCConfig(horizon=horizon, iterations=iterations, bounds=bounds)
+    """The MPC of ``experiments.make_mpc`` with a chosen horizon, budget, bound handling and
+    solver backend."""
+    vdef = get_vehicle(vehicle)
+    config = MPCConfig(horizon=horizon, iterations=iterations, bounds=bounds, backend=backend)
     key = (vehicle, formulation)
     if cache is not None and key in cache:
         problem, params = cache[key]
     else:
-        problem, params = mod.tracking_problem(model, config.window_points, formulation)
+        problem, params = vdef.tracking_problem(model, config.window_points, formulation)
         if cache is not None:
             cache[key] = (problem, params)
-    return MPC(problem, params, reference, mod.SPEC, config)
+    return MPC(problem, params, reference, vdef.spec, config)
 
 
 # ----------------------------------------------------------------------------- 1. latency
 
 
 def compile_time(mpc: MPC) -> dict[str, float]:
-    """Trace+compile time of the MPC's fused step (``mpc.fused_step``): first call minus a
-    warm call, same shapes."""
+    """Trace+compile time of the MPC's solve: first call minus a warm call, same shapes (JAX:
+    ``mpc.fused_step``; Numba: the kernel, loaded from Numba's disk cache when it is there)."""
     ref0 = mpc.reference.sample(mpc._offsets)
     window = mpc._window_table(0.0, ref0)
     point = window[0].copy()
     m = mpc.problem.m
 
     def call() -> None:
+        if mpc._numba is not None:
+            mpc._numba.step(
+                np.zeros(3), np.zeros(2), point, 0.0, 0.0, np.zeros(m), 0.0, window,
+                mpc.model_params, mpc.plan, 0.0, mpc.lower, mpc.upper,
+            )  # fmt: skip
+            return
         out = mpc_module.fused_step(
             mpc.problem, mpc._settings, np.zeros(3), np.zeros(2), point, 0.0, 0.0,
             np.zeros(m), 0.0, window, mpc.model_params, mpc.plan, 0.0, mpc._lower_N, mpc._upper_N,
@@ -216,11 +227,12 @@ def closed_loop(
     steps: int,
     bounds: str = "box",
     cache: dict | None = None,
+    backend: str = "jax",
 ) -> tuple[dict[str, Any], TimedController]:
     """One closed-loop run of ``steps`` periods; latency statistics of the warm steps."""
-    mod = get_vehicle(vehicle)
+    vdef = get_vehicle(vehicle)
     ref = tracks.load_reference(TRACK[vehicle], vehicle=vehicle, seed=0)
-    mpc = build_mpc(vehicle, model, ref, horizon, iterations, bounds, cache=cache)
+    mpc = build_mpc(vehicle, model, ref, horizon, iterations, bounds, cache=cache, backend=backend)
     comp = compile_time(mpc)
     timed = TimedController(mpc)
     load0 = os.getloadavg()[0]
@@ -229,9 +241,9 @@ def closed_loop(
         tracks.default_plant(vehicle),
         timed,
         ref,
-        mod.MODEL_STATE_NAMES,
+        vdef.spec.state_names,
         seed=0,
-        config=sim_config_for_steps(ref, steps, mod.SPEC.dt),
+        config=sim_config_for_steps(ref, steps, vdef.spec.dt),
     )
     run_s = time.perf_counter() - t0
     log = result.log
@@ -246,6 +258,7 @@ def closed_loop(
         "N": horizon,
         "iterations": iterations,
         "bounds": bounds,
+        "backend": mpc.backend,
         "steps": len(log),
         "warm_solved_steps": int(solved.sum()),
         "fallback_steps": int(log["fallback"].sum()),
@@ -396,6 +409,17 @@ def profile_step(
         ),
         "empty jitted call (dispatch floor)": lambda: nop(x0).block_until_ready(),
     }
+    try:  # the same solve by the compiled kernel (MPCConfig.backend = "numba")
+        kernel = ilqr_numba.Solver(p, s)
+        nb_args = (
+            pose, xm, point_arr, fused_args[5], 0.0, mpc.u_last, 0.0, win, mpc.model_params,
+            mpc.plan, mpc.mu, mpc.lower, mpc.upper,
+        )  # fmt: skip
+        detail["numba kernel: error state + solve (ilqr_numba.Solver.step)"] = lambda: kernel.step(
+            *nb_args
+        )
+    except ValueError:
+        pass
     rows = []
     for group, table in (("step", stages), ("detail", detail)):
         for name, f in table.items():
@@ -426,18 +450,55 @@ def profile_step(
 
 def _latency_table(rows: list[dict[str, Any]], title: str) -> Table:
     table = Table(title=title)
-    cols = "vehicle N iters bounds compile_s cold_ms p50_ms p90_ms p99_ms max_ms min_ms "
+    cols = "vehicle N iters bounds backend compile_s cold_ms p50_ms p90_ms p99_ms max_ms min_ms "
     cols += "cpu_p50 cpu_p99 cost ACE_m load"
     for c in cols.split():
         table.add_column(c.replace("_", " "), justify="right", no_wrap=True)
     for r in rows:
         w, c = r["solve_ms"], r["cpu_ms"]
         table.add_row(
-            r["vehicle"], str(r["N"]), str(r["iterations"]), r["bounds"],
+            r["vehicle"], str(r["N"]), str(r["iterations"]), r["bounds"], r["backend"],
             f"{r['compile_s']:.1f}", f"{r['cold_first_step_ms']:.0f}", f"{w['p50']:.2f}",
             f"{w['p90']:.2f}", f"{w['p99']:.2f}", f"{w['max']:.2f}", f"{w['min']:.2f}",
             f"{c['p50']:.2f}", f"{c['p99']:.2f}", f"{r['mean_cost']:.3g}",
             f"{r['ace_true_m']:.2f}", f"{r['load_average_1m'][0]:.1f}",
+        )  # fmt: skip
+    return table
+
+
+def side_by_side(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (vehicle, N, iterations, bounds): each backend's CPU ms per step and the ratio."""
+    groups: dict[tuple, dict[str, dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["vehicle"], r["N"], r["iterations"], r["bounds"]), {})[
+            r["backend"]
+        ] = r
+    out = []
+    for (vehicle, N, it, bounds), by in groups.items():
+        entry: dict[str, Any] = {"vehicle": vehicle, "N": N, "iterations": it, "bounds": bounds}
+        for b, r in by.items():
+            entry[f"{b}_cpu_ms"] = r["cpu_ms"]
+            entry[f"{b}_mean_cost"] = r["mean_cost"]
+            entry[f"{b}_ace_true_m"] = r["ace_true_m"]
+        if "jax" in by and "numba" in by:
+            entry["speedup_cpu_p50"] = by["jax"]["cpu_ms"]["p50"] / by["numba"]["cpu_ms"]["p50"]
+        out.append(entry)
+    return out
+
+
+def _side_by_side_table(entries: list[dict[str, Any]]) -> Table:
+    table = Table(title="Backends side by side: CPU ms per warm MPC step (same loop)")
+    for c in "vehicle N iters bounds jax_p50 jax_p99 numba_p50 numba_p99 speedup".split():
+        table.add_column(c.replace("_", " "), justify="right", no_wrap=True)
+
+    def f(e: dict[str, Any], b: str, q: str) -> str:
+        return f"{e[f'{b}_cpu_ms'][q]:.2f}" if f"{b}_cpu_ms" in e else "-"
+
+    for e in entries:
+        table.add_row(
+            e["vehicle"], str(e["N"]), str(e["iterations"]), e["bounds"], f(e, "jax", "p50"),
+            f(e, "jax", "p99"), f(e, "numba", "p50"), f(e, "numba", "p99"),
+            f"{e['speedup_cpu_p50']:.1f}x" if "speedup_cpu_p50" in e else "-",
         )  # fmt: skip
     return table
 
@@ -451,6 +512,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--minutes", type=float, default=None, help="simulated driving, min")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs")
     parser.add_argument("--vehicles", nargs="+", default=list(VEHICLES), choices=VEHICLES)
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     parser.add_argument(
         "--horizons", nargs="+", type=int, default=None, help="horizons N (default 30 60 100)"
     )
@@ -473,7 +535,8 @@ def main(argv: list[str] | None = None) -> dict:
     latency, clamp_box, profiles, models = [], [], [], {}
     cases = [(v, N, it) for v in args.vehicles for N in horizons for it in iteration_counts]
     with Progress(console=console, transient=True) as progress:
-        task = progress.add_task("MPC benchmark", total=len(cases) + 2 * len(args.vehicles))
+        n_runs = len(args.backends) * (len(cases) + len(args.vehicles))
+        task = progress.add_task("MPC benchmark", total=n_runs + len(args.vehicles))
         for vehicle in args.vehicles:
             model, info = learned_model(vehicle, minutes, epochs)
             models[vehicle] = info
@@ -482,25 +545,36 @@ def main(argv: list[str] | None = None) -> dict:
             default_it = iteration_counts[len(iteration_counts) // 2]
             for N in horizons:
                 for it in iteration_counts:
-                    progress.update(task, description=f"{vehicle} N={N} iterations={it}")
-                    row, timed = closed_loop(vehicle, model, N, it, steps, cache=cache)
-                    latency.append(row)
-                    if N == default_N and it == default_it:
-                        profiles.append(
-                            profile_step(
-                                timed.inner, timed.observations, repeats, aot=not args.smoke
-                            )
+                    for backend in args.backends:
+                        progress.update(
+                            task, description=f"{vehicle} N={N} iterations={it} {backend}"
                         )
-                        clamp_box.append(row)
-                    progress.advance(task)
-            progress.update(task, description=f"{vehicle} clamp")
-            row, _ = closed_loop(
-                vehicle, model, default_N, default_it, steps, bounds="clamp", cache=cache
-            )
-            clamp_box.append(row)
-            progress.advance(task)
+                        row, timed = closed_loop(
+                            vehicle, model, N, it, steps, cache=cache, backend=backend
+                        )
+                        latency.append(row)
+                        if N == default_N and it == default_it:
+                            if backend == args.backends[0]:
+                                profiles.append(
+                                    profile_step(
+                                        timed.inner, timed.observations, repeats,
+                                        aot=not args.smoke,
+                                    )
+                                )  # fmt: skip
+                            clamp_box.append(row)
+                        progress.advance(task)
+            for backend in args.backends:
+                progress.update(task, description=f"{vehicle} clamp {backend}")
+                row, _ = closed_loop(
+                    vehicle, model, default_N, default_it, steps, bounds="clamp", cache=cache,
+                    backend=backend,
+                )  # fmt: skip
+                clamp_box.append(row)
+                progress.advance(task)
     console.print(_latency_table(latency, "MPC step in closed loop (sim.run), 1 XLA thread"))
     console.print(_latency_table(clamp_box, "Clamp vs box bounds (same loop, same N/iters)"))
+    backends = side_by_side(latency + [r for r in clamp_box if r["bounds"] == "clamp"])
+    console.print(_side_by_side_table(backends))
     for prof in profiles:
         t = Table(
             title=f"One warm MPC step, {prof['vehicle']} N={prof['N']} "
@@ -523,6 +597,7 @@ def main(argv: list[str] | None = None) -> dict:
         "steps_per_run": steps,
         "latency": latency,
         "clamp_vs_box": clamp_box,
+        "backends": backends,
         "profile": profiles,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -55,12 +55,17 @@ def _ordered(st: dict) -> bool:
 def test_bench_mpc_smoke(tmp_path, model_cache):
     doc = _run("bench_mpc.py", tmp_path / "mpc.json", model_cache)
     assert doc["models"]["warthog"]["path"].startswith(str(model_cache))
-    (row,) = doc["latency"]
-    assert row["vehicle"] == "warthog" and row["N"] == 5 and row["iterations"] == 3
-    assert row["warm_solved_steps"] >= 1
-    assert _ordered(row["solve_ms"]) and _ordered(row["cpu_ms"])
-    assert row["compile_s"] >= 0 and row["compile_cpu_s"] >= 0
+    rows = doc["latency"]
+    assert sorted(r["backend"] for r in rows) == ["jax", "numba"]  # side by side, one run
+    for row in rows:
+        assert row["vehicle"] == "warthog" and row["N"] == 5 and row["iterations"] == 3
+        assert row["warm_solved_steps"] >= 1
+        assert _ordered(row["solve_ms"]) and _ordered(row["cpu_ms"])
+        assert row["compile_s"] >= 0 and row["compile_cpu_s"] >= 0
+    jax_row, numba_row = sorted(rows, key=lambda r: r["backend"])
+    assert math.isclose(numba_row["mean_cost"], jax_row["mean_cost"], rel_tol=1e-6)
     assert {r["bounds"] for r in doc["clamp_vs_box"]} == {"box", "clamp"}
+    assert any("speedup_cpu_p50" in e for e in doc["backends"])
     for r in doc["clamp_vs_box"]:
         assert math.isfinite(r["mean_cost"]) and r["mean_cost"] >= 0
     (prof,) = doc["profile"]

@@ -1,0 +1,1345 @@
+"""The warm iLQR solve of the tracking problems as one Numba-compiled CPU kernel.
+
+What it is
+----------
+The same solver as :func:`nnilqr.ilqr.solve` (the reference: JAX is this module's oracle), for
+a :class:`~nnilqr.vehicles.tracking.TrackingProblem` whose learned model is the MLP
+(:class:`~nnilqr.dynamics.MLPStep`), written as ``numba.njit(cache=True)`` loops over float64
+arrays allocated once per solve. On XLA:CPU a warm MPC step (N = 60, 3 iterations) executes
+tens of thousands of tiny kernels, each paying dispatch; here it is one call.
+
+Contract (as :mod:`nnilqr.ilqr`)
+--------------------------------
+- Same algorithm, step for step: rollout; linearization of the error-state propagation
+  ``gamma`` (vehicles/tracking.py) with analytic Jacobians (the MLP's chained through its
+  layers, with whitening, delta mask and linear skip as in ``dynamics._mlp_value_and_jacobian``;
+  the kinematics' written out, with JAX's conventions at the corners of ``clip``/``max``:
+  half the slope at a tie); the cost's gradients and Hessians; the backward pass with
+  Levenberg-Marquardt ``mu`` on ``V_xx`` and the quadratic schedule; the projected-Newton box
+  QP with its Armijo search (``ilqr.box_qp``) or the clamp mode; the backtracking line search
+  with the same acceptance and convergence rules; the same :class:`~nnilqr.ilqr.Status` codes.
+  Every returned control is finite and within the bounds, whatever the status.
+- Kinematics supported, keyed on ``problem._kinematics.family``: ``"bicycle"`` (speed,
+  steering-angle rate from the model, steering angle integrated and clipped to
+  ``+-max_steer``, yaw rate ``v tan(phi) / L``) and ``"unicycle"`` (speed and yaw rate from the
+  model); both formulations (``"paper"``, ``"frenet"``), the lever ``params["lever"]`` and the
+  control-rate penalty (``u_prev`` in the state). Any other family, or a model that is not an
+  :class:`~nnilqr.dynamics.MLPStep`, raises ValueError naming it (:func:`check_problem`), and
+  the MPC keeps the JAX backend.
+- :func:`solve` mirrors ``ilqr.solve(problem.dynamics, problem.cost, problem.terminal_cost,
+  x0, U0, params, lower, upper, settings, mu0=...)`` and returns an :class:`ilqr.Solution`
+  (numpy arrays). :class:`Solver` is the MPC's per-step entry: error state, params and solve
+  from the raw observation, as ``mpc.fused_step`` does in JAX.
+
+The first call of a process loads the compiled kernel from Numba's on-disk cache (compiling it
+once, some tens of seconds, when the cache is missing or stale).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numba
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from nnilqr import ilqr
+from nnilqr.dynamics import MLPStep
+from nnilqr.vehicles.tracking import FRENET_MIN_DENOMINATOR, TrackingProblem
+
+__all__ = ["FAMILIES", "Solver", "check_problem", "pack_model", "solve"]
+
+FAMILIES = ("bicycle", "unicycle")
+"""Kinematics families the kernel knows (``problem._kinematics.family``)."""
+
+_BICYCLE, _UNICYCLE = 0, 1
+_ACTIVATION_CODE = {"relu": 0, "tanh": 1, "softplus": 2}
+_RUNNING = -1
+_NONFINITE = int(ilqr.Status.NONFINITE)
+_INVALID = int(ilqr.Status.INVALID_INPUT)
+_REGFAIL = int(ilqr.Status.REGULARIZATION_FAILED)
+_CONVERGED = int(ilqr.Status.CONVERGED)
+_LSFAIL = int(ilqr.Status.LINE_SEARCH_FAILED)
+_MAXIT = int(ilqr.Status.MAX_ITERATIONS)
+_FLOOR = float(FRENET_MIN_DENOMINATOR)
+
+_jit = numba.njit(cache=True, error_model="numpy")
+#: the MLP's dot products may be reassociated (vectorized) and fused: rounding-level changes,
+#: no change to NaN / inf handling (no "nnan" / "ninf" flags)
+_jit_dots = numba.njit(cache=True, error_model="numpy", fastmath={"reassoc", "contract"})
+
+
+# ----------------------------------------------------------------------------- scalar helpers
+
+
+@_jit
+def _maximum(a: float, b: float) -> float:
+    """``jnp.maximum``: NaN-propagating."""
+    if a != a or b != b:
+        return math.nan
+    return a if a >= b else b
+
+
+@_jit
+def _minimum(a: float, b: float) -> float:
+    """``jnp.minimum``: NaN-propagating."""
+    if a != a or b != b:
+        return math.nan
+    return a if a <= b else b
+
+
+@_jit
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``jnp.clip(x, lo, hi) = minimum(hi, maximum(lo, x))``."""
+    return _minimum(hi, _maximum(lo, x))
+
+
+@_jit
+def _clip_slope(x: float, lo: float, hi: float) -> float:
+    """Derivative of :func:`_clip` in ``x`` as JAX takes it (half the slope at a tie)."""
+    d1 = 1.0 if x > lo else (0.5 if x == lo else 0.0)
+    y = _maximum(lo, x)
+    d2 = 1.0 if y < hi else (0.5 if y == hi else 0.0)
+    return d1 * d2
+
+
+@_jit
+def _floor_slope(z: float, floor: float) -> float:
+    """Derivative of ``jnp.maximum(z, floor)`` in ``z``."""
+    return 1.0 if z > floor else (0.5 if z == floor else 0.0)
+
+
+@_jit
+def _wrap(a: float) -> float:
+    """``tracking.wrap_angle``: to (-pi, pi]."""
+    return math.pi - np.mod(math.pi - a, 2.0 * math.pi)
+
+
+@_jit
+def _interp(x: float, xp: NDArray, fa: NDArray, fb: NDArray) -> tuple[float, float, float, float]:
+    """``tracking._interp`` of two columns at ``x`` and the slopes: ``(fa, fb, dfa/dx, dfb/dx)``."""
+    K = xp.shape[0]
+    lo, hi = 0, K  # count of knots <= x (searchsorted side="right")
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if xp[mid] <= x:
+            lo = mid + 1
+        else:
+            hi = mid
+    i = lo - 1
+    if i < 0:
+        i = 0
+    if i > K - 2:
+        i = K - 2
+    x0, x1 = xp[i], xp[i + 1]
+    raw = (x - x0) / (x1 - x0)
+    w = _clip(raw, 0.0, 1.0)
+    dw = _clip_slope(raw, 0.0, 1.0) / (x1 - x0)
+    da, db = fa[i + 1] - fa[i], fb[i + 1] - fb[i]
+    return fa[i] + w * da, fb[i] + w * db, da * dw, db * dw
+
+
+@_jit
+def _act(a: float, code: int) -> float:
+    if code == 0:
+        return a if not (a <= 0.0) else 0.0  # NaN propagates, as jax.nn.relu
+    if code == 1:
+        return math.tanh(a)
+    return _maximum(a, 0.0) + math.log1p(math.exp(-abs(a)))  # logaddexp(a, 0)
+
+
+@_jit
+def _dact(a: float, code: int) -> float:
+    if code == 0:
+        return 1.0 if a > 0.0 else 0.0
+    if code == 1:
+        t = math.tanh(a)
+        return 1.0 - t * t
+    return 1.0 / (1.0 + math.exp(-a))
+
+
+# ----------------------------------------------------------------------------- the MLP
+
+
+@_jit_dots
+def _mlp(xm, u, jac, mlp, act, z, ha, hb, D, gb, y, Jm):
+    """Next model state ``y [n_m]`` and (``jac``) ``Jm = d y / d (xm, u) [n_m, n_m+m]``.
+
+    ``mlp = (sizes [L+1], W (layers [in, out] row-major, flat), bias (flat), in_mean, in_std,
+    out_mean, out_std, delta_mask, linT [n_m, n_m+m])``, as :func:`pack_model` packs them.
+    The value is ``dynamics.mlp_apply``'s; the Jacobian is ``dynamics._mlp_value_and_jacobian``'s
+    product of layer Jacobians, taken from the outputs backwards (``n_m`` rows instead of
+    ``n_m + m`` columns through the hidden layers). ``D`` keeps each hidden layer's activation
+    slopes, ``gb [2, h]`` the backward rows.
+    """
+    sizes, W, bias, in_mean, in_std, out_mean, out_std, dmask, linT = mlp
+    nm = xm.shape[0]
+    nin = nm + u.shape[0]
+    for c in range(nm):
+        z[c] = (xm[c] - in_mean[c]) / in_std[c]
+    for c in range(u.shape[0]):
+        z[nm + c] = (u[c] - in_mean[nm + c]) / in_std[nm + c]
+    nl = sizes.shape[0] - 1
+    h, hn = ha, hb
+    for c in range(nin):
+        h[c] = z[c]
+    woff, boff, doff = 0, 0, 0
+    d_in = nin
+    for layer in range(nl - 1):  # hidden layers: a = h W + b, h = act(a)
+        d_out = sizes[layer + 1]
+        for j in range(d_out):
+            hn[j] = 0.0
+        for k in range(d_in):
+            hk = h[k]
+            # a slice, so that the index is a plain range variable: no negative-index
+            # wraparound test in the loop, which would keep LLVM from vectorizing it
+            Wk = W[woff + k * d_out : woff + (k + 1) * d_out]
+            for j in range(d_out):
+                hn[j] += hk * Wk[j]
+        for j in range(d_out):
+            a = hn[j] + bias[boff + j]
+            hn[j] = _act(a, act)
+            if jac:
+                D[doff + j] = _dact(a, act)
+        woff += d_in * d_out
+        boff += d_out
+        doff += d_out
+        d_in = d_out
+        h, hn = hn, h
+    for j in range(nm):  # output layer, linear skip, de-normalization, delta mask
+        acc = 0.0
+        for k in range(d_in):
+            acc += h[k] * W[woff + k * nm + j]
+        skip = 0.0
+        for c in range(nin):
+            skip += z[c] * linT[j, c]
+        y[j] = dmask[j] * xm[j] + ((acc + bias[boff + j] + skip) * out_std[j] + out_mean[j])
+    if not jac:
+        return
+    g, gp = gb[0], gb[1]
+    for j in range(nm):
+        # backwards from output j: g = W_L[:, j] * D_{L-1}, then g <- (W_l g) * D_{l-1}, ...
+        wo, do_, di = woff, doff, d_in
+        for i in range(di):
+            g[i] = W[wo + i * nm + j]
+        for layer in range(nl - 2, -1, -1):
+            do_ -= di
+            for i in range(di):
+                g[i] *= D[do_ + i]
+            d_prev = sizes[layer]
+            wo -= d_prev * di
+            for k in range(d_prev):
+                acc = 0.0
+                Wk = W[wo + k * di : wo + (k + 1) * di]
+                for i in range(di):
+                    acc += Wk[i] * g[i]
+                gp[k] = acc
+            for k in range(d_prev):
+                g[k] = gp[k]
+            di = d_prev
+        for c in range(nin):
+            Jm[j, c] = out_std[j] * (g[c] * (1.0 / in_std[c]) + linT[j, c] / in_std[c])
+        Jm[j, j] += dmask[j]
+
+
+# ----------------------------------------------------------------------------- gamma
+
+
+@_jit
+def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw):
+    """``xn = gamma(x [n], u [m])`` (vehicles/tracking.py) and (``jac``) ``F = [f_x f_u]``
+    ``[n, n+m]``. ``pi = (family, frenet, smooth)``, ``pf = (dt, L, max_steer, lever)``."""
+    z, ha, hb, D, gb, y, Jm, xm, G = mw
+    n, m = x.shape[0], u.shape[0]
+    nz = n + m
+    family, frenet, smooth = pi[0], pi[1], pi[2]
+    dt, L, ms, b = pf[0], pf[1], pf[2], pf[3]
+    nv = 3 if family == _BICYCLE else 2
+    i_s = 6 + nv
+    i_u = i_s + (1 if frenet else 0)
+    d, th, ve, dd, dth = x[0], x[1], x[2], x[3], x[4]
+    v = x[6]
+    xm[0], xm[1] = x[6], x[7]
+    _mlp(xm, u, jac, mlp, act, z, ha, hb, D, gb, y, Jm)
+    v_n, s2 = y[0], y[1]
+    # rows of G: 0 v_n, 1 second model output, 2 yaw, 3 yaw_n, 4 phi_n, 5 accel, 6..: scratch
+    if jac:
+        for r in range(G.shape[0]):
+            for c in range(nz):
+                G[r, c] = 0.0
+        for j in range(2):
+            G[j, 6] = Jm[j, 0]
+            G[j, 7] = Jm[j, 1]
+            for c in range(m):
+                G[j, n + c] = Jm[j, 2 + c]
+    if family == _BICYCLE:
+        pd, phi = x[7], x[8]
+        raw = phi + pd * dt
+        phi_n = _clip(raw, -ms, ms)
+        tphi = math.tan(phi)
+        tphin = math.tan(phi_n)
+        yaw = v * tphi / L
+        yaw_n = v_n * tphin / L
+        if jac:
+            cg = _clip_slope(raw, -ms, ms)
+            G[4, 8] = cg
+            G[4, 7] = cg * dt
+            G[2, 6] = tphi / L
+            G[2, 8] = v * (1.0 + tphi * tphi) / L
+            a1, a2 = tphin / L, v_n * (1.0 + tphin * tphin) / L
+            for c in range(nz):
+                G[3, c] = a1 * G[0, c] + a2 * G[4, c]
+    else:
+        phi_n = 0.0
+        yaw = x[7]
+        yaw_n = s2
+        if jac:
+            G[2, 7] = 1.0
+            for c in range(nz):
+                G[3, c] = G[1, c]
+    accel = (v_n - v) / dt
+    d_n = d + dd * dt
+    th_n = _wrap(th + dth * dt)
+    sn, cn = math.sin(th_n), math.cos(th_n)
+    dd_n = v_n * sn + b * yaw_n * cn
+    if jac:
+        for r in range(n):
+            for c in range(nz):
+                F[r, c] = 0.0
+        for c in range(nz):
+            G[5, c] = G[0, c] / dt
+        G[5, 6] -= 1.0 / dt
+        F[0, 0] = 1.0
+        F[0, 3] = dt
+        F[1, 1] = 1.0
+        F[1, 4] = dt
+        for c in range(nz):
+            F[3, c] = (
+                sn * G[0, c] + v_n * cn * F[1, c] + b * cn * G[3, c] - b * yaw_n * sn * F[1, c]
+            )
+    xn[0], xn[1], xn[3] = d_n, th_n, dd_n
+    if frenet:
+        s = x[i_s]
+        kap, vr, dk, dvr_ds = _interp(s, ref[0], ref[1], ref[2])
+        st, ct = math.sin(th), math.cos(th)
+        along = v * ct - b * yaw * st
+        zz = 1.0 - kap * d
+        den = _maximum(zz, _FLOOR)
+        s_n = s + along / den * dt
+        kap_n, vr_n, dk_n, dvr_n = _interp(s_n, ref[0], ref[1], ref[2])
+        dvr = vr_n - vr
+        ve_n = ve + (v_n - v) - dvr
+        dve_n = accel - dvr / dt
+        along_n = v_n * cn - b * yaw_n * sn
+        den_n = _maximum(1.0 - kap_n * d_n, _FLOOR)
+        sdot_n = along_n / den_n
+        dth_n = yaw_n - kap_n * sdot_n
+        if jac:
+            # G rows 6 along, 7 den, 8 s_n (then F), 9 along_n, 10 den_n, 11 sdot_n
+            cd = _floor_slope(zz, _FLOOR)
+            for c in range(nz):
+                G[6, c] = -b * st * G[2, c]
+            G[6, 6] += ct
+            G[6, 1] += -v * st - b * yaw * ct
+            G[7, i_s] = cd * (-(dk * d))
+            G[7, 0] = cd * (-kap)
+            for c in range(nz):
+                F[i_s, c] = dt * (G[6, c] / den - along / (den * den) * G[7, c])
+            F[i_s, i_s] += 1.0
+            cdn = _floor_slope(1.0 - kap_n * d_n, _FLOOR)
+            for c in range(nz):
+                gk = dk_n * F[i_s, c]
+                gdvr = dvr_n * F[i_s, c]
+                if c == i_s:
+                    gdvr -= dvr_ds
+                F[2, c] = G[0, c] - gdvr
+                F[5, c] = G[5, c] - gdvr / dt
+                G[9, c] = (
+                    cn * G[0, c] - v_n * sn * F[1, c] - b * sn * G[3, c] - b * yaw_n * cn * F[1, c]
+                )
+                G[10, c] = cdn * (-(d_n * gk + kap_n * F[0, c]))
+                G[11, c] = G[9, c] / den_n - along_n / (den_n * den_n) * G[10, c]
+                F[4, c] = G[3, c] - sdot_n * gk - kap_n * G[11, c]
+            F[2, 2] += 1.0
+            F[2, 6] -= 1.0
+        xn[i_s] = s_n
+    else:
+        ve_n = ve + accel * dt
+        dve_n = accel
+        dth_n = yaw_n
+        if jac:
+            for c in range(nz):
+                F[2, c] = dt * G[5, c]
+                F[5, c] = G[5, c]
+                F[4, c] = G[3, c]
+            F[2, 2] += 1.0
+    xn[2], xn[4], xn[5] = ve_n, dth_n, dve_n
+    xn[6], xn[7] = v_n, s2
+    if family == _BICYCLE:
+        xn[8] = phi_n
+    if jac:
+        for c in range(nz):
+            F[6, c] = G[0, c]
+            F[7, c] = G[1, c]
+            if family == _BICYCLE:
+                F[8, c] = G[4, c]
+    if smooth:
+        for j in range(m):
+            xn[i_u + j] = u[j]
+            if jac:
+                F[i_u + j, n + j] = 1.0
+
+
+# ----------------------------------------------------------------------------- the cost
+
+
+@_jit
+def _cost(x, u, w, smooth, i_u):
+    """``e'Ae + u'Bu [+ du'B_rate du]``; ``w = (q, q_terminal, r, r_rate)``."""
+    q, r, rr = w[0], w[2], w[3]
+    c = 0.0
+    for i in range(6):
+        e = _wrap(x[i]) if i == 1 else x[i]
+        c += q[i] * e * e
+    cu = 0.0
+    for j in range(u.shape[0]):
+        cu += r[j] * u[j] * u[j]
+    c = c + cu
+    if smooth:
+        cr = 0.0
+        for j in range(u.shape[0]):
+            du = u[j] - x[i_u + j]
+            cr += rr[j] * du * du
+        c = c + cr
+    return c
+
+
+@_jit
+def _terminal(x, w):
+    qT = w[1]
+    c = 0.0
+    for i in range(6):
+        e = _wrap(x[i]) if i == 1 else x[i]
+        c += qT[i] * e * e
+    return c
+
+
+# ----------------------------------------------------------------------------- passes
+
+
+@_jit
+def _all_finite(a) -> bool:
+    for v in a.flat:
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@_jit
+def _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fdummy):
+    """Open-loop rollout of ``U [N, m]`` into ``X [N+1, n]``; returns the cost."""
+    N = U.shape[0]
+    smooth, i_u = pi[2], pi[3]
+    X[0, :] = x0
+    J = 0.0
+    for t in range(N):
+        J += _cost(X[t], U[t], w, smooth, i_u)
+        _gamma(X[t], U[t], X[t + 1], Fdummy, False, pi, pf, ref, mlp, act, mw)
+    return J + _terminal(X[N], w)
+
+
+@_jit
+def _rollout(x0, X, U, k, K, alpha, lo, hi, Xn, Un, pi, pf, ref, w, mlp, act, mw, dx, Fd):
+    """``u_t = clip(U_t + alpha k_t + K_t (x_t - X_t))`` into ``Xn``, ``Un``; returns the cost."""
+    N, m = U.shape
+    n = x0.shape[0]
+    smooth, i_u = pi[2], pi[3]
+    Xn[0, :] = x0
+    J = 0.0
+    for t in range(N):
+        for i in range(n):
+            dx[i] = Xn[t, i] - X[t, i]
+        for j in range(m):
+            fb = 0.0
+            for i in range(n):
+                fb += K[t, j, i] * dx[i]
+            Un[t, j] = _clip(U[t, j] + alpha * k[t, j] + fb, lo[t, j], hi[t, j])
+        J += _cost(Xn[t], Un[t], w, smooth, i_u)
+        _gamma(Xn[t], Un[t], Xn[t + 1], Fd, False, pi, pf, ref, mlp, act, mw)
+    return J + _terminal(Xn[N], w)
+
+
+@_jit
+def _masked_inverse(H, free, Hm, inv):
+    """``ilqr._masked_inverse``: inverse of ``H`` on the free block (identity elsewhere) into
+    ``inv``; returns whether that block is positive definite (NaN entries when not)."""
+    m = H.shape[0]
+    for i in range(m):
+        for j in range(m):
+            if free[i] and free[j]:
+                Hm[i, j] = H[i, j]
+            else:
+                Hm[i, j] = 1.0 if i == j else 0.0
+    if m <= 3:
+        if m == 1:
+            det = Hm[0, 0]
+            ok = det > 0
+            inv[0, 0] = 1.0
+        elif m == 2:
+            a, b, d = Hm[0, 0], Hm[0, 1], Hm[1, 1]
+            det = a * d - b * b
+            ok = (a > 0) and (det > 0)
+            inv[0, 0], inv[0, 1], inv[1, 0], inv[1, 1] = d, -b, -b, a
+        else:
+            a, b, c = Hm[0, 0], Hm[0, 1], Hm[0, 2]
+            e, f, i9 = Hm[1, 1], Hm[1, 2], Hm[2, 2]
+            A, B, C = e * i9 - f * f, c * f - b * i9, b * f - c * e
+            E, Fc, I3 = a * i9 - c * c, b * c - a * f, a * e - b * b
+            det = a * A + b * B + c * C
+            ok = (a > 0) and (I3 > 0) and (det > 0)
+            inv[0, 0], inv[0, 1], inv[0, 2] = A, B, C
+            inv[1, 0], inv[1, 1], inv[1, 2] = B, E, Fc
+            inv[2, 0], inv[2, 1], inv[2, 2] = C, Fc, I3
+        s = (1.0 / det) if ok else math.nan
+        for i in range(m):
+            for j in range(m):
+                inv[i, j] = inv[i, j] * s
+        return ok
+    # m > 3: Cholesky, then the inverse column by column (NaN when not positive definite)
+    Lc = np.zeros((m, m))
+    ok = True
+    for j in range(m):
+        dsum = Hm[j, j]
+        for k in range(j):
+            dsum -= Lc[j, k] * Lc[j, k]
+        if not dsum > 0:
+            ok = False
+        Lc[j, j] = math.sqrt(dsum) if dsum > 0 else math.nan
+        for i in range(j + 1, m):
+            off = Hm[i, j]
+            for k in range(j):
+                off -= Lc[i, k] * Lc[j, k]
+            Lc[i, j] = off / Lc[j, j]
+    yv = np.zeros(m)
+    for col in range(m):
+        for i in range(m):
+            acc = 1.0 if i == col else 0.0
+            for k in range(i):
+                acc -= Lc[i, k] * yv[k]
+            yv[i] = acc / Lc[i, i]
+        for i in range(m - 1, -1, -1):
+            acc = yv[i]
+            for k in range(i + 1, m):
+                acc -= Lc[k, i] * inv[k, col]
+            inv[i, col] = acc / Lc[i, i]
+    return ok
+
+
+@_jit
+def _box_qp(H0, g, lo, hi, x0, max_it, tol, x, free, inv, H, Hm, grad, dx, xs, xn):
+    """``ilqr.box_qp`` (projected Newton, projected Armijo search over 20 halvings) into ``x``,
+    ``free``, ``inv``; returns ``ok``."""
+    m = g.shape[0]
+    for i in range(m):
+        for j in range(m):
+            H[i, j] = 0.5 * (H0[i, j] + H0[j, i])
+    scale = 0.0
+    for i in range(m):
+        x[i] = _clip(x0[i], lo[i], hi[i])
+        scale = _maximum(scale, abs(g[i]))
+    scale = 1.0 + scale
+    ok = True
+    it = 0
+    stop = False
+    while it < max_it and not stop:
+        # gradient, free set, optimality at x
+        gmax = 0.0
+        for i in range(m):
+            acc = g[i]
+            for j in range(m):
+                acc += H[i, j] * x[j]
+            grad[i] = acc
+        for i in range(m):
+            clamped = (x[i] <= lo[i] and grad[i] > 0) or (x[i] >= hi[i] and grad[i] < 0)
+            free[i] = not clamped
+            if free[i]:
+                gmax = _maximum(gmax, abs(grad[i]))
+        small = gmax <= tol * scale
+        ok_l = _masked_inverse(H, free, Hm, inv)
+        moved = False
+        small_n = False
+        if ok_l and not small:
+            for i in range(m):
+                if free[i]:
+                    acc = 0.0
+                    for j in range(m):
+                        if free[j]:
+                            acc += inv[i, j] * grad[j]
+                    dx[i] = -acc
+                else:
+                    dx[i] = 0.0
+            f0 = 0.0
+            for i in range(m):
+                hx = 0.0
+                for j in range(m):
+                    hx += H[i, j] * x[j]
+                f0 += g[i] * x[i] + 0.5 * x[i] * hx
+            step = 1.0
+            accepted = False
+            for _ in range(20):
+                qs = 0.0
+                lin = 0.0
+                for i in range(m):
+                    xs[i] = _clip(x[i] + step * dx[i], lo[i], hi[i])
+                for i in range(m):
+                    hx = 0.0
+                    for j in range(m):
+                        hx += H[i, j] * xs[j]
+                    qs += xs[i] * g[i] + 0.5 * xs[i] * hx
+                    lin += (xs[i] - x[i]) * grad[i]
+                if qs <= f0 + 1e-4 * lin:
+                    accepted = True
+                    break
+                step *= 0.5
+            if accepted:
+                moved = True
+                gmax = 0.0
+                for i in range(m):
+                    xn[i] = xs[i]
+                for i in range(m):
+                    acc = g[i]
+                    for j in range(m):
+                        acc += H[i, j] * xn[j]
+                    clamped = (xn[i] <= lo[i] and acc > 0) or (xn[i] >= hi[i] and acc < 0)
+                    if not clamped:
+                        gmax = _maximum(gmax, abs(acc))
+                small_n = gmax <= tol * scale
+                for i in range(m):
+                    x[i] = xn[i]
+        stop = (not moved) or small_n
+        ok = ok and (ok_l or small)
+        it += 1
+    for i in range(m):
+        acc = g[i]
+        for j in range(m):
+            acc += H[i, j] * x[j]
+        clamped = (x[i] <= lo[i] and acc > 0) or (x[i] >= hi[i] and acc < 0)
+        free[i] = not clamped
+    ok_f = _masked_inverse(H, free, Hm, inv)
+    return ok and ok_f
+
+
+@_jit
+def _derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, xn):
+    """``F [N, n, n+m]`` and the cost gradients ``lq [N, n+m]`` at ``(X, U)``; finite?"""
+    N, m = U.shape
+    n = X.shape[1]
+    smooth, i_u = pi[2], pi[3]
+    q, r, rr = w[0], w[2], w[3]
+    ok = True
+    for t in range(N):
+        _gamma(X[t], U[t], xn, F[t], True, pi, pf, ref, mlp, act, mw)
+        for c in range(n + m):
+            lq[t, c] = 0.0
+        for i in range(6):
+            e = _wrap(X[t, i]) if i == 1 else X[t, i]
+            lq[t, i] = 2.0 * q[i] * e
+        for j in range(m):
+            lq[t, n + j] = 2.0 * r[j] * U[t, j]
+            if smooth:
+                du = U[t, j] - X[t, i_u + j]
+                lq[t, n + j] += 2.0 * rr[j] * du
+                lq[t, i_u + j] = -2.0 * rr[j] * du
+        if ok and not (_all_finite(F[t]) and _all_finite(lq[t])):
+            ok = False
+    return ok
+
+
+@_jit
+def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, gu, dv, ws):
+    """``ilqr.backward_pass`` into ``kn [N, m]``, ``Kn [N, m, n]``, ``gu [N, m]``,
+    ``dv = (dV1, dV2)``; returns ``ok``."""
+    N, n, nz = F.shape
+    m = nz - n
+    smooth, i_u = pi[2], pi[3]
+    qT, r, rr = w[1], w[2], w[3]
+    (Vxx, Vx, lam, A, Q, qv, lamF, Mu, Quu, Qux, Kt, kt, M1,
+     free, inv, H, Hm, qu, gw, dxw, xsw, xnw, du_lo, du_hi, kinit) = ws  # fmt: skip
+    # terminal: V_xx = 2 diag(q_T) on the errors, V_x = lambda = its gradient
+    for i in range(n):
+        for j in range(n):
+            Vxx[i, j] = 0.0
+        Vx[i] = 0.0
+    for i in range(6):
+        e = _wrap(xN[i]) if i == 1 else xN[i]
+        Vxx[i, i] = 2.0 * qT[i]
+        Vx[i] = 2.0 * qT[i] * e
+    for i in range(n):
+        lam[i] = Vx[i]
+    ok = True
+    dv1, dv2 = 0.0, 0.0
+    for t in range(N - 1, -1, -1):
+        Ft = F[t]
+        # the products as row updates (axpy over contiguous rows, indexed by range
+        # variables only: vectorized)
+        for i in range(n):  # A = V_xx F [n, nz]
+            Ai = A[i]
+            Vi = Vxx[i]
+            for c in range(nz):
+                Ai[c] = 0.0
+            for k in range(n):
+                v = Vi[k]
+                Fk = Ft[k]
+                for c in range(nz):
+                    Ai[c] += v * Fk[c]
+        for a in range(nz):  # Q = F'V_xx F, q = l + F'V_x, F'lambda
+            Qa = Q[a]
+            for c in range(nz):
+                Qa[c] = 0.0
+            qv[a] = 0.0
+            lamF[a] = 0.0
+        for k in range(n):
+            Fk = Ft[k]
+            Ak = A[k]
+            vk, lk = Vx[k], lam[k]
+            for a in range(nz):
+                f = Fk[a]
+                Qa = Q[a]
+                for c in range(nz):
+                    Qa[c] += f * Ak[c]
+            for a in range(nz):
+                qv[a] += Fk[a] * vk
+                lamF[a] += Fk[a] * lk
+        for a in range(nz):
+            qv[a] += lq[t, a]
+            for c in range(a):
+                sym = 0.5 * (Q[a, c] + Q[c, a])
+                Q[a, c] = sym
+                Q[c, a] = sym
+        for i in range(6):  # the cost's Hessian: 2 diag(q) on the errors, 2 diag(r) on u
+            Q[i, i] += 2.0 * w[0][i]
+        for j in range(m):
+            Q[n + j, n + j] += 2.0 * r[j]
+            if smooth:
+                Q[n + j, n + j] += 2.0 * rr[j]
+                Q[i_u + j, i_u + j] += 2.0 * rr[j]
+                Q[n + j, i_u + j] += -2.0 * rr[j]
+                Q[i_u + j, n + j] += -2.0 * rr[j]
+        for j in range(m):  # Mu = f_u' F
+            Mj = Mu[j]
+            for c in range(nz):
+                Mj[c] = 0.0
+            for k in range(n):
+                Fk = Ft[k]
+                f = Fk[n + j]
+                for c in range(nz):
+                    Mj[c] += f * Fk[c]
+        for i in range(m):
+            for j in range(m):
+                Quu[i, j] = 0.5 * ((Q[n + i, n + j] + mu * Mu[i, n + j])
+                                   + (Q[n + j, n + i] + mu * Mu[j, n + i]))  # fmt: skip
+            for c in range(n):
+                Qux[i, c] = Q[n + i, c] + mu * Mu[i, c]
+            du_lo[i] = lo[t, i] - U[t, i]
+            du_hi[i] = hi[t, i] - U[t, i]
+            kinit[i] = k0[t, i]
+            qu[i] = qv[n + i]  # Q_u
+        if box:
+            ok_t = _box_qp(Quu, qu, du_lo, du_hi, kinit, qp_it, qp_tol, kt, free, inv, H, Hm,
+                           gw, dxw, xsw, xnw)  # fmt: skip
+            for i in range(m):
+                for c in range(n):
+                    if free[i]:
+                        acc = 0.0
+                        for j in range(m):
+                            if free[j]:
+                                acc += inv[i, j] * Qux[j, c]
+                        Kt[i, c] = -acc
+                    else:
+                        Kt[i, c] = 0.0
+        else:
+            for i in range(m):
+                free[i] = True
+            ok_t = _masked_inverse(Quu, free, Hm, inv)
+            for i in range(m):
+                acc = 0.0
+                for j in range(m):
+                    acc += inv[i, j] * qv[n + j]
+                kt[i] = -acc
+                for c in range(n):
+                    acc = 0.0
+                    for j in range(m):
+                        acc += inv[i, j] * Qux[j, c]
+                    Kt[i, c] = -acc
+        ok = ok and ok_t
+        # value update with the unregularized blocks
+        for i in range(m):  # M1 = Q_uu K [m, n]
+            for c in range(n):
+                acc = 0.0
+                for j in range(m):
+                    acc += Q[n + i, n + j] * Kt[j, c]
+                M1[i, c] = acc
+        for a in range(n):  # Q_xx + Q_xu K + K'Q_ux + K'Q_uu K
+            Aa = A[a]
+            Qa = Q[a]
+            for c in range(n):
+                Aa[c] = Qa[c]
+            for j in range(m):
+                qja, kja = Q[n + j, a], Kt[j, a]
+                Kj, Qj, Mj = Kt[j], Q[n + j], M1[j]
+                for c in range(n):
+                    Aa[c] += qja * Kj[c] + kja * Qj[c] + kja * Mj[c]
+        for a in range(n):
+            for c in range(n):
+                Vxx[a, c] = 0.5 * (A[a, c] + A[c, a])
+        quk = 0.0
+        kqk = 0.0
+        kmk = 0.0
+        for i in range(m):
+            quk += kt[i] * qv[n + i]
+            acc = 0.0
+            acc2 = 0.0
+            for j in range(m):
+                acc += Q[n + i, n + j] * kt[j]
+                acc2 += Mu[i, n + j] * kt[j]
+            kqk += kt[i] * acc
+            kmk += kt[i] * acc2
+        for a in range(n):
+            acc = qv[a]
+            for j in range(m):
+                qk = 0.0
+                for i in range(m):
+                    qk += Q[n + j, n + i] * kt[i]
+                acc += Q[n + j, a] * kt[j] + Kt[j, a] * qk + Kt[j, a] * qv[n + j]
+            Vx[a] = acc
+            lam[a] = lq[t, a] + lamF[a]
+        for j in range(m):
+            gu[t, j] = lq[t, n + j] + lamF[n + j]
+            kn[t, j] = kt[j]
+            for c in range(n):
+                Kn[t, j, c] = Kt[j, c]
+        dv1 += quk
+        dv2 += 0.5 * (kqk + mu * kmk)
+    dv[0], dv[1] = dv1, dv2
+    return ok and _all_finite(kn) and _all_finite(Kn)
+
+
+# ----------------------------------------------------------------------------- the solver
+
+
+@_jit
+def _solve_kernel(
+    x0, U0, lower, upper, mu0, iset, fset, pi, pf, ref, w, mlp,
+    X, U, Kfb, kff, hist_cost, hist_mu, hist_alpha, hist_ls, out_f, out_i,
+):  # fmt: skip
+    """The iLQR solve of ``ilqr.solve_pure`` (module docstring); results in the out arrays."""
+    N, m = U0.shape
+    n = x0.shape[0]
+    nz = n + m
+    max_it, ls_steps, ls_batch, qp_it, box = iset[0], iset[1], iset[2], iset[3], iset[4]
+    mu_min, mu_max, mu_factor = fset[0], fset[1], fset[2]
+    alpha_init, alpha_shrink, accept_ratio = fset[3], fset[4], fset[5]
+    cost_tol, step_tol, qp_tol = fset[6], fset[7], fset[8]
+    act = pi[4]
+    # work arrays, once per solve
+    sizes = mlp[0]
+    hmax = 0
+    for i in range(sizes.shape[0]):
+        hmax = max(hmax, sizes[i])
+    nin = sizes[0]
+    hsum = 0
+    for i in range(1, sizes.shape[0] - 1):
+        hsum += sizes[i]
+    mw = (np.empty(nin), np.empty(hmax), np.empty(hmax), np.empty(hsum),
+          np.empty((2, hmax)), np.empty(2), np.empty((2, nin)), np.empty(2),
+          np.zeros((12, nz)))  # fmt: skip
+    Fd = np.empty((n, nz))
+    F = np.empty((N, n, nz))
+    lq = np.empty((N, nz))
+    xn = np.empty(n)
+    dxr = np.empty(n)
+    Xn = np.empty((N + 1, n))
+    Un = np.empty((N, m))
+    Uold = np.empty((N, m))
+    kn = np.zeros((N, m))
+    Kn = np.zeros((N, m, n))
+    gu = np.empty((N, m))
+    dv = np.empty(2)
+    ws = (np.empty((n, n)), np.empty(n), np.empty(n), np.empty((n, nz)), np.empty((nz, nz)),
+          np.empty(nz), np.empty(nz), np.empty((m, nz)), np.empty((m, m)), np.empty((m, n)),
+          np.empty((m, n)), np.empty(m), np.empty((m, n)), np.empty(m, np.bool_),
+          np.empty((m, m)), np.empty((m, m)), np.empty((m, m)), np.empty(m), np.empty(m),
+          np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m))  # fmt: skip
+    # validity and the initial controls (finite, clipped to the usable bounds)
+    valid = _all_finite(x0) and np.isfinite(mu0) and mu0 >= 0
+    for t in range(N):
+        for j in range(m):
+            lo_, hi_ = lower[t, j], upper[t, j]
+            if lo_ != lo_ or hi_ != hi_ or not (lo_ <= hi_) or lo_ == np.inf or hi_ == -np.inf:
+                valid = False
+            lo_c = -np.inf if (lo_ != lo_ or lo_ == np.inf) else lo_
+            hi_c = np.inf if (hi_ != hi_ or hi_ == -np.inf) else hi_
+            u0 = U0[t, j] if np.isfinite(U0[t, j]) else 0.0
+            U[t, j] = _clip(u0, lo_c, hi_c)
+    J = _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fd)
+    finite0 = np.isfinite(J) and _all_finite(X)
+    status = _INVALID if not valid else (_RUNNING if finite0 else _NONFINITE)
+    if not (finite0 and valid):
+        J = np.inf
+    hist_cost[:] = np.nan
+    hist_cost[0] = J
+    hist_mu[:] = np.nan
+    hist_alpha[:] = 0.0
+    hist_ls[:] = 0
+    kff[:] = 0.0
+    Kfb[:] = 0.0
+    mu, delta, alpha = mu0, 1.0, 0.0
+    reg_total, expected, gnorm = 0, np.nan, np.nan
+    it = 0
+    P = min(ls_batch, ls_steps)
+    while status == _RUNNING:
+        finite_d = _derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, xn)
+        alpha = 0.0
+        if not finite_d:
+            hist_cost[it + 1] = J
+            hist_mu[it] = mu
+            it += 1
+            status = _NONFINITE
+            break
+        tries = 0
+        while True:
+            if tries > 0:
+                delta = max(mu_factor, delta * mu_factor)
+                mu = max(mu_min, mu * delta)
+            ok = _backward(F, lq, X[N], U, lower, upper, kff, mu, box, qp_it, qp_tol, w, pi,
+                           kn, Kn, gu, dv, ws)  # fmt: skip
+            tries += 1
+            if ok or not (mu <= mu_max):
+                break
+        n_inc = tries - 1
+        expected1 = -(dv[0] + dv[1])
+        conv_pre = ok and expected1 <= cost_tol * abs(J)
+        do_search = ok and not conv_pre
+        accepted = False
+        i_ls = 0
+        Jn = J
+        if do_search:
+            for j in range(ls_steps):
+                a = alpha_init * alpha_shrink**j
+                Jn = _rollout(x0, X, U, kn, Kn, a, lower, upper, Xn, Un, pi,
+                              pf, ref, w, mlp, act, mw, dxr, Fd)  # fmt: skip
+                finite = np.isfinite(Jn) and _all_finite(Xn) and _all_finite(Un)
+                actual = J - Jn
+                exp_a = -(a * dv[0] + a * a * dv[1])
+                if finite and actual > 0 and actual >= accept_ratio * exp_a:
+                    accepted = True
+                    alpha = a
+                    i_ls = min((j // P + 1) * P, ls_steps)
+                    break
+            if not accepted:
+                i_ls = ls_steps
+        Uold[:, :] = U
+        Jold = J
+        if accepted:
+            X[:, :] = Xn
+            U[:, :] = Un
+            J = Jn
+        ls_failed = do_search and not accepted
+        if ls_failed:
+            delta_next = max(mu_factor, delta * mu_factor)
+            mu_next = max(mu_min, mu * delta_next)
+        else:
+            delta_next = min(1.0 / mu_factor, delta / mu_factor)
+            mu_next = mu * delta_next
+            if not mu_next > mu_min:
+                mu_next = 0.0
+        dmax, umax = 0.0, 0.0
+        for t in range(N):
+            for j in range(m):
+                dmax = _maximum(dmax, abs(U[t, j] - Uold[t, j]))
+                umax = _maximum(umax, abs(U[t, j]))
+        step_small = dmax <= step_tol * (1.0 + umax)
+        conv_post = accepted and ((Jold - J <= cost_tol * abs(Jold)) or step_small)
+        hist_cost[it + 1] = J
+        hist_mu[it] = mu
+        hist_alpha[it] = alpha
+        hist_ls[it] = i_ls
+        it += 1
+        if not ok:
+            status = _REGFAIL
+        elif conv_pre or conv_post:
+            status = _CONVERGED
+        elif ls_failed and mu_next > mu_max:
+            status = _LSFAIL
+        elif it >= max_it:
+            status = _MAXIT
+        gnorm = 0.0
+        for t in range(N):
+            for j in range(m):
+                g = gu[t, j]
+                if (Uold[t, j] <= lower[t, j] and g > 0) or (Uold[t, j] >= upper[t, j] and g < 0):
+                    g = 0.0
+                gnorm = _maximum(gnorm, abs(g))
+        reg_total += n_inc
+        if ok:
+            mu, delta = mu_next, delta_next
+            kff[:, :] = kn
+            Kfb[:, :, :] = Kn
+            expected = expected1
+    out_f[0], out_f[1], out_f[2], out_f[3], out_f[4] = J, mu, alpha, expected, gnorm
+    out_i[0], out_i[1], out_i[2] = it, status, reg_total
+
+
+# ----------------------------------------------------------------------------- Python side
+
+
+def check_problem(problem: TrackingProblem) -> None:
+    """Raise ValueError unless the kernel knows ``problem``'s kinematics and model.
+
+    Raises:
+        ValueError: naming the unknown kinematics family, formulation or model.
+    """
+    if not isinstance(problem, TrackingProblem):
+        raise ValueError(f"ilqr_numba: need a TrackingProblem, got {type(problem).__name__}")
+    kin = problem._kinematics
+    family = getattr(kin, "family", "custom")
+    if family not in FAMILIES:
+        raise ValueError(
+            f"ilqr_numba: {problem.vehicle}: kinematics family {family!r} is not compiled "
+            f"(known: {', '.join(FAMILIES)}); use the JAX backend"
+        )
+    if problem.formulation not in ("paper", "frenet"):
+        raise ValueError(f"ilqr_numba: unknown formulation {problem.formulation!r}")
+    if not isinstance(kin.model_step, MLPStep):
+        raise ValueError(
+            f"ilqr_numba: {problem.vehicle}: the model_step {kin.model_step!r} is not an "
+            "nnilqr.dynamics.MLPStep (only the learned MLP is compiled); use the JAX backend"
+        )
+    if kin.model_dim != 2:
+        raise ValueError(f"ilqr_numba: model state size {kin.model_dim} != 2")
+    if family == "bicycle":
+        for name in ("wheelbase", "max_steer", "dt"):
+            v = float(getattr(kin, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"ilqr_numba: bicycle kinematics without a valid {name} ({v})")
+
+
+def _f64(a: Any) -> NDArray[np.float64]:
+    return np.ascontiguousarray(np.asarray(a, dtype=np.float64))
+
+
+def pack_model(model_params: Any, m: int) -> tuple[NDArray, ...]:
+    """``(weights, normalizer)`` of the MLP as the kernel's flat arrays.
+
+    Args:
+        model_params: ``(weights ((W_0 [2+m, h_0], b_0), ..., (W_L [h, 2], b_L)), normalizer)``.
+        m: the number of commands.
+    Returns:
+        ``(sizes [L+1] int64, W flat (each layer [in, out] row-major), bias flat,
+        in_mean [2+m], in_std [2+m], out_mean [2], out_std [2], delta_mask [2],
+        linT [2, 2+m])``.
+    Raises:
+        ValueError: the parameters are not such an MLP with at least one hidden layer.
+    """
+    try:
+        weights, nrm = model_params
+        layers = [(_f64(W), _f64(b)) for W, b in weights]
+        norm = [_f64(getattr(nrm, k)) for k in ("in_mean", "in_std", "out_mean", "out_std")]
+        dmask, lin = _f64(nrm.delta_mask), _f64(nrm.linear)
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"ilqr_numba: model_params are not (weights, normalizer): {exc}") from exc
+    if len(layers) < 2:
+        raise ValueError("ilqr_numba: the MLP needs at least one hidden layer")
+    sizes = [layers[0][0].shape[0]] + [W.shape[1] for W, _ in layers]
+    nin = 2 + m
+    for (W, b), d_in, d_out in zip(layers, sizes[:-1], sizes[1:], strict=True):
+        if W.shape != (d_in, d_out) or b.shape != (d_out,):
+            raise ValueError(f"ilqr_numba: MLP layer shapes {W.shape}, {b.shape} do not chain")
+    if sizes[0] != nin or sizes[-1] != 2 or lin.shape != (nin, 2):
+        raise ValueError(f"ilqr_numba: MLP maps {sizes[0]} -> {sizes[-1]}, need {nin} -> 2")
+    wt = np.concatenate([W.ravel() for W, _ in layers])
+    bias = np.concatenate([b for _, b in layers])
+    return (np.asarray(sizes, np.int64), wt, bias, *norm, dmask, _f64(lin.T))
+
+
+class Solver:
+    """The compiled solve of one tracking problem with fixed settings (the MPC's backend).
+
+    Args:
+        problem: a tracking problem the kernel knows (:func:`check_problem`).
+        settings: iLQR settings (:class:`ilqr.Settings`).
+    Raises:
+        ValueError: the problem's kinematics or model are not compiled.
+    """
+
+    def __init__(self, problem: TrackingProblem, settings: ilqr.Settings = ilqr.Settings()) -> None:
+        check_problem(problem)
+        kin = problem._kinematics
+        self.problem = problem
+        self.settings = settings
+        s = settings
+        self._iset = np.array(
+            [s.max_iterations, s.line_search_steps, s.line_search_batch, s.qp_max_iterations,
+             1 if s.bounds == "box" else 0],
+            dtype=np.int64,
+        )  # fmt: skip
+        self._fset = np.array(
+            [s.mu_min, s.mu_max, s.mu_factor, s.alpha_init, s.alpha_shrink, s.accept_ratio,
+             s.cost_tolerance, s.step_tolerance, s.qp_tolerance],
+            dtype=np.float64,
+        )  # fmt: skip
+        bicycle = kin.family == "bicycle"
+        frenet = problem.formulation == "frenet"
+        smooth = problem.weights.smooth
+        nv = 3 if bicycle else 2
+        i_u = 6 + nv + (1 if frenet else 0)
+        self._pi = np.array(
+            [_BICYCLE if bicycle else _UNICYCLE, int(frenet), int(smooth), i_u,
+             _ACTIVATION_CODE[kin.model_step.activation]],
+            dtype=np.int64,
+        )  # fmt: skip
+        self._geometry = (
+            float(kin.dt) if bicycle else float(problem.dt),
+            float(kin.wheelbase) if bicycle else 1.0,
+            float(kin.max_steer) if bicycle else 1.0,
+        )
+        self._dt = float(problem.dt)
+        self._model_key: Any = None
+        self._model: tuple[NDArray, ...] | None = None
+        self._bounds_key: Any = None
+        self._bounds: tuple[NDArray, NDArray] | None = None
+        w = problem.weights
+        self._default_weights = self._weights(w)
+
+    @staticmethod
+    def _weights(w: Any) -> tuple[NDArray, ...]:
+        q = _f64(w.error_diagonal)
+        rate = w.control_rate if w.control_rate is not None else (0.0,) * len(w.control)
+        return (q, q * w.terminal_scale, _f64(w.control), _f64(rate))
+
+    def model(self, model_params: Any) -> tuple[NDArray, ...]:
+        """The packed MLP (:func:`pack_model`), cached by the identity of ``model_params``."""
+        if self._model is None or self._model_key is not model_params:
+            self._model = pack_model(model_params, self.problem.m)
+            self._model_key = model_params
+        return self._model
+
+    # -- the solve ---------------------------------------------------------------------------
+    def solve(
+        self,
+        x0: ArrayLike,
+        U0: ArrayLike,
+        params: dict[str, Any],
+        lower: ArrayLike | None = None,
+        upper: ArrayLike | None = None,
+        *,
+        mu0: float | None = None,
+    ) -> ilqr.Solution:
+        """As ``ilqr.solve`` on the problem: ``x0 [n]``, ``U0 [N, m]``, ``params`` from
+        ``problem.make_params``, ``lower``/``upper`` ``[m]`` or ``[N, m]`` (None: unbounded).
+
+        Returns:
+            :class:`ilqr.Solution` of numpy arrays, ``status`` an :class:`ilqr.Status`.
+        Raises:
+            ValueError: only if ``U0`` is not a non-empty 2-D array.
+        """
+        p = self.problem
+        U0 = np.asarray(U0, dtype=np.float64)
+        if U0.ndim != 2 or U0.shape[0] < 1 or U0.shape[1] < 1:
+            raise ValueError(f"solve: U0 must be a non-empty [N, m] array, got shape {U0.shape}")
+        N, m = U0.shape
+        x0 = np.asarray(x0, dtype=np.float64)
+        lo = _bounds(-np.inf if lower is None else lower, N, m)
+        hi = _bounds(np.inf if upper is None else upper, N, m)
+        mu = float(self.settings.mu_init if mu0 is None else mu0)
+        if x0.shape != (p.n,) or m != p.m or lo is None or hi is None:
+            return _invalid(U0, lo, hi, x0, self.settings)
+        ref = (_f64(params["ref_s"]), _f64(params["ref_curvature"]), _f64(params["ref_speed"]))
+        w = (_f64(params["q"]), _f64(params["q_terminal"]), _f64(params["r"]),
+             _f64(params["r_rate"]))  # fmt: skip
+        lever = float(np.asarray(params["lever"]))
+        return self._run(x0, U0, lo, hi, mu, ref, w, lever, self.model(params["model"]))
+
+    def _run(self, x0, U0, lo, hi, mu, ref, w, lever, mlp) -> ilqr.Solution:
+        N, m = U0.shape
+        n = x0.shape[0]
+        I = self.settings.max_iterations
+        pf = np.array([*self._geometry, lever], dtype=np.float64)
+        X = np.empty((N + 1, n))
+        U = np.empty((N, m))
+        K = np.empty((N, m, n))
+        k = np.empty((N, m))
+        hc, hm, ha = np.empty(I + 1), np.empty(I), np.empty(I)
+        hl = np.empty(I, np.int64)
+        out_f = np.empty(5)
+        out_i = np.empty(3, np.int64)
+        _solve_kernel(
+            x0, np.ascontiguousarray(U0), lo, hi, float(mu), self._iset, self._fset, self._pi,
+            pf, ref, w, mlp, X, U, K, k, hc, hm, ha, hl, out_f, out_i,
+        )  # fmt: skip
+        return ilqr.Solution(
+            X=X,
+            U=U,
+            cost=out_f[0],
+            iterations=int(out_i[0]),
+            mu=out_f[1],
+            alpha=out_f[2],
+            status=ilqr.Status(int(out_i[1])),
+            stats=ilqr.Stats(
+                cost_history=hc,
+                mu_history=hm,
+                alpha_history=ha,
+                line_search_steps=hl,
+                regularization_increases=int(out_i[2]),
+                expected_reduction=out_f[3],
+                gradient_norm=out_f[4],
+                K=K,
+                k=k,
+            ),
+        )
+
+    # -- the MPC's step ----------------------------------------------------------------------
+    def error_state(
+        self,
+        pose: ArrayLike,
+        model_state: ArrayLike,
+        point: ArrayLike,
+        steer: float,
+        accel: float,
+        u_prev: ArrayLike,
+        lever: float,
+    ) -> NDArray[np.float64]:
+        """``problem.error_state`` in numpy: ``psi_0 [n]`` from ``pose [3]``, ``model_state
+        [2]`` and the projection ``point [6] = (s, x, y, heading, curvature, speed)``."""
+        p = self.problem
+        px, py, pth = (float(v) for v in np.asarray(pose, dtype=np.float64))
+        xm = np.asarray(model_state, dtype=np.float64)
+        s, xr, yr, h, kappa, vr = (float(v) for v in np.asarray(point, dtype=np.float64))
+        bicycle = self._pi[0] == _BICYCLE
+        vs = [float(xm[0]), float(xm[1])] + ([float(steer)] if bicycle else [])
+        dx, dy = px - xr, py - yr
+        d = -math.sin(h) * dx + math.cos(h) * dy
+        th = math.pi - (math.pi - (pth - h)) % (2.0 * math.pi)
+        v = vs[0]
+        b = float(lever)
+        yaw = v * math.tan(vs[2]) / self._geometry[1] if bicycle else vs[1]
+        if self._pi[1]:
+            along = v * math.cos(th) - b * yaw * math.sin(th)
+            dth = yaw - kappa * (along / max(1.0 - kappa * d, _FLOOR))
+        else:
+            dth = yaw
+        dd = v * math.sin(th) + b * yaw * math.cos(th)
+        parts = [d, th, v - vr, dd, dth, float(accel), *vs]
+        if self._pi[1]:
+            parts.append(s)
+        if self._pi[2]:
+            parts.extend(float(c) for c in np.asarray(u_prev, dtype=np.float64))
+        x0 = np.asarray(parts, dtype=np.float64)
+        if x0.shape != (p.n,):
+            raise ValueError(f"error_state: got {x0.shape[0]} entries, the problem has {p.n}")
+        return x0
+
+    def step(
+        self,
+        pose: ArrayLike,
+        model_state: ArrayLike,
+        point: ArrayLike,
+        steer: float,
+        accel: float,
+        u_prev: ArrayLike,
+        lever: float,
+        window: ArrayLike,
+        model_params: Any,
+        U0: ArrayLike,
+        mu0: float,
+        lower: ArrayLike,
+        upper: ArrayLike,
+    ) -> ilqr.Solution:
+        """One MPC solve, the arguments of ``mpc.fused_step`` (``window [K, 6]``, ``U0 [N, m]``,
+        ``lower``/``upper`` ``[m]`` or ``[N, m]``), with the problem's default weights."""
+        x0 = self.error_state(pose, model_state, point, steer, accel, u_prev, lever)
+        U0 = np.asarray(U0, dtype=np.float64)
+        N, m = U0.shape
+        key = (id(lower), id(upper), N)
+        if self._bounds is None or self._bounds_key != key:
+            lo, hi = _bounds(lower, N, m), _bounds(upper, N, m)
+            if lo is None or hi is None:
+                return _invalid(U0, lo, hi, x0, self.settings)
+            self._bounds, self._bounds_key = (lo, hi), key
+            self._bounds_refs = (lower, upper)  # keep the ids valid
+        lo, hi = self._bounds
+        win = np.asarray(window, dtype=np.float64)
+        ref = (_f64(win[:, 0]), _f64(win[:, 4]), _f64(win[:, 5]))
+        return self._run(
+            x0, U0, lo, hi, float(mu0), ref, self._default_weights, float(lever),
+            self.model(model_params),
+        )  # fmt: skip
+
+
+def _bounds(value: Any, N: int, m: int) -> NDArray[np.float64] | None:
+    b = np.asarray(value, dtype=np.float64)
+    if b.shape in ((m,), (), (N, m)):
+        return np.ascontiguousarray(np.broadcast_to(b, (N, m)))
+    return None
+
+
+def _invalid(U0: NDArray, lo: Any, hi: Any, x0: NDArray, s: ilqr.Settings) -> ilqr.Solution:
+    """``Status.INVALID_INPUT`` with finite controls inside the usable bounds."""
+    N, m = U0.shape
+    n = x0.shape[0] if x0.ndim == 1 else 0
+    U = np.where(np.isfinite(U0), U0, 0.0)
+    if lo is not None and hi is not None:
+        lo_c = np.where(np.isnan(lo) | (lo == np.inf), -np.inf, lo)
+        hi_c = np.where(np.isnan(hi) | (hi == -np.inf), np.inf, hi)
+        U = np.clip(U, lo_c, hi_c)
+    I = s.max_iterations
+    return ilqr.Solution(
+        X=np.full((N + 1, n), np.nan),
+        U=U,
+        cost=np.inf,
+        iterations=0,
+        mu=float(s.mu_init),
+        alpha=0.0,
+        status=ilqr.Status.INVALID_INPUT,
+        stats=ilqr.Stats(
+            cost_history=np.full(I + 1, np.nan),
+            mu_history=np.full(I, np.nan),
+            alpha_history=np.zeros(I),
+            line_search_steps=np.zeros(I, np.int64),
+            regularization_increases=0,
+            expected_reduction=np.nan,
+            gradient_norm=np.nan,
+            K=np.zeros((N, m, n)),
+            k=np.zeros((N, m)),
+        ),
+    )
+
+
+_SOLVERS: dict[tuple[int, ilqr.Settings], tuple[TrackingProblem, Solver]] = {}
+
+
+def solve(
+    problem: TrackingProblem,
+    x0: ArrayLike,
+    U0: ArrayLike,
+    params: dict[str, Any],
+    lower: ArrayLike | None = None,
+    upper: ArrayLike | None = None,
+    settings: ilqr.Settings = ilqr.Settings(),
+    *,
+    mu0: float | None = None,
+) -> ilqr.Solution:
+    """``ilqr.solve(problem.dynamics, problem.cost, problem.terminal_cost, x0, U0, params,
+    lower, upper, settings, mu0=mu0)``, compiled (shapes as there; None bounds: unbounded).
+
+    Raises:
+        ValueError: the problem is not compiled (:func:`check_problem`), or ``U0`` is not a
+            non-empty 2-D array.
+    """
+    key = (id(problem), settings)
+    hit = _SOLVERS.get(key)
+    if hit is None or hit[0] is not problem:
+        hit = (problem, Solver(problem, settings))
+        _SOLVERS[key] = hit
+    return hit[1].solve(x0, U0, params, lower, upper, mu0=mu0)
