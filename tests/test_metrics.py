@@ -46,7 +46,9 @@ def test_run_metrics_true_and_measured_and_solver() -> None:
     assert m.measured.ace == pytest.approx(0.2) and m.measured.mce == pytest.approx(0.3)
     assert m.true.ave == pytest.approx(0.5) and m.true.mve == pytest.approx(1.0)
     assert m.measured.ave == pytest.approx(0.475)
-    assert m.solve_ms_p50 == pytest.approx(2.0) and m.solve_ms_max == pytest.approx(3.0)
+    # the first solve (1 ms here) compiles: reported alone, not a solve time
+    assert m.solve_ms_p50 == pytest.approx(2.5) and m.solve_ms_max == pytest.approx(3.0)
+    assert m.compile_ms == pytest.approx(1.0)
     assert m.fallback_steps == 1 and m.safe_stop_steps == 2 and m.steps == 4
     d = m.to_dict()
     assert d["ace"] == m.true.ace and d["ace_measured"] == m.measured.ace
@@ -78,3 +80,25 @@ def test_run_metrics_names_missing_columns() -> None:
     log = pd.DataFrame({c: [0.0] for c in RUN_COLUMNS if c != "v_ref"})
     with pytest.raises(ValueError, match="v_ref"):
         run_metrics(log)
+
+
+def test_solve_ms_max_leaves_out_the_compiling_first_solve() -> None:
+    """The first solve that ran iterations (after steps waiting for a fix) compiles the solver;
+    it is ``compile_ms``, and ``solve_ms_max`` is the slowest warm solve."""
+    log = pd.DataFrame(
+        {
+            "cte_true": [0.0] * 5,
+            "cte_meas": [0.0] * 5,
+            "v_true": [1.0] * 5,
+            "v_meas": [1.0] * 5,
+            "v_ref": [1.0] * 5,
+            "solve_ms": [0.1, 20000.0, 4.0, 6.0, 5.0],  # waiting, compiling, warm
+            "iterations": [0, 3, 3, 3, 3],
+            "fallback": [False] * 5,
+            "safe_stop": [False] * 5,
+        }
+    )
+    m = run_metrics(log)
+    assert m.compile_ms == pytest.approx(20000.0)
+    assert m.solve_ms_max == pytest.approx(6.0)
+    assert m.to_dict()["compile_ms"] == pytest.approx(20000.0)

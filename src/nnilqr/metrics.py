@@ -3,11 +3,15 @@
 - ACE / MCE: mean and maximum absolute cross-track error, m.
 - AVE / MVE: mean and maximum absolute speed error ``|v − v_ref|`` at the closest reference
   point, m/s.
-- Solve time p50 / p99 / max in milliseconds, and the counts of fallback and safe-stop steps.
+- Solve time p50 / p99 / max in milliseconds of the warm solves, and the counts of fallback and
+  safe-stop steps. The first solve compiles the solver (JIT: seconds, not milliseconds): it is
+  left out of the solve-time figures and reported alone as ``compile_ms``. The first solve is
+  the first row that ran solver iterations (``iterations > 0``) when the log has that column,
+  else the first row with a finite ``solve_ms``.
 
-Each tracking figure comes two ways (DESIGN.md): against the TRUE position and speed (the honest
-figure, ``true``) and from what the vehicle's GPS reported (``measured``, the way the paper
-measured, comparable to its Table I).
+Each tracking figure comes two ways (docs/design.md): against the TRUE position and speed (the
+honest figure, ``true``) and from what the vehicle's GPS reported (``measured``, the way the
+paper measured, comparable to its Table I).
 
 A run log is a table (pandas DataFrame) with at least the columns of :data:`RUN_COLUMNS`.
 The measured figures use the rows where the GPS had a fix (finite ``cte_meas`` and
@@ -58,6 +62,7 @@ class RunMetrics:
     fallback_steps: int
     safe_stop_steps: int
     steps: int
+    compile_ms: float = float("nan")
 
     def to_dict(self) -> dict[str, float | int]:
         """Flat dictionary: ``ace, mce, ave, mve`` (true), ``*_measured``, solver figures."""
@@ -67,6 +72,7 @@ class RunMetrics:
             solve_ms_p50=self.solve_ms_p50,
             solve_ms_p99=self.solve_ms_p99,
             solve_ms_max=self.solve_ms_max,
+            compile_ms=self.compile_ms,
             fallback_steps=self.fallback_steps,
             safe_stop_steps=self.safe_stop_steps,
             steps=self.steps,
@@ -110,8 +116,17 @@ def run_metrics(log: pd.DataFrame) -> RunMetrics:
         raise ValueError(f"run log lacks columns {missing} (has {list(log.columns)})")
     if len(log) == 0:
         raise ValueError("run log has no rows")
-    solve = log["solve_ms"].to_numpy(dtype=np.float64)
-    solve = solve[np.isfinite(solve)]
+    solve_all = log["solve_ms"].to_numpy(dtype=np.float64)
+    finite = np.isfinite(solve_all)
+    first = np.flatnonzero(finite)
+    if "iterations" in log.columns:
+        ran = np.flatnonzero(finite & (log["iterations"].to_numpy(dtype=np.float64) > 0))
+        first = ran if ran.size else first
+    compile_ms = float(solve_all[first[0]]) if first.size else float("nan")
+    warm = finite.copy()
+    if first.size:
+        warm[first[0]] = False
+    solve = solve_all[warm]
     if solve.size == 0:
         solve = np.array([np.nan])
     v_ref_meas = log["v_ref_meas"] if "v_ref_meas" in log.columns else log["v_ref"]
@@ -133,4 +148,5 @@ def run_metrics(log: pd.DataFrame) -> RunMetrics:
         fallback_steps=int(np.sum(log["fallback"].to_numpy(dtype=bool))),
         safe_stop_steps=int(np.sum(log["safe_stop"].to_numpy(dtype=bool))),
         steps=len(log),
+        compile_ms=compile_ms,
     )
