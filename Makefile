@@ -41,7 +41,7 @@ bench: $(STAMP)  ## run every benchmark (prints tables, writes benchmarks/result
 clean:  ## remove the virtual environment and caches
 	rm -rf $(VENV) .venv-ros2 .pytest_cache .ruff_cache .hypothesis
 
-# ROS 2 (issue 8): the ros-kilted-* wheels' bootstrapper re-executes every Python process of the
+# ROS 2: the ros-kilted-* wheels' bootstrapper re-executes every Python process of the
 # environment it is installed in, so ROS lives in its own environment, never in .venv;
 # tests/test_ros2.py runs the nodes with .venv-ros2/bin/python and skips when it is missing.
 VENV_ROS2 := .venv-ros2

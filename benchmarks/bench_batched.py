@@ -190,7 +190,7 @@ _PROBLEMS: dict[Any, Any] = {}
 def closed_loop_task(vehicle: str, model_path: str, seed: int, steps: int, N: int) -> dict:
     """Worker task: one closed loop of ``steps`` periods (``sim.run``: plant, GNSS, EKF, MPC
     with N and 3 iterations) with GNSS noise ``seed``; its MPC steps, wall and CPU seconds."""
-    mod = get_vehicle(vehicle)
+    vdef = get_vehicle(vehicle)
     model = dynamics.load(model_path)
     ref = tracks.load_reference(TRACK[vehicle], vehicle=vehicle, seed=0)
     mpc = build_mpc(vehicle, model, ref, N, 3, cache=_PROBLEMS)
@@ -199,9 +199,9 @@ def closed_loop_task(vehicle: str, model_path: str, seed: int, steps: int, N: in
         tracks.default_plant(vehicle),
         mpc,
         ref,
-        mod.MODEL_STATE_NAMES,
+        vdef.spec.state_names,
         seed=seed,
-        config=sim_config_for_steps(ref, steps, mod.SPEC.dt),
+        config=sim_config_for_steps(ref, steps, vdef.spec.dt),
     )
     log = result.log
     return {

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-# Single thread is faster for these sizes (issue 2); must be set before jax is imported.
+# Single thread is faster for these sizes (measured); must be set before jax is imported.
 os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "")
     + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"

@@ -89,7 +89,7 @@ def record_problems(
 ) -> list[dict[str, Any]]:
     """Run the closed loop and return every warm solve's inputs (step >= 1): the MPC's
     ``fused_step`` calls, with the error state and params it builds inside made explicit."""
-    mod = get_vehicle(vehicle)
+    vdef = get_vehicle(vehicle)
     ref = tracks.load_reference(TRACK[vehicle], vehicle=vehicle, seed=0)
     mpc = build_mpc(vehicle, model, ref, horizon, iterations)
     timed = TimedController(mpc)
@@ -122,9 +122,9 @@ def record_problems(
             tracks.default_plant(vehicle),
             timed,
             ref,
-            mod.MODEL_STATE_NAMES,
+            vdef.spec.state_names,
             seed=0,
-            config=sim_config_for_steps(ref, steps, mod.SPEC.dt),
+            config=sim_config_for_steps(ref, steps, vdef.spec.dt),
         )
     finally:
         mpc_module.fused_step = original
@@ -486,8 +486,8 @@ def run_case(
     calls = record_problems(vehicle, model, N, 3, steps)
     pick = np.unique(np.linspace(0, len(calls) - 1, n_problems).round().astype(int))
     calls = [calls[i] for i in pick]
-    mod = get_vehicle(vehicle)
-    problem, _ = mod.tracking_problem(model, 128, "frenet")
+    vdef = get_vehicle(vehicle)
+    problem, _ = vdef.tracking_problem(model, 128, "frenet")
     t0 = time.perf_counter()
     cp = casadi_problem(problem, model)
     err = check_transcription(problem, cp, calls)

@@ -6,7 +6,7 @@ Usage::
     .venv/bin/python benchmarks/bench_plants.py --smoke   # no real data: plant-made logs, < 1 min
     .venv/bin/python benchmarks/bench_plants.py --logs gem_tamu drive_asphalt   # a subset
 
-What it measures (issue 4): each plant, with its DEFAULT parameters (the calibrated ones), is
+What it measures: each plant, with its DEFAULT parameters (the calibrated ones), is
 replayed open loop over windows of a real log: every window starts at the logged state and is
 driven by the logged commands only; the RMSE of the replayed against the logged speed (and yaw
 rate for the Warthog) is the figure. The same is done for a naive per-channel first-order lag
@@ -79,7 +79,9 @@ from rich.table import Table
 
 from nnilqr.logs import Log, read_log, resample, write_parquet
 from nnilqr.vehicles import gem as gm
+from nnilqr.vehicles import get as get_vehicle
 from nnilqr.vehicles import warthog as wm
+from nnilqr.vehicles.calibration import replay_windows
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_info
@@ -244,10 +246,8 @@ def to_arrays(log: Log, vehicle: str, bridge_s: float = 0.0) -> Arrays:
 
 
 def windows_of(arr: Arrays, vehicle: str, window_s: float) -> list[tuple[int, int]]:
-    """Full replay windows ``[(start, stop)]`` of the vehicle module's own window rule."""
-    if vehicle == "warthog":
-        return wm.replay_windows(arr.segment, window_s, arr.dt, min_s=window_s)
-    return gm.replay_windows(arr.segment, arr.dt, window_s)
+    """Full replay windows ``[(start, stop)]`` (the shared calibration window rule)."""
+    return replay_windows(arr.segment, arr.dt, window_s)
 
 
 def _warthog_lag_path(
@@ -438,13 +438,13 @@ def smoke_log(vehicle: str, seconds: float, seed: int, folder: Path) -> tuple[Lo
     """A short noise-free joystick drive of the default plant, through Parquet and read_log."""
     from nnilqr.collect import OdometryNoise, drive, record_to_log
 
-    mod: Any = wm if vehicle == "warthog" else gm
-    plant = wm.WarthogPlant() if vehicle == "warthog" else gm.GemPlant()
+    vdef = get_vehicle(vehicle)
+    plant = vdef.plant()[0]
     rec = drive(
-        plant, mod.joystick_command, seconds / 60.0, seed,
+        plant, vdef.joystick(plant), seconds / 60.0, seed,
         noise=OdometryNoise(sigma={}), progress=False,
     )  # fmt: skip
-    log = record_to_log(rec, mod.LOG_CHANNELS, source=f"smoke {vehicle} seed {seed}")
+    log = record_to_log(rec, vdef.log_channels, source=f"smoke {vehicle} seed {seed}")
     path = write_parquet(log, folder / f"smoke_{vehicle}.parquet")
     back, _ = read_log(path, "nnilqr-parquet")
     return back, f"{seconds:g} s joystick drive of the default {vehicle} plant (noise-free)"
@@ -550,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Targets: Warthog v <= 0.3 m/s, w <= 0.3 rad/s; GEM speed <= 0.4 m/s (issue 4).",
+        epilog="Targets: Warthog v <= 0.3 m/s, w <= 0.3 rad/s; GEM speed <= 0.4 m/s.",
     )
     keys = [c.key for c in CASES]
     parser.add_argument(

@@ -11,7 +11,7 @@ What it measures (written to ``benchmarks/results/bench_train.json`` with machin
    driving on the plant (``--simulated-minutes``), then the fit with the paper run's defaults:
    collect and fit wall time, samples/s, epochs to the early stop. Needs no real data.
 1. Warthog TAMU paired log (``warthog_dynamics_data``): training time and throughput of
-   :func:`nnilqr.dynamics.fit` on the whole log (~25k pairs, the issue's <= 60 s target), and
+   :func:`nnilqr.dynamics.fit` on the whole log (~25k pairs, target <= 60 s), and
    the held-out validation table (MLP vs ARX vs persistence) for both target forms
    (``predict_delta`` True/False) and for the paper's one-step loss (``rollout_steps=1``),
    trained on 80 % of the log and validated on the other 20 % (whole 60 s time blocks).

@@ -326,6 +326,7 @@ def test_factory_errors() -> None:
     ref = STRAIGHT["gem"]
     with pytest.raises(ValueError, match="Stanley"):
         B.make_baseline("stanley", "warthog", ref)
+    assert not B.supports_baseline("stanley", "warthog") and B.supports_baseline("lqr", "gem")
     with pytest.raises(ValueError, match="unknown baseline"):
         B.make_baseline("mpc-ish", "gem", ref)
     with pytest.raises(ValueError, match="unknown vehicle"):
@@ -369,3 +370,25 @@ def test_doubling_riccati_raises_without_a_stabilising_solution() -> None:
     A, B_ = np.diag([2.0, 0.5]), np.array([[0.0], [1.0]])
     with pytest.raises(np.linalg.LinAlgError):
         B.solve_dare(A, B_, np.eye(2), np.eye(1))
+
+
+@pytest.mark.parametrize(("name", "vehicle"), COMBOS)
+def test_waits_for_the_first_fix_then_drives(name: str, vehicle: str) -> None:
+    """A baseline without a pose yet holds the safe command (not an invalid step) until the
+    first fix, then drives; past ``startup_timeout`` it stops with its own status."""
+    spec = SPECS[vehicle]
+    steer = 0.0 if vehicle == "gem" else None
+    ctrl = B.make_baseline(name, vehicle, STRAIGHT[vehicle])
+    no_fix = np.full(3, np.nan)
+    for k in range(12):
+        u, rec = ctrl.step(Observation(k * spec.dt, no_fix, np.array([0.0, 0.0]), steer))
+        assert rec.status == "waiting_for_fix" and not rec.safe_stop
+        np.testing.assert_allclose(u, spec.safe_command)
+    u, rec = ctrl.step(Observation(12 * spec.dt, np.array([5.0, 0.0, 0.0]), np.zeros(2), steer))
+    assert rec.status == name and not rec.safe_stop
+    safety = B.SafetyConfig(startup_timeout=0.2)
+    ctrl = B.make_baseline(name, vehicle, STRAIGHT[vehicle], safety=safety)
+    recs = [ctrl.step(Observation(k * spec.dt, no_fix, np.zeros(2), steer))[1] for k in range(20)]
+    assert recs[-1].status == "no_fix_timeout" and recs[-1].safe_stop
+    _, rec = ctrl.step(Observation(1.0, np.array([5.0, 0.0, 0.0]), np.zeros(2), steer))
+    assert rec.status == "no_fix_timeout", "latched until reset"

@@ -43,13 +43,15 @@ def test_help_lists_commands() -> None:
         ["track"],
         ["paper"],
         ["ros2"],
+        ["config"],
+        ["config", "show"],
     ],
 )
 def test_every_command_has_help_with_an_example(cmd: list[str]) -> None:
     result = runner.invoke(app, [*cmd, "--help"])
     assert result.exit_code == 0, result.output
     assert "Usage" in result.output
-    if cmd not in (["tracks"], ["ros2"]):
+    if cmd not in (["tracks"], ["ros2"], ["config"]):
         assert "Example" in result.output
         assert f"nnilqr {' '.join(cmd)}" in result.output
 
@@ -103,13 +105,28 @@ def test_train_then_validate_writes_model_and_json(tmp_path: Path) -> None:
     assert mdl.state_names == ("v", "w") and mdl.control_names == ("v_cmd", "w_cmd")
     prov = mdl.metadata["provenance"]
     assert prov["vehicle"] == "warthog" and prov["test_split"]["test_pairs"] > 0
+    # provenance: the file with its sha256, the session label, the command; the coverage
+    import hashlib
+
+    assert prov["data"][0]["sha256"] == hashlib.sha256(csv.read_bytes()).hexdigest()
+    assert prov["sessions"] == ["paired"] and prov["command"][:2] == ["nnilqr", "train"]
+    assert "training coverage" in res.output and "v [m/s]" in res.output  # units in tables
+    assert mdl.metadata["coverage"]["names"] == ["v", "w", "v_cmd", "w_cmd"]
 
     out = tmp_path / "table.json"
+    fig = tmp_path / "val.png"
     res = runner.invoke(
-        app, ["validate", "--model", str(model), "--data", str(csv), "--json", str(out)]
-    )
+        app,
+        ["validate", "--model", str(model), "--data", str(csv), "--json", str(out),
+         "--figure", str(fig)],
+    )  # fmt: skip
     assert res.exit_code == 0, res.output
-    table = json.loads(out.read_text())
+    assert "coverage of the log" in res.output and fig.stat().st_size > 1000
+    doc = json.loads(out.read_text())
+    assert doc["units"]["v"] == "m/s"
+    assert 0.0 <= doc["coverage"]["log"]["outside_range_fraction"] <= 1.0
+    assert [r["channel"] for r in doc["coverage"]["ranges"]] == ["v", "w", "v_cmd", "w_cmd"]
+    table = doc["validation"]
     assert set(table) == {"v", "w"}
     for per_output in table.values():
         assert set(per_output) == {"one_step_rmse", "rollout_1s_rmse", "rollout_3s_rmse"}
@@ -119,10 +136,61 @@ def test_train_then_validate_writes_model_and_json(tmp_path: Path) -> None:
     # the persistence baseline is a fixed formula: check it against the data directly
     from nnilqr.logs import load_dataset
 
-    ds, _ = load_dataset(csv)
+    ds, _ = load_dataset(csv, "auto", ("v", "w"), ("v_cmd", "w_cmd"), 0.05)
     persist = np.sqrt(np.mean((ds.x_next - ds.x) ** 2, axis=0))
     got = [table[n]["one_step_rmse"]["persistence"] for n in ("v", "w")]
     np.testing.assert_allclose(got, persist, rtol=1e-9)
+
+
+def test_validate_warns_in_yellow_on_a_log_outside_the_training_coverage(tmp_path: Path) -> None:
+    csv = _paired_csv(tmp_path / "paired.csv", seconds=40)
+    model = tmp_path / "m.npz"
+    res = runner.invoke(
+        app,
+        ["train", "-v", "warthog", "-d", str(csv), "-o", str(model), "--epochs", "1"],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    fast = tmp_path / "fast.csv"  # the same driving at 3x the speeds: outside the ranges
+    rows = csv.read_text().splitlines()
+    scaled = [rows[0]] + [
+        r if r == rows[0] else ",".join(f"{3 * float(c):.6f}" for c in r.split(",")[:6])
+        + "," + r.split(",")[6]
+        for r in rows[1:]
+    ]  # fmt: skip
+    fast.write_text("\n".join(scaled) + "\n")
+    res = runner.invoke(app, ["validate", "-m", str(model), "-d", str(fast)])
+    assert res.exit_code == 0, res.output
+    assert "warning: coverage of the log" in res.output
+
+
+def test_validate_by_session_leaves_each_labelled_session_out(tmp_path: Path) -> None:
+    a = _paired_csv(tmp_path / "a.csv", seconds=40, seed=1)
+    b = _paired_csv(tmp_path / "b.csv", seconds=40, seed=2)
+    out = tmp_path / "loso.json"
+    res = runner.invoke(
+        app,
+        ["validate", "--by-session", "-v", "warthog", "-d", f"{a}:day1", "-d", f"{b}:day2",
+         "--epochs", "1", "--json", str(out)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "leave-one-session-out" in res.output and "3s MLP/ARX" in res.output
+    doc = json.loads(out.read_text())
+    assert [f["session"] for f in doc["by_session"]] == ["day1", "day2"]
+    for f in doc["by_session"]:
+        assert f["train_pairs"] > 0 and f["test_pairs"] > 0
+        assert set(f["table"]) == {"v", "w"} and "ood_fraction" in f["coverage"]
+    # one session alone is cut into contiguous parts
+    res = runner.invoke(
+        app,
+        ["validate", "--by-session", "-v", "warthog", "-d", str(a), "--chunks", "2",
+         "--epochs", "1", "--json", str(out)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert [f["session"] for f in json.loads(out.read_text())["by_session"]] == [
+        "a#1/2", "a#2/2",
+    ]  # fmt: skip
+    res = runner.invoke(app, ["validate", "-d", str(a)])
+    assert res.exit_code == 2 and "--model is required" in res.output
 
 
 @pytest.mark.parametrize("cmd", ["train", "validate"])
@@ -306,3 +374,77 @@ def test_ros2_node_help_reaches_the_node_or_says_how_to_install(node: str) -> No
     else:
         assert proc.returncode == 2
         assert "make ros2-env" in proc.stderr
+
+
+# ---------------------------------------------------------------------------- vehicles, layouts
+def test_unknown_vehicle_is_one_line_naming_the_known_ones(tmp_path: Path) -> None:
+    csv = _paired_csv(tmp_path / "p.csv", seconds=10)
+    res = runner.invoke(
+        app, ["train", "--vehicle", "tractor", "--data", str(csv), "--out", str(tmp_path / "m.npz")]
+    )
+    assert res.exit_code == 2
+    assert "unknown vehicle 'tractor'" in res.output and "gem" in res.output
+    res = runner.invoke(app, ["config", "show", "--vehicle", str(tmp_path / "nope.toml")])
+    assert res.exit_code == 2 and "nope.toml" in res.output
+
+
+def _generic_csv(path: Path, seconds: float = 40.0) -> Path:
+    """The paired log's signals in a layout no reader knows: other column names, quoted
+    header, a byte-order mark, and a millisecond time column."""
+    paired = _paired_csv(path.with_suffix(".paired.csv"), seconds=seconds)
+    rows = [ln.split(",") for ln in paired.read_text().splitlines()[1:] if ln[0] != "v"]
+    lines = ['"stamp_ms","speed","yaw_rate","cmd_lin","cmd_ang"']
+    for k, r in enumerate(rows):
+        lines.append(f"{k * 50},{r[2]},{r[3]},{r[0]},{r[1]}")
+    path.write_bytes(b"\xef\xbb\xbf" + ("\n".join(lines) + "\n").encode())
+    return path
+
+
+def test_train_reads_any_layout_through_map_and_time(tmp_path: Path) -> None:
+    csv = _generic_csv(tmp_path / "mine.csv")
+    model = tmp_path / "m.npz"
+    args = ["train", "--vehicle", "warthog", "--data", str(csv), "--out", str(model),
+            "--map", "v=speed", "--map", "w=yaw_rate", "--map", "v_cmd=cmd_lin",
+            "--map", "w_cmd=cmd_ang", "--time", "stamp_ms:ms", "--epochs", "2"]  # fmt: skip
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    from nnilqr.dynamics import load
+
+    prov = load(model).metadata["provenance"]
+    assert prov["mapping"]["v"] == "speed" and prov["format"] == "auto"
+    # the model file exists now: a second run refuses to overwrite it without --force
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "--force" in res.output
+    assert runner.invoke(app, [*args, "--force"]).exit_code == 0
+    # a bad mapping or time unit: one line naming the option
+    res = runner.invoke(app, [*args[:7], "--map", "v", "--force"])
+    assert res.exit_code == 2 and "CHANNEL=COLUMN" in res.output
+    res = runner.invoke(app, [*args, "--time", "stamp_ms:weeks", "--force"])
+    assert res.exit_code == 2 and "weeks" in res.output
+
+
+def test_config_show_merges_the_file_over_the_vehicle_defaults(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["config", "show", "--vehicle", "gem", "--json"])
+    assert res.exit_code == 0, res.output
+    base = json.loads(res.output)
+    assert base["mpc.horizon"] == 60 and base["weights.control"] == [0.01, 0.01, 0.1]
+    toml = tmp_path / "mpc.toml"
+    toml.write_text(
+        'formulation = "paper"\n[mpc]\nhorizon = 30\n[weights]\nheading = 3.0\n'
+        "control_rate = [0.0, 0.0, 0.05]\n"
+    )
+    res = runner.invoke(app, ["config", "show", "--vehicle", "gem", "--mpc-config", str(toml),
+                              "--json"])  # fmt: skip
+    got = json.loads(res.output)
+    assert got["mpc.horizon"] == 30 and got["weights.heading"] == 3.0
+    assert got["formulation"] == "paper" and got["weights.control_rate"] == [0.0, 0.0, 0.05]
+    assert got["mpc.iterations"] == base["mpc.iterations"]
+    res = runner.invoke(app, ["config", "show", "--vehicle", "gem", "--mpc-config", str(toml)])
+    assert res.exit_code == 0 and "1/rad^2" in res.output
+    # errors name the file and the key
+    toml.write_text("[mpc]\nhorizon_steps = 30\n")
+    res = runner.invoke(app, ["config", "show", "--vehicle", "gem", "--mpc-config", str(toml)])
+    assert res.exit_code == 2 and "mpc.toml" in res.output and "horizon_steps" in res.output
+    toml.write_text("[weights]\ncontrol = [0.1, 0.1]\n")
+    res = runner.invoke(app, ["config", "show", "--vehicle", "gem", "--mpc-config", str(toml)])
+    assert res.exit_code == 2 and "control" in res.output and "3 commands" in res.output

@@ -18,7 +18,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nnilqr import experiments, report, sim
+from nnilqr.vehicles import gem as gem_vehicle
 from nnilqr.vehicles import get as get_vehicle
+from nnilqr.vehicles import warthog as warthog_vehicle
 
 QUICK_CONTROLLERS = ("nnilqr", "pure-pursuit")
 
@@ -56,7 +58,7 @@ def test_every_run_completes_within_bounds_and_a_loose_error(quick_run: tuple[Pa
             out, r["vehicle"], r["track"], r["controller"], r["formulation"]
         )
         log = pd.read_parquet(folder / "log.parquet")
-        spec = get_vehicle(r["vehicle"]).SPEC
+        spec = get_vehicle(r["vehicle"]).spec
         U = log[[f"u_{n}" for n in spec.control_names]].to_numpy()
         assert np.all(np.isfinite(U))
         assert np.all(U >= spec.lower_array) and np.all(U <= spec.upper_array)
@@ -181,7 +183,7 @@ def test_controller_selection_is_validated() -> None:
     assert cfg.controllers_for("warthog") == ("ilqr-real", "nnilqr")
     assert cfg.controllers_for("gem") == ("stanley", "nnilqr")
     assert "ilqr-nominal" not in experiments.DEFAULT_CONTROLLERS
-    with pytest.raises(ValueError, match="not available for the 'warthog'"):
+    with pytest.raises(ValueError, match="not available for the warthog"):
         experiments.make_controller("stanley", "warthog", None)  # type: ignore[arg-type]
 
 
@@ -204,7 +206,7 @@ def test_unavailable_controllers_are_skipped_with_a_note(tmp_path: Path) -> None
 def test_real_warthog_log_is_found_and_pairs(real_data: Path) -> None:
     from nnilqr import logs
 
-    path = experiments.real_warthog_log(real_data)
+    path = experiments.real_log("warthog", real_data)
     assert path.name.startswith("warthog_dynamics_data__")
     ds, reports = logs.load_dataset([path], "warthog-paired", ("v", "w"), ("v_cmd", "w_cmd"), 0.05)
     assert ds.state_names == ("v", "w") and len(ds) > 10_000
@@ -213,9 +215,9 @@ def test_real_warthog_log_is_found_and_pairs(real_data: Path) -> None:
 
 # ---------------------------------------------------------------------------- nominal models
 def test_nominal_warthog_is_an_exact_first_order_lag_per_channel() -> None:
-    nom = experiments.WarthogNominal(v_tau=0.3, w_tau=0.2, w_gain=0.5)
-    step = experiments.nominal_model_step("warthog", nom)
-    dt = get_vehicle("warthog").SPEC.dt
+    nom = warthog_vehicle.WarthogNominal(v_tau=0.3, w_tau=0.2, w_gain=0.5)
+    step = warthog_vehicle.nominal_model_step(nom)
+    dt = get_vehicle("warthog").spec.dt
     x = jnp.zeros(2)
     u = jnp.array([2.0, 1.0])
     for k in range(1, 41):
@@ -226,9 +228,9 @@ def test_nominal_warthog_is_an_exact_first_order_lag_per_channel() -> None:
 
 
 def test_nominal_gem_channels_and_signs() -> None:
-    g = experiments.GemNominal()
-    step = experiments.nominal_model_step("gem", g)
-    dt = get_vehicle("gem").SPEC.dt
+    g = gem_vehicle.GemNominal()
+    step = gem_vehicle.nominal_model_step(g)
+    dt = get_vehicle("gem").spec.dt
     # steering rate: exact first-order lag toward the command
     x = jnp.array([5.0, 0.0])
     for k in range(1, 11):
@@ -262,7 +264,7 @@ def test_nominal_gem_channels_and_signs() -> None:
 
 
 def test_nominal_gem_jacobian_matches_central_differences() -> None:
-    step = experiments.nominal_model_step("gem")
+    step = gem_vehicle.nominal_model_step()
     f = jax.jit(lambda z: step(z[:2], z[2:], None))
     J = np.asarray(jax.jacfwd(f)(jnp.array([3.0, 0.1, 0.45, 0.0, 0.3])))
     z0 = np.array([3.0, 0.1, 0.45, 0.0, 0.3])
@@ -292,7 +294,7 @@ def test_nominal_gem_jacobian_matches_central_differences() -> None:
 def test_nominal_gem_is_finite_and_never_reverses(
     v: float, rate: float, throttle: float, brake: float, rate_cmd: float
 ) -> None:
-    step = experiments.nominal_model_step("gem")
+    step = gem_vehicle.nominal_model_step()
     out = np.asarray(step(jnp.array([v, rate]), jnp.array([throttle, brake, rate_cmd]), None))
     assert np.all(np.isfinite(out)) and out[0] >= 0.0
     assert min(rate, rate_cmd) - 1e-12 <= out[1] <= max(rate, rate_cmd) + 1e-12
@@ -300,15 +302,15 @@ def test_nominal_gem_is_finite_and_never_reverses(
 
 def test_nominal_models_reject_bad_parameters() -> None:
     with pytest.raises(ValueError, match=r"GemNominal.steer_tau"):
-        experiments.GemNominal(steer_tau=0.0)
+        gem_vehicle.GemNominal(steer_tau=0.0)
     with pytest.raises(ValueError, match=r"GemNominal.pedal_zero"):
-        experiments.GemNominal(pedal_zero=1.2)
+        gem_vehicle.GemNominal(pedal_zero=1.2)
     with pytest.raises(ValueError, match=r"WarthogNominal.w_gain"):
-        experiments.WarthogNominal(w_gain=float("nan"))
+        warthog_vehicle.WarthogNominal(w_gain=float("nan"))
     with pytest.raises(ValueError, match="need a WarthogNominal"):
-        experiments.nominal_model_step("warthog", experiments.GemNominal())
+        warthog_vehicle.nominal_model_step(gem_vehicle.GemNominal())
     with pytest.raises(ValueError, match="unknown vehicle"):
-        experiments.nominal_model_step("truck")
+        experiments.make_controller("ilqr-nominal", "truck", None)
 
 
 def test_nominal_ilqr_warthog_left_offset_turns_right() -> None:
@@ -320,7 +322,7 @@ def test_nominal_ilqr_warthog_left_offset_turns_right() -> None:
     x = np.linspace(0, 60, 40)
     ref = Reference.from_xy(x, np.zeros_like(x), np.full(x.size, 2.0))
     mpc = experiments.make_controller("ilqr-nominal", "warthog", ref)
-    spec = get_vehicle("warthog").SPEC
+    spec = get_vehicle("warthog").spec
     for offset, sign in ((1.0, -1.0), (-1.0, 1.0)):
         mpc.reset()
         u, rec = mpc.step(Observation(0.0, np.array([10.0, offset, 0.0]), np.array([2.0, 0.0])))
@@ -334,20 +336,23 @@ def test_gem_left_offset_steers_right() -> None:
     from nnilqr.mpc import MPC, MPCConfig, Observation
     from nnilqr.reference import Reference
     from nnilqr.vehicles import gem
-    from nnilqr.vehicles.tracking import gem_problem
+    from nnilqr.vehicles.tracking import bicycle_problem
 
     def lag(xm: jnp.ndarray, u: jnp.ndarray, p: object) -> jnp.ndarray:
         accel = 3.0 * u[0] - 0.6 - 4.0 * u[1]
         return jnp.stack([xm[0] + accel * gem.SPEC.dt, xm[1] + 0.5 * (u[2] - xm[1])])
 
     cfg = MPCConfig(horizon=30, window_points=64)
-    problem = gem_problem(
+    problem = bicycle_problem(
         lag,
-        3.5,
-        gem.SPEC.dt,
-        cfg.window_points,
+        vehicle="gem",
+        control_names=gem.SPEC.control_names,
         bounds=(gem.SPEC.lower, gem.SPEC.upper),
+        weights=gem.DEFAULT_WEIGHTS,
+        wheelbase=3.5,
         max_steer=0.37,
+        dt=gem.SPEC.dt,
+        horizon_points=cfg.window_points,
     )
     x = np.linspace(0, 80, 40)
     ref = Reference.from_xy(x, np.zeros_like(x), np.full(x.size, 6.0))

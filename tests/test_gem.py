@@ -13,6 +13,7 @@ from vehiclemodels.vehicle_dynamics_std import vehicle_dynamics_std
 
 from nnilqr.vehicles import gem
 from nnilqr.vehicles.base import Plant, sanitize_command
+from nnilqr.vehicles.calibration import replay_windows
 from nnilqr.vehicles.gem import SPEC, STATE_NAMES, GemParams, GemPlant
 
 I = {n: i for i, n in enumerate(STATE_NAMES)}
@@ -303,10 +304,10 @@ def test_calibration_recovers_known_parameters():
         free=("drive gains", "brake_force_max"),
         x0=start,
         window_s=5.0,
-        max_nfev=20,
+        max_evaluations=20,
     )
-    assert rep.n_windows == 2 and rep.rmse_initial > 0.05
-    assert rep.rmse_fitted < 0.01
+    assert rep.windows >= 1 and rep.rmse_initial[0] > 0.05
+    assert rep.rmse_fitted[0] < 0.01
     assert fitted.drive_force_max == pytest.approx(2000.0, rel=0.03)
     assert fitted.brake_force_max == pytest.approx(3000.0, rel=0.05)
     assert fitted.mass == truth.mass and fitted.brake_zero == truth.brake_zero  # not free
@@ -351,10 +352,10 @@ def test_real_log_replay_and_calibration(real_data):
     training window does not make its own fit worse.
 
     Measured (all 16 held-out windows, see the module docs): plant 0.55 m/s, lag 0.65 m/s; the
-    issue's 0.4 m/s target is NOT met, so the bound here is the measured level plus margin."""
+    0.4 m/s target is NOT met, so the bound here is the measured level plus margin."""
     cmd, v, delta = _tamu(real_data)
     seg = np.zeros(v.size, int)
-    ws = gem.replay_windows(seg, DT)
+    ws = replay_windows(seg, DT)
     n_train = int(0.7 * len(ws))
     test_ws = ws[n_train:][::2]  # a subset, to stay fast
     rmse = gem.replay_rmse(GemParams(), cmd, v, seg, DT, steer=delta, windows=test_ws)
@@ -364,7 +365,44 @@ def test_real_log_replay_and_calibration(real_data):
     assert rmse < rmse_lag
     assert rmse < 0.65
     _, rep = gem.calibrate(
-        cmd, v, seg, DT, steer=delta, free=("rolling",), windows=ws[:1], max_nfev=4
+        cmd, v, seg, DT, steer=delta, free=("rolling",), windows=ws[:1], max_evaluations=4
     )
-    assert rep.rmse_fitted <= rep.rmse_initial + 1e-12
-    assert np.isfinite(rep.rmse_fitted)
+    assert rep.rmse_fitted[0] <= rep.rmse_initial[0] + 1e-12
+    assert np.isfinite(rep.rmse_fitted[0])
+
+
+def kinetic_energy(p: GemParams, s: np.ndarray) -> float:
+    """J: body translation and yaw, and the two wheels (``GemParams.wheel_inertia`` each)."""
+    return 0.5 * (
+        p.mass * s[I["v"]] ** 2
+        + p.yaw_inertia * s[I["yaw_rate"]] ** 2
+        + p.wheel_inertia * (s[I["omega_front"]] ** 2 + s[I["omega_rear"]] ** 2)
+    )
+
+
+@pytest.mark.parametrize(
+    ("mu", "v0", "yaw_rate", "steer", "rate", "brake"),
+    [
+        (0.3, 2.4, 0.8, 0.3, 0.0, 1.0),  # spun past 90 deg of slip: sped up to 5.4 m/s
+        (0.3, 8.0, 0.8, 0.0, 0.0, 1.0),
+        (0.1, 8.0, 0.8, 0.3, 1.0, 1.0),  # front wheel dragged backwards
+        (0.1, 8.0, -0.8, 0.0, 0.0, 1.0),  # a linearly-implicit step across 90 deg of slip
+        (0.1, 2.4, 0.8, 0.0, 1.0, 0.0),  # coasting, no brake
+    ],
+)
+def test_low_friction_spin_never_gains_energy_without_throttle(
+    mu: float, v0: float, yaw_rate: float, steer: float, rate: float, brake: float
+) -> None:
+    """Tyres, brakes and resistances only take energy out: with the throttle closed the
+    kinetic energy (body and wheels) never rises, even when the car spins at low friction."""
+    p = GemParams().replace(tire_p_dx1=mu, tire_p_dy1=mu)
+    plant = GemPlant(p)
+    s = plant.reset(state={"v": v0, "steer": steer, "yaw_rate": yaw_rate})
+    e = kinetic_energy(p, s)
+    v_max = math.sqrt(2.0 * e / p.mass)  # all the energy in translation
+    for k in range(int(4.0 / DT)):
+        s = plant.step([0.0, brake, rate])
+        e_next = kinetic_energy(p, s)
+        assert e_next <= e + 1e-6 * max(e, 1.0), (k, e, e_next, s[I["slip_angle"]])
+        assert s[I["v"]] <= v_max + 1e-9
+        e = e_next

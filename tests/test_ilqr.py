@@ -514,7 +514,7 @@ def test_max_iterations_one_gives_status_and_progress():
 
 
 def test_box_beats_clamp_when_bounds_are_active(capsys):
-    """The comparison issue 2 asks for: clamping stalls above the optimum, box does not."""
+    """Clamping (the paper's) stalls above the optimum, box bounds do not."""
     x0 = jnp.zeros(3)
     U0 = jnp.zeros((N_UNI, 2))
     lo, hi = jnp.array([-1.0, -0.5]), jnp.array([1.0, 0.5])

@@ -6,6 +6,7 @@ check the controller itself: tracking, steering signs, bounds, fallback and safe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 
@@ -17,7 +18,7 @@ from nnilqr.mpc import MPC, MPCConfig, Observation
 from nnilqr.reference import Reference
 from nnilqr.sim import SimConfig, run
 from nnilqr.vehicles.base import VehicleSpec, sanitize_command
-from nnilqr.vehicles.tracking import warthog_problem
+from nnilqr.vehicles.tracking import TrackingWeights, unicycle_problem
 
 DT = 0.05
 LAG = 0.25  # fraction of the command gap closed per step
@@ -34,6 +35,20 @@ SPEC = VehicleSpec(
     stop_rates=(1.5, 3.0),
 )
 CONFIG = MPCConfig(horizon=30, iterations=3, window_points=64)
+
+
+def warthog_problem(model_step, dt, horizon_points, formulation="frenet"):
+    """The unicycle problem with the toy vehicle's commands and bounds."""
+    return unicycle_problem(
+        model_step,
+        vehicle=SPEC.name,
+        control_names=SPEC.control_names,
+        bounds=(SPEC.lower, SPEC.upper),
+        weights=TrackingWeights(control=(0.001, 0.01)),
+        dt=dt,
+        horizon_points=horizon_points,
+        formulation=formulation,
+    )
 
 
 def lag_model(xm: jnp.ndarray, u: jnp.ndarray, p: jnp.ndarray) -> jnp.ndarray:
@@ -262,3 +277,98 @@ def test_start_hint_keeps_a_run_that_returns_to_its_start_off_its_end() -> None:
     assert rec.s < 1.0, rec.s
     with pytest.raises(ValueError, match="s0"):
         mpc.reset(s0=float("nan"))
+
+
+def test_waits_for_the_first_fix_then_tracks() -> None:
+    """Observations without a pose before the first fix hold the vehicle at its safe command;
+    they are not failures (no safe stop latched), and the first fix starts the tracking."""
+    mpc = make_mpc(straight())
+    no_fix = np.array([np.nan, np.nan, np.nan])
+    for k in range(3 * CONFIG.max_failures):
+        u, rec = mpc.step(Observation(k * DT, no_fix, np.array([0.0, 0.0])))
+        assert rec.status == "waiting_for_fix" and not rec.safe_stop and not rec.fallback
+        np.testing.assert_allclose(u, SPEC.safe_command)
+    assert mpc.failures == 0
+    k = 3 * CONFIG.max_failures
+    u, rec = mpc.step(Observation(k * DT, np.array([5.0, 0.0, 0.0]), np.array([0.0, 0.0])))
+    assert rec.status in ("converged", "max_iterations") and not rec.safe_stop
+    assert u[0] > 0.0  # it drives off
+
+
+def test_no_fix_within_the_startup_timeout_is_its_own_status() -> None:
+    config = MPCConfig(horizon=30, iterations=3, window_points=64, startup_timeout=0.5)
+    mpc = make_mpc(straight(), config=config)
+    no_fix = np.array([np.nan, np.nan, np.nan])
+    statuses = [
+        mpc.step(Observation(k * DT, no_fix, np.array([0.0, 0.0])))[1].status for k in range(15)
+    ]
+    assert statuses[:11] == ["waiting_for_fix"] * 11  # t = 0 .. 0.5 s
+    assert statuses[11:] == ["no_fix_timeout"] * 4
+    u, rec = mpc.step(Observation(1.0, np.array([5.0, 0.0, 0.0]), np.array([0.0, 0.0])))
+    assert rec.status == "no_fix_timeout" and rec.safe_stop, "latched until reset"
+    assert mpc.failures == 0
+    np.testing.assert_allclose(u, SPEC.safe_command)
+    with pytest.raises(ValueError, match="startup_timeout"):
+        MPCConfig(startup_timeout=0.0)
+
+
+def test_gnss_latency_of_many_periods_still_completes() -> None:
+    """A GNSS latency of 8 periods leaves the first 8 observations without a pose: the MPC
+    waits, then drives the path to its end."""
+    import dataclasses
+
+    ref = straight(length=20.0)
+    sim = exact_sim()
+    sim = dataclasses.replace(sim, gps=dataclasses.replace(sim.gps, latency_steps=8))
+    res = run(ToyPlant(), make_mpc(ref), ref, ("v", "w"), config=sim)
+    assert res.completed, (res.reason, res.log["status"].value_counts().to_dict())
+    assert (res.log["status"].iloc[:8] == "waiting_for_fix").all()
+    assert not res.log["safe_stop"].any() and res.out_of_bounds == 0
+
+
+def _coverage_near_zero():
+    """Training coverage of speeds |v| <~ 2 m/s, |w| <~ 1 rad/s (and the same commands)."""
+    from nnilqr.coverage import fit_coverage
+
+    rng = np.random.default_rng(0)
+    z = rng.uniform([0.0, -1.0, 0.0, -1.0], [2.0, 1.0, 2.0, 1.0], size=(2000, 4))
+    return fit_coverage(z[:, :2], z[:, 2:], names=("v", "w", "v_cmd", "w_cmd"), method="gmm")
+
+
+def test_ood_score_per_step_and_the_stop_and_slow_policies() -> None:
+    ref = straight(speed=1.0)
+    problem = warthog_problem(lag_model, DT, CONFIG.window_points)
+    cov = _coverage_near_zero()
+    inside = Observation(0.0, np.array([5.0, 0.0, 0.0]), np.array([1.0, 0.0]))
+    outside = Observation(0.05, np.array([5.0, 0.0, 0.0]), np.array([4.0, 0.0]))
+    mpc = MPC(problem, jnp.asarray(1.0), ref, SPEC, CONFIG, coverage=cov)
+    _, rec = mpc.step(inside)
+    assert rec.ood < 1.0
+    with pytest.warns(RuntimeWarning, match="outside the model's training coverage"):
+        _, rec = mpc.step(outside)
+    assert rec.ood > 1.0 and not rec.safe_stop  # "warn": recorded, keeps driving
+    assert math.isnan(make_mpc(ref).step(inside)[1].ood)  # no coverage: no score
+
+    stop = MPC(
+        problem, jnp.asarray(1.0), ref, SPEC, dataclasses.replace(CONFIG, ood_policy="stop"),
+        coverage=cov,
+    )  # fmt: skip
+    stop.step(inside)
+    with pytest.warns(RuntimeWarning):
+        _, rec = stop.step(outside)
+    assert rec.safe_stop and rec.status == "ood_stop"
+
+    # "slow": the same out-of-distribution step plans toward a lower speed than "warn"
+    ref3 = straight(speed=3.0)
+    fast = Observation(0.0, np.array([5.0, 0.0, 0.0]), np.array([4.0, 0.0]))
+    plans = {}
+    for policy in ("warn", "slow"):
+        cfg = dataclasses.replace(CONFIG, ood_policy=policy, ood_slow_factor=0.3)
+        m = MPC(problem, jnp.asarray(1.0), ref3, SPEC, cfg, coverage=cov)
+        with pytest.warns(RuntimeWarning):
+            plans[policy] = m.step(fast)[0]
+    assert plans["slow"][0] < plans["warn"][0] - 0.2
+    with pytest.raises(ValueError, match="ood_policy"):
+        MPCConfig(ood_policy="panic")
+    with pytest.raises(ValueError, match="ood_slow_factor"):
+        MPCConfig(ood_slow_factor=0.0)

@@ -30,13 +30,19 @@ from nnilqr.ros2.core import (
     NO_FIX,
     NO_ODOMETRY,
     NO_PLAN,
+    NO_REFERENCE,
     STALE_ODOMETRY,
     STALE_PLAN,
     ControlLoop,
     LoopConfig,
+    PathMPC,
     SolverThread,
     TickReport,
+    controller_config,
+    parameter_defaults,
+    path_speeds,
     quaternion_to_yaw,
+    reference_from_path,
     vehicle_spec,
     yaw_to_quaternion,
 )
@@ -363,6 +369,133 @@ def test_bag_topic_spec() -> None:
             rosbag_node.parse_topic(bad)
 
 
+# ------------------------------------------------------------------ settings and references
+def test_controller_config_layers_defaults_file_options_and_ros_parameters(tmp_path: Path) -> None:
+    from nnilqr import vehicles
+
+    vdef = vehicles.get("warthog")
+    toml = tmp_path / "mpc.toml"
+    toml.write_text('formulation = "paper"\n[mpc]\niterations = 2\nhorizon = 50\n'
+                    "[weights]\nheading = 5.0\nspeed = 0.7\n")  # fmt: skip
+    cli = {"formulation": None, "mpc.horizon": 30, "mpc.iterations": None}
+    declared = parameter_defaults(controller_config(vdef, toml, cli))
+    # what the node declares: every knob, the file and the options already applied
+    assert declared["mpc.horizon"] == 30 and declared["mpc.iterations"] == 2
+    assert declared["weights.heading"] == 5.0 and declared["formulation"] == "paper"
+    assert declared["weights.control_rate"] is None  # declared, unset
+    assert declared["weights.control"] == list(vdef.default_weights.control)
+    # what a params file gives back, as rclpy types it: ints for floats, floats for ints
+    ros = dict(declared)
+    ros.update({"mpc.horizon": 24.0, "weights.heading": 3, "weights.control_rate": [0, 0.05]})
+    cfg = controller_config(vdef, toml, cli, ros)
+    assert cfg.mpc.horizon == 24 and isinstance(cfg.mpc.horizon, int)
+    assert cfg.mpc.iterations == 2  # the file's, untouched by the parameters
+    assert cfg.weights.heading == 3.0 and cfg.weights.speed == 0.7
+    assert cfg.weights.control_rate == (0.0, 0.05) and cfg.formulation == "paper"
+    assert cfg.weights.cross_track == vdef.default_weights.cross_track  # the vehicle's default
+    assert controller_config(vdef).mpc.horizon == vdef.default_horizon
+    with pytest.raises(ValueError, match=r"weights\.headng"):
+        controller_config(vdef, None, None, {"weights.headng": 1.0})
+    with pytest.raises(ValueError, match="horizon"):
+        controller_config(vdef, None, None, {"mpc.horizon": 0})
+    with pytest.raises(ValueError, match="control"):
+        controller_config(vdef, None, None, {"weights.control": [1.0, 1.0, 1.0]})
+
+
+def test_path_speeds_from_a_parameter_or_the_poses_times() -> None:
+    x, y = np.array([0.0, 1.0, 3.0, 6.0]), np.zeros(4)
+    np.testing.assert_allclose(path_speeds(x, y, speed=1.5), 1.5)
+    # 1 m in 1 s, 2 m in 1 s, 3 m in 2 s: segment speeds 1, 2, 1.5
+    np.testing.assert_allclose(path_speeds(x, y, t=[10.0, 11.0, 12.0, 14.0]), [1, 1.5, 1.75, 1.5])
+    for bad in (None, [0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 1.0, 2.0], [0.0, 1.0, math.nan, 3.0]):
+        with pytest.raises(ValueError, match="reference speed"):
+            path_speeds(x, y, t=bad)
+    with pytest.raises(ValueError, match=">= 0"):
+        path_speeds(x, y, speed=-1.0)
+    ref = reference_from_path([0, 0, 5, 10, 10, 15], [0, 0, 0, 0, 0, 0], speed=2.0)
+    assert ref.length == pytest.approx(15.0, abs=0.05)  # the repeated points dropped
+    assert float(ref.sample(7.0).speed) == pytest.approx(2.0)
+
+
+def test_published_path_carries_the_reference_speeds_in_its_stamps() -> None:
+    from nnilqr.reference import Reference
+    from nnilqr.ros2.path import path_samples
+
+    s = np.linspace(0.0, 40.0, 81)
+    ref = Reference.from_xy(s, 0.05 * s**1.5, 1.0 + 0.05 * s)
+    x, y, heading, t = path_samples(ref, 0.5)
+    assert np.all(np.diff(t) > 0) and len(x) >= 80
+    v = path_speeds(x, y, t=100.0 + t)  # what the control node reads back
+    expected = np.asarray(ref.sample(ref.project_many(x, y, heading).s).speed)
+    np.testing.assert_allclose(v, expected, rtol=0.02)
+
+
+class FakeMPC(ScriptedController):
+    """The parts of ``MPC`` that :class:`PathMPC` hands from one MPC to the next."""
+
+    def __init__(self, reference) -> None:
+        super().__init__("warthog", np.array([1.0, 0.1]), plan=np.full((4, 2), 0.5))
+        self.reference = reference
+        self.mu, self.started, self.stopping, self.failures = 1.0, False, False, 0
+        self.u_last = np.zeros(2)
+        self.startup = object()
+
+
+def test_path_mpc_waits_for_a_path_then_tracks_the_latest() -> None:
+    spec = vehicle_spec("warthog")
+    made: list[FakeMPC] = []
+
+    def make(reference) -> FakeMPC:
+        made.append(FakeMPC(reference))
+        return made[-1]
+
+    ctl = PathMPC(make, spec)
+    loop = ControlLoop(ctl, LoopConfig())
+    loop.on_odometry(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    for k in range(3):  # no path yet: the safe command, a stop that is not latched
+        u, rep = _cycle(loop, 0.01 + 0.05 * k)
+        assert rep.status == NO_REFERENCE and rep.safe_stop and not rep.latched
+        np.testing.assert_array_equal(u, spec.safe_command)
+        loop.on_odometry(0.05 * (k + 1), 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert not made and ctl.plan is None
+    x = np.arange(0.0, 20.0, 0.5)
+    assert ctl.set_path(x, np.zeros_like(x), t=5.0 + x / 2.0)  # 2 m/s, as stamped
+    assert not made  # the fit waits for the solver's step
+    u, rep = _cycle(loop, 0.16)
+    assert rep.status == "converged" and not rep.safe_stop and len(made) == 1
+    np.testing.assert_allclose(u, [1.0, 0.1])
+    assert ctl.reference.length == pytest.approx(19.5, abs=0.05)
+    assert float(ctl.reference.sample(10.0).speed) == pytest.approx(2.0, rel=1e-3)
+    # the same path again (restamped: a planner republishing it) changes nothing
+    assert not ctl.set_path(x, np.zeros_like(x), t=9.0 + x / 2.0)
+    made[0].plan, made[0].started, made[0].mu = np.full((4, 2), 0.25), True, 7.0
+    assert ctl.set_path(x, 0.1 * x, speed=1.0)  # a new path: a new MPC, warm-started
+    loop.on_odometry(0.2, 0.0, 0.0, 0.0, 0.0, 0.0)
+    loop.solve(0.21)
+    assert len(made) == 2 and ctl.references == 2
+    np.testing.assert_allclose(made[1].plan, 0.25)
+    assert made[1].started and made[1].mu == 7.0 and made[1].startup is made[0].startup
+    # a path that cannot be fitted is rejected; the previous one stays
+    assert ctl.set_path([0.0, 1.0, 2.0], [0.0, 0.0, 0.0], speed=1.0)
+    loop.on_odometry(0.25, 0.0, 0.0, 0.0, 0.0, 0.0)
+    _, rep = _cycle(loop, 0.26)
+    assert ctl.rejected == 1 and "at least" in ctl.error and ctl.mpc is made[1]
+    assert not rep.safe_stop
+    with pytest.raises(ValueError, match="reference speed"):  # no speeds: refused at once
+        ctl.set_path(x, np.zeros_like(x), t=np.zeros_like(x))
+
+
+def test_sim_time_source_parameters() -> None:
+    from nnilqr.ros2.sim import check_time_source
+
+    check_time_source(False, 1.0, False)
+    check_time_source(False, 1.0, True)  # follows someone else's /clock
+    check_time_source(True, 0.5, False)
+    for bad in ((False, 0.5, False), (True, 1.0, True), (True, 0.0, False)):
+        with pytest.raises(ValueError):
+            check_time_source(*bad)
+
+
 # ------------------------------------------------------------------ live ROS 2, end to end
 needs_ros = pytest.mark.skipif(
     not ROS_PYTHON.exists(),
@@ -447,13 +580,14 @@ def _read_bag(path: Path) -> dict[str, list[tuple[float, object]]]:
     return out
 
 
-@pytest.mark.live
-@needs_ros
-def test_live_sim_and_control_over_ros2(tmp_path: Path) -> None:
-    from nnilqr.logs import read_log
-    from nnilqr.reference import Reference
+@pytest.fixture(scope="module")
+def warthog_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny Warthog model of the live tests, trained once (on first use, so the first test
+    overlaps the training with its nodes' start-up)."""
+    return _train_model(tmp_path_factory.mktemp("model") / "warthog.npz")
 
-    ref_csv = _reference_csv(tmp_path / "ref.csv")
+
+def _ros_env(tmp_path: Path) -> dict[str, str]:
     env = dict(os.environ)
     env.update(
         ROS_DOMAIN_ID=str(random.SystemRandom().randint(1, 100)),
@@ -462,6 +596,17 @@ def test_live_sim_and_control_over_ros2(tmp_path: Path) -> None:
         PYTHONUNBUFFERED="1",
         XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
     )
+    return env
+
+
+@pytest.mark.live
+@needs_ros
+def test_live_sim_and_control_over_ros2(tmp_path: Path, request: pytest.FixtureRequest) -> None:
+    from nnilqr.logs import read_log
+    from nnilqr.reference import Reference
+
+    ref_csv = _reference_csv(tmp_path / "ref.csv")
+    env = _ros_env(tmp_path)
     bag_dir = tmp_path / "run_bag"
     logs = {n: tmp_path / f"{n}.log" for n in ("control", "sim", "bag")}
     procs: dict[str, subprocess.Popen] = {}
@@ -478,7 +623,7 @@ def test_live_sim_and_control_over_ros2(tmp_path: Path) -> None:
             env,
         )
         t_train = time.monotonic()
-        model = _train_model(tmp_path / "warthog.npz")
+        model = request.getfixturevalue("warthog_model")
         t_train = time.monotonic() - t_train
         procs["control"] = _start(
             ["nnilqr.ros2.control", "--vehicle", "warthog", "--model", str(model),
@@ -557,7 +702,114 @@ def test_live_sim_and_control_over_ros2(tmp_path: Path) -> None:
     assert np.all(np.isfinite(log.channels["v_cmd"]))
 
 
-@pytest.mark.parametrize("module", ["control", "sim", "bag"])
+RUN_SIM_S = 8.0  # simulated seconds of tracking on /clock
+
+
+@pytest.mark.live
+@needs_ros
+def test_live_on_sim_time_with_a_path_topic_and_a_params_file(
+    tmp_path: Path, warthog_model: Path
+) -> None:
+    """The sim publishes /clock and the others follow it; the control node takes its settings
+    from a params file and an mpc.toml, waits for a nav_msgs/Path, and publishes TwistStamped."""
+    from nnilqr.reference import Reference
+
+    ref_csv = _reference_csv(tmp_path / "ref.csv")
+    params = tmp_path / "mpc.yaml"
+    params.write_text(
+        "nnilqr_control:\n  ros__parameters:\n    use_sim_time: true\n"
+        "    twist_stamped: true\n    mpc:\n      horizon: 30\n      window_points: 64\n"
+        "    weights:\n      heading: 3\n"
+    )
+    toml = tmp_path / "mpc.toml"
+    toml.write_text("[weights]\nspeed = 0.6\n")
+    env = _ros_env(tmp_path)
+    bag_dir = tmp_path / "run_bag"
+    logs = {n: tmp_path / f"{n}.log" for n in ("control", "sim", "bag", "path")}
+    follow = ["--ros-args", "-p", "use_sim_time:=true"]
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        procs["bag"] = _start(
+            ["nnilqr.ros2.bag", "--vehicle", "warthog", "--out", str(bag_dir), "--topic",
+             "/plan=nav_msgs/msg/Path", *follow, "-p", "twist_stamped:=true"],
+            logs["bag"],
+            env,
+        )  # fmt: skip
+        procs["sim"] = _start(
+            ["nnilqr.ros2.sim", "--vehicle", "warthog", "--reference", str(ref_csv),
+             "--ros-args", "-p", "publish_clock:=true", "-p", "twist_stamped:=true"],
+            logs["sim"],
+            env,
+        )  # fmt: skip
+        procs["control"] = _start(
+            ["nnilqr.ros2.control", "--vehicle", "warthog", "--model", str(warthog_model),
+             "--reference-topic", "/plan", "--mpc-config", str(toml),
+             "--ros-args", "--params-file", str(params)],
+            logs["control"],
+            env,
+        )  # fmt: skip
+        for name in ("bag", "sim", "control"):
+            _wait_for(procs[name], logs[name], "ready", 150)
+        time.sleep(2.0)  # no path yet: the controller holds the vehicle
+        procs["path"] = _start(
+            ["nnilqr.ros2.path", "--reference", str(ref_csv), *follow], logs["path"], env
+        )
+        _wait_for(procs["control"], logs["control"], "tracking reference 1", 60)
+        time.sleep(RUN_SIM_S)
+        assert procs["control"].poll() is None, logs["control"].read_text()[-3000:]
+    finally:
+        for name in ("path", "sim", "control", "bag"):
+            if name in procs:
+                _stop(procs[name])
+    assert procs["bag"].returncode == 0, logs["bag"].read_text()[-3000:]
+    control_log = logs["control"].read_text()
+    # the params file over the mpc.toml over the vehicle's defaults
+    for text in ("horizon 30", "window 64 rows", "heading 3", "speed 0.6", "/plan: new path"):
+        assert text in control_log, f"no {text!r} in the control log:\n{control_log[-3000:]}"
+
+    msgs = _read_bag(bag_dir)
+    spec = vehicle_spec("warthog")
+    diag = []
+    for t, m in msgs["/diagnostics"]:
+        vals = {kv.key: kv.value for kv in m.status[0].values}
+        diag.append((t, vals["status"], vals["safe_stop"] == "true"))
+    assert diag[0][0] < 1e5, "the bag is not on simulated time"  # /clock starts at 0
+    t_start = next(d[0] for d in diag if not d[2])
+    waiting = [d for d in diag if d[0] < t_start]
+    assert waiting and all(d[1] == NO_REFERENCE and d[2] for d in waiting[-10:])
+    # TwistStamped commands, stamped on the controller's (simulated) clock
+    cmds = [(t, m) for t, m in msgs["/cmd_vel"]]
+    stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in cmds])
+    recv = np.array([t for t, _ in cmds])
+    assert np.all(np.abs(stamps - recv) < 0.5) and np.all(np.diff(stamps) >= 0)
+    u = np.array([(m.twist.linear.x, m.twist.angular.z) for _, m in cmds])
+    assert (
+        np.all(np.isfinite(u)) and np.all(u >= spec.lower_array) and np.all(u <= spec.upper_array)
+    )
+    t_stop = msgs["/ground_truth/odom"][-1][0]
+    live = recv[(recv >= t_start) & (recv <= t_stop)]
+    assert t_stop - t_start > 0.8 * RUN_SIM_S
+    rate = len(live) / (t_stop - t_start)  # per simulated second
+    assert rate >= 0.9 / spec.dt, f"commands at {rate:.1f} Hz of simulated time"
+    # tracked the published path, against the true position
+    ref = Reference.from_xy(*np.loadtxt(ref_csv, delimiter=",", skiprows=1).T)
+    s_prev, cte, s_end = None, [], 0.0
+    for t, m in msgs["/ground_truth/odom"]:
+        if t < t_start:
+            continue
+        p = m.pose.pose
+        yaw = quaternion_to_yaw(p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)
+        pr = ref.project(p.position.x, p.position.y, yaw, s_prev=s_prev, window=10.0)
+        s_prev = float(pr.s)
+        cte.append(float(pr.cross_track))
+        s_end = max(s_end, s_prev)
+    assert s_end > 0.3 * SPEED * RUN_SIM_S, f"the vehicle only reached s = {s_end:.1f} m"
+    assert np.max(np.abs(cte)) < 1.5, f"max |cross-track| {np.max(np.abs(cte)):.2f} m"
+    print(f"sim time: rate {rate:.1f} Hz, max |cte| {np.max(np.abs(cte)):.2f} m, "
+          f"s_end {s_end:.1f} m, waited {len(waiting)} ticks for the path")  # fmt: skip
+
+
+@pytest.mark.parametrize("module", ["control", "sim", "bag", "path"])
 def test_node_command_lines(module: str) -> None:
     """The nodes' argparse front ends (importable without ROS; the live test runs them)."""
     import importlib
@@ -566,7 +818,7 @@ def test_node_command_lines(module: str) -> None:
     text = mod.parser().format_help()
     assert "--vehicle" in text and f"python -m nnilqr.ros2.{module}" in text
     with pytest.raises(SystemExit):
-        mod.parser().parse_args(["--vehicle", "tractor"])
+        mod.parser().parse_args(["--vehicle", "gem", "--no-such-option"])
 
 
 if __name__ == "__main__":  # pragma: no cover

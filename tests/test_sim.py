@@ -23,7 +23,7 @@ from nnilqr.sim import SimConfig, run
 from nnilqr.vehicles import warthog
 
 SPEC = warthog.SPEC
-MODEL_STATES = warthog.MODEL_STATE_NAMES
+MODEL_STATES = warthog.SPEC.state_names
 
 
 def straight(length: float = 20.0, speed: float = 2.0) -> Reference:
@@ -63,6 +63,7 @@ LOG_COLUMNS = {
     "v_meas", "gps_valid", "x_est", "y_est", "heading_est", "s_true", "cte_true",
     "heading_err_true", "v_ref", "cte_meas", "v_ref_meas", "s_ctrl", "cte_ctrl", "status",
     "iterations", "cost", "solve_ms", "fallback", "safe_stop", "step_ms", "u_v_cmd", "u_w_cmd",
+    "ood",
 }  # fmt: skip
 
 
@@ -180,3 +181,57 @@ def test_gnss_dropouts_reach_the_log_and_the_filter_carries_on() -> None:
     # once initialised, the estimate continues through the dropouts
     first = int(np.argmax(started))
     assert np.all(started[first:])
+
+
+def test_a_late_first_fix_is_waited_for_and_a_missing_one_ends_the_run() -> None:
+    """GNSS latency of 8 periods (the first 8 observations have no position): pure pursuit
+    waits and completes. A receiver that never gets a fix ends the run as no_fix_timeout."""
+    ref = straight()
+    ctrl = baselines.make_baseline("pure-pursuit", "warthog", ref)
+    res = run(warthog.WarthogPlant(), ctrl, ref, MODEL_STATES, config=SimConfig(
+        gps=GpsConfig(latency_steps=8)))  # fmt: skip
+    assert res.completed, res.log["status"].value_counts().to_dict()
+    assert (res.log["status"].iloc[:8] == "waiting_for_fix").all()
+    assert not res.log["safe_stop"].any()
+    safety = baselines.SafetyConfig(startup_timeout=1.0)
+    ctrl = baselines.make_baseline("pure-pursuit", "warthog", ref, safety=safety)
+    res = run(warthog.WarthogPlant(), ctrl, ref, MODEL_STATES, config=SimConfig(
+        gps=GpsConfig(latency_steps=100_000)))  # fmt: skip
+    assert not res.completed and res.reason == "no_fix_timeout", res.reason
+    assert "fix" in res.detail
+    assert res.log["t"].iloc[-1] == pytest.approx(1.0 + SPEC.dt, abs=1e-9)
+
+
+class Runaway:
+    """A broken plant whose speed grows 50 % every period whatever the command."""
+
+    spec = SPEC
+    state_names = ("x", "y", "heading", "v", "w")
+
+    def __init__(self) -> None:
+        self.s = np.zeros(5)
+        self.clipped_commands = 0
+
+    def reset(self, seed=None, state=None) -> np.ndarray:
+        self.s = np.zeros(5)
+        for k, v in (state or {}).items():
+            self.s[self.state_names.index(k)] = v
+        self.s[3] = 1.0
+        return self.s.copy()
+
+    def step(self, u) -> np.ndarray:
+        self.s[0] += self.s[3] * SPEC.dt
+        self.s[3] *= 1.5
+        return self.s.copy()
+
+
+def test_a_diverging_plant_ends_the_run_with_its_reason() -> None:
+    ref = straight(length=200.0)
+    res = run(Runaway(), Scripted(lambda k: [1.0, 0.0]), ref, MODEL_STATES, config=short())
+    assert not res.completed and res.reason == "diverged", res.reason
+    assert "diverged" in res.detail and res.log["v_true"].max() <= 2 * 4.5 + 1e-9
+    res = run(Runaway(), Scripted(lambda k: [1.0, 0.0]), ref, MODEL_STATES,
+              config=short(max_speed=3.0))  # fmt: skip
+    assert res.reason == "diverged" and res.log["v_true"].max() <= 3.0
+    with pytest.raises(ValueError, match="max_speed"):
+        SimConfig(max_speed=-1.0)

@@ -17,16 +17,67 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import nnilqr  # noqa: F401  (enables float64)
+from nnilqr.vehicles import gem as gem_vehicle
+from nnilqr.vehicles import warthog as warthog_vehicle
 from nnilqr.vehicles.tracking import (
-    GEM_WEIGHTS,
-    WARTHOG_WEIGHTS,
     PathPoint,
     TrackingWeights,
-    gem_problem,
+    bicycle_problem,
     rollout,
-    warthog_problem,
+    unicycle_problem,
     wrap_angle,
 )
+
+GEM_WEIGHTS = gem_vehicle.DEFAULT_WEIGHTS
+WARTHOG_WEIGHTS = warthog_vehicle.DEFAULT_WEIGHTS
+GEM_SPEC, WARTHOG_SPEC = gem_vehicle.SPEC, warthog_vehicle.SPEC
+
+
+def gem_problem(
+    model_step,
+    wheelbase,
+    dt,
+    horizon_points,
+    formulation="frenet",
+    weights=None,
+    bounds=(GEM_SPEC.lower, GEM_SPEC.upper),
+    max_steer=0.61,
+):
+    """The bicycle problem with the GEM's commands and defaults (positional, for brevity)."""
+    return bicycle_problem(
+        model_step,
+        vehicle="gem",
+        control_names=GEM_SPEC.control_names,
+        bounds=bounds,
+        weights=GEM_WEIGHTS if weights is None else weights,
+        wheelbase=wheelbase,
+        max_steer=max_steer,
+        dt=dt,
+        horizon_points=horizon_points,
+        formulation=formulation,
+    )
+
+
+def warthog_problem(
+    model_step,
+    dt,
+    horizon_points,
+    formulation="frenet",
+    weights=None,
+    bounds=(WARTHOG_SPEC.lower, WARTHOG_SPEC.upper),
+):
+    """The unicycle problem with the Warthog's commands and defaults (positional)."""
+    return unicycle_problem(
+        model_step,
+        vehicle="warthog",
+        control_names=WARTHOG_SPEC.control_names,
+        bounds=bounds,
+        weights=WARTHOG_WEIGHTS if weights is None else weights,
+        dt=dt,
+        horizon_points=horizon_points,
+        formulation=formulation,
+    )
+
 
 DT_GEM = 1.0 / 30.0
 DT_WARTHOG = 1.0 / 20.0

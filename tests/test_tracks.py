@@ -287,7 +287,8 @@ def test_unknown_names_list_the_known_ones() -> None:
     with pytest.raises(ValueError, match="unknown track"):
         T.ideal_geometry("nope")
     assert set(T.list_tracks("warthog")) == {"warthog-combination", "rellis-loop", "rellis-hangar"}
-    assert len(T.list_tracks()) == 9
+    assert T.list_tracks("iac") == ["lvms-centreline"]
+    assert len(T.list_tracks()) == 10
 
 
 def test_missing_real_data_names_the_file(tmp_path: Path) -> None:
@@ -323,7 +324,7 @@ def test_plot_track_writes_a_png(runs, tmp_path: Path) -> None:
 def test_real_references(real_data: Path) -> None:
     expected = {  # name: (length m, max speed m/s) measured from the files
         "rellis-hangar": (73.0, 1.75),
-        "rellis-loop": (1264.0, 4.4),
+        "rellis-loop": (640.0, 4.4),  # its first segment: the log turns back at s ~ 643 m
         "gem-tamu-path": (1861.0, 9.5),
     }
     for name, (length, vmax) in expected.items():
@@ -336,6 +337,8 @@ def test_real_references(real_data: Path) -> None:
         assert ref.frame is not None and not ref.closed
         assert ref.report is not None and ref.report.residual_rms < 0.1
     # the GEM log's repeated fixes were merged by the reference fit
-    with pytest.warns(UserWarning, match="gem-tamu-path: dropped"):
+    with pytest.warns(
+        UserWarning, match=r"gem-tamu-path \(dynamics_data.*duplicate points dropped"
+    ):
         gem = T.load_reference("gem-tamu-path", vehicle="gem", real_data_dir=real_data)
-    assert gem.report.n_duplicates > 10_000
+    assert gem.path_report.n_duplicates > 10_000

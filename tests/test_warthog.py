@@ -1,4 +1,4 @@
-"""Tests of the MuJoCo Warthog plant, its parameters and its calibration (issue 4)."""
+"""Tests of the MuJoCo Warthog plant, its parameters and its calibration."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from nnilqr.vehicles.base import Plant
+from nnilqr.vehicles.calibration import replay_windows
 from nnilqr.vehicles.warthog import (
     PLANT_STATE_NAMES,
     SPEC,
@@ -22,7 +23,6 @@ from nnilqr.vehicles.warthog import (
     WarthogPlant,
     calibrate,
     replay_rmse,
-    replay_windows,
 )
 
 IV, IW = PLANT_STATE_NAMES.index("v"), PLANT_STATE_NAMES.index("w")
@@ -240,8 +240,8 @@ def test_terrain_validation() -> None:
 # ------------------------------------------------------------------ calibration
 def test_replay_windows_respect_segments() -> None:
     seg = np.r_[np.zeros(450, int), np.ones(30, int), np.full(250, 2)]
-    wins = replay_windows(seg, window_s=10.0)
-    assert wins[0] == (0, 201) and wins[1] == (200, 401)
+    wins = replay_windows(seg, 0.05, window_s=10.0, min_s=1.0)
+    assert wins[0] == (0, 200) and wins[1] == (199, 399)
     for a, b in wins:
         assert len(set(seg[a:b])) == 1
     assert all(b - a >= 21 for a, b in wins)
@@ -276,7 +276,8 @@ def test_calibration_recovers_known_parameters() -> None:
     )
     assert fitted.no_load_speed == pytest.approx(12.5, rel=0.02)
     assert fitted.friction("asphalt").sliding == pytest.approx(0.6, rel=0.2)
-    assert rep.rmse_v < 0.3 * rep.rmse_v0 and rep.rmse_w < rep.rmse_w0
+    (rv0, rw0), (rv, rw) = rep.rmse_initial, rep.rmse_fitted
+    assert rv < 0.3 * rv0 and rw < rw0
     assert fitted.friction("sand") == x0.friction("sand")  # other terrains untouched
 
 
@@ -318,11 +319,11 @@ def test_real_tamu_replay_and_calibration(real_data: Path) -> None:
     U, Y, seg = _tamu_paired(path, rows=1300)  # about 65 s
     fit, held = slice(0, 800), slice(800, None)
     rv, rw = replay_rmse(WarthogParams(), U[held], Y[held], seg[held])
-    assert rv <= 0.3 and rw <= 0.3  # issue 4's targets, with the calibrated defaults
+    assert rv <= 0.3 and rw <= 0.3  # the plant's targets, with the calibrated defaults
     lag = FirstOrderLag.fit(U[fit], Y[fit], seg[fit])
     lv, lw = lag.replay_rmse(U[held], Y[held], seg[held])
     assert np.isfinite([lv, lw]).all()
     x0 = WarthogParams().with_values("asphalt", {"torsional": 0.3})
     _, rep = calibrate(U[fit], Y[fit], seg[fit], free=("torsional",), x0=x0, max_evaluations=8)
-    assert rep.rmse_w <= rep.rmse_w0
-    assert rep.rmse_w < 0.3
+    assert rep.rmse_fitted[1] <= rep.rmse_initial[1]
+    assert rep.rmse_fitted[1] < 0.3

@@ -1,6 +1,6 @@
 """nnilqr: learned neural-network vehicle dynamics and iLQR model-predictive tracking.
 
-The control path runs in float64 (see DESIGN.md, "Engine and dependencies"). Importing the
+The control path runs in float64 (see docs/design.md, "Engine and dependencies"). Importing the
 package asks JAX for 64-bit mode without importing JAX itself (so the command line answers
 ``--help`` at once): through ``JAX_ENABLE_X64`` when JAX is not loaded yet, through its config
 when it is.

@@ -58,6 +58,7 @@ Shapes: pose ``[3]`` (x, y, heading); GEM model state ``[2]`` (v, steer_rate), W
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -67,19 +68,24 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from nnilqr.mpc import Controller, Observation, StepRecord
-from nnilqr.reference import PathError, Reference, wrap_angle
+from nnilqr import vehicles
+from nnilqr.mpc import Controller, Observation, StartupWait, StepRecord
+from nnilqr.reference import PathError, Reference, progress_window, wrap_angle
 from nnilqr.vehicles import gem as gem_vehicle
 from nnilqr.vehicles import warthog as warthog_vehicle
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
+from nnilqr.vehicles.definition import VehicleDef
 
 #: baseline names accepted by :func:`make_baseline`
 BASELINES: tuple[str, ...] = ("pure-pursuit", "stanley", "lqr")
-#: vehicles each baseline supports
+#: command interfaces (``VehicleDef.command_interface``) each baseline has a control law for:
+#: "twist" is a skid-steer / velocity-commanded vehicle (the Warthog's classes),
+#: "pedals-steer-rate" a car with throttle, brake and a steering-rate command (the GEM's);
+#: Stanley is a front-axle law, so it needs a steered car
 SUPPORTED: dict[str, tuple[str, ...]] = {
-    "pure-pursuit": ("gem", "warthog"),
-    "stanley": ("gem",),
-    "lqr": ("gem", "warthog"),
+    "pure-pursuit": ("pedals-steer-rate", "twist"),
+    "stanley": ("pedals-steer-rate",),
+    "lqr": ("pedals-steer-rate", "twist"),
 }
 
 _GEM_DEFAULTS = gem_vehicle.GemParams()
@@ -119,15 +125,24 @@ class SafetyConfig:
         max_invalid: consecutive invalid observations that latch a safe stop (before that,
             each invalid step eases the command one step toward the safe command), default 5.
         projection_window: m, search half-width of arc length around the last projection.
+        startup_timeout: s, the longest wait for the first finite pose (as
+            ``MPCConfig.startup_timeout``: waiting steps command the safe command with status
+            ``"waiting_for_fix"`` and are not invalid observations; past it the baseline
+            stops with status ``"no_fix_timeout"``, latched until reset). Default 5 s.
     """
 
     max_cross_track: float = 4.0
     max_heading_error: float = math.radians(80.0)
     max_invalid: int = 5
     projection_window: float = 10.0
+    startup_timeout: float = 5.0
 
     def __post_init__(self) -> None:
-        _check_fields(self, ("max_cross_track", "max_heading_error", "projection_window"), ())
+        _check_fields(
+            self,
+            ("max_cross_track", "max_heading_error", "projection_window", "startup_timeout"),
+            (),
+        )
         v = self.max_invalid
         if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
             raise ValueError(f"SafetyConfig.max_invalid must be an integer >= 1, got {v!r}")
@@ -617,10 +632,10 @@ def _goal_point(reference: Reference, s_goal: float) -> tuple[float, float]:
     return float(r.x), float(r.y)
 
 
-def _check_spec(spec: VehicleSpec, vehicle: str, controls: tuple[str, ...]) -> None:
-    if tuple(spec.control_names) != controls:
+def _check_spec(spec: VehicleSpec, interface: str, controls: str) -> None:
+    if len(spec.control_names) != len(controls.split(",")):
         raise ValueError(
-            f"baseline for {vehicle!r} needs commands {controls}, spec {spec.name!r} has "
+            f"a {interface} baseline needs the commands ({controls}), spec {spec.name!r} has "
             f"{tuple(spec.control_names)}"
         )
 
@@ -664,8 +679,10 @@ class _Baseline:
         a path whose end returns to its start is not entered at its end); None: global.
         """
         self.s_prev: float | None = s0
+        self._t_proj: float | None = None  # time of the last projection
         self.invalid = 0
         self.stopping = False
+        self.startup = StartupWait(self.safety.startup_timeout)
         self.u_last = np.asarray(self.spec.safe_command, dtype=np.float64).copy()
         self._reset_loops()
 
@@ -711,6 +728,11 @@ class _Baseline:
     def step(self, obs: Observation) -> tuple[NDArray[np.float64], StepRecord]:
         """One control period: ``(u [m], record)``; u finite and within the bounds."""
         t0 = time.perf_counter()
+        if np.shape(obs.pose) == (3,) and np.size(obs.model_state) >= 1:
+            waiting = self.startup.check(obs)
+            if waiting is not None:  # before the first fix: at rest, not an invalid step
+                u = self._emit(safe_stop_command(self.u_last, self.spec))
+                return u, self._record(waiting, None, t0, safe_stop=waiting == "no_fix_timeout")
         valid = (
             obs.finite
             and np.shape(obs.pose) == (3,)
@@ -720,14 +742,19 @@ class _Baseline:
         if not valid:
             return self._invalid(t0)
         pose = np.asarray(obs.pose, dtype=np.float64)
+        window = self.safety.projection_window
+        if self._t_proj is not None:  # progress bounded by the speed: no jump across a crossing
+            v = float(np.asarray(obs.model_state, dtype=np.float64).ravel()[0])
+            window = progress_window(window, v, obs.t - self._t_proj)
         try:
             proj = self.reference.project(
-                pose[0], pose[1], pose[2], s_prev=self.s_prev, window=self.safety.projection_window
+                pose[0], pose[1], pose[2], s_prev=self.s_prev, window=window
             )
         except (PathError, IndexError):  # a pose the path cannot be projected from (overflow)
             return self._invalid(t0)
         self.invalid = 0
         self.s_prev = float(proj.s)
+        self._t_proj = float(obs.t)
         if (
             self.stopping
             or abs(proj.cross_track) > self.safety.max_cross_track
@@ -747,7 +774,7 @@ class _GemBaseline(_Baseline):
     def __init__(
         self, reference: Reference, spec: VehicleSpec, params: Any, safety: SafetyConfig
     ) -> None:
-        _check_spec(spec, "gem", gem_vehicle.SPEC.control_names)
+        _check_spec(spec, "pedals-steer-rate", "throttle, brake, steering rate")
         self.params = params
         super().__init__(reference, spec, safety)
 
@@ -941,7 +968,7 @@ class _WarthogBaseline(_Baseline):
     def __init__(
         self, reference: Reference, spec: VehicleSpec, params: Any, safety: SafetyConfig
     ) -> None:
-        _check_spec(spec, "warthog", warthog_vehicle.SPEC.control_names)
+        _check_spec(spec, "twist", "linear velocity, angular velocity")
         if np.size(spec.state_names) < 2:
             raise ValueError("Warthog baselines need the model state (v, w)")
         self.params = params
@@ -1050,61 +1077,74 @@ class WarthogLQR(_WarthogBaseline):
 
 # ---------------------------------------------------------------------------- factory
 _CLASSES: dict[tuple[str, str], tuple[type, type]] = {
-    ("pure-pursuit", "gem"): (GemPurePursuit, GemPurePursuitParams),
-    ("stanley", "gem"): (GemStanley, GemStanleyParams),
-    ("lqr", "gem"): (GemLQR, GemLQRParams),
-    ("pure-pursuit", "warthog"): (WarthogPurePursuit, WarthogPurePursuitParams),
-    ("lqr", "warthog"): (WarthogLQR, WarthogLQRParams),
+    ("pure-pursuit", "pedals-steer-rate"): (GemPurePursuit, GemPurePursuitParams),
+    ("stanley", "pedals-steer-rate"): (GemStanley, GemStanleyParams),
+    ("lqr", "pedals-steer-rate"): (GemLQR, GemLQRParams),
+    ("pure-pursuit", "twist"): (WarthogPurePursuit, WarthogPurePursuitParams),
+    ("lqr", "twist"): (WarthogLQR, WarthogLQRParams),
 }
 
 
-def default_params(name: str, vehicle: str) -> Any:
-    """The tuned default parameter dataclass of baseline ``name`` on ``vehicle``."""
-    _check_name(name, vehicle)
-    return _CLASSES[(name, vehicle)][1]()
+def supports_baseline(name: str, vehicle: str | VehicleDef) -> bool:
+    """Whether baseline ``name`` has a control law for ``vehicle``'s command interface."""
+    vdef = vehicles.get(vehicle)
+    return name in SUPPORTED and vdef.command_interface in SUPPORTED[name]
 
 
-def _check_name(name: str, vehicle: str) -> None:
+def default_params(name: str, vehicle: str | VehicleDef) -> Any:
+    """The tuned default parameter dataclass of baseline ``name`` on ``vehicle``, with the
+    vehicle's own geometry (``VehicleDef.geometry``) where the control law needs one."""
+    vdef = _check_name(name, vehicle)
+    params = _CLASSES[(name, vdef.command_interface)][1]()
+    if hasattr(params, "geometry"):
+        g = vdef.geometry
+        geo = GemGeometry(**{k: g[k] for k in ("wheelbase", "cog_to_front", "max_steer") if k in g})
+        params = dataclasses.replace(params, geometry=geo)
+    return params
+
+
+def _check_name(name: str, vehicle: str | VehicleDef) -> VehicleDef:
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; choose one of {BASELINES}")
-    if vehicle not in ("gem", "warthog"):
+    vdef = vehicles.get(vehicle)
+    if not supports_baseline(name, vdef):
         raise ValueError(
-            f"unknown vehicle {vehicle!r} for baseline {name!r}; use 'gem' or 'warthog'"
+            f"baseline {name!r} has no control law for the {vdef.name}'s "
+            f"{vdef.command_interface!r} commands (it knows {', '.join(SUPPORTED[name])}); "
+            "Stanley is a front-axle law for a steered car"
         )
-    if vehicle not in SUPPORTED[name]:
-        raise ValueError(
-            f"baseline {name!r} is not defined for the {vehicle!r}: Stanley is a front-axle "
-            "law for a steered car (the GEM); use 'pure-pursuit' or 'lqr' for the skid-steer "
-            "Warthog"
-        )
+    return vdef
 
 
 def make_baseline(
     name: str,
-    vehicle: str,
+    vehicle: str | VehicleDef,
     reference: Reference,
     spec: VehicleSpec | None = None,
     params: Any = None,
     safety: SafetyConfig | None = None,
 ) -> Controller:
-    """Build baseline ``name`` (one of :data:`BASELINES`) for ``vehicle`` (``"gem"`` or
-    ``"warthog"``) on ``reference``.
+    """Build baseline ``name`` (one of :data:`BASELINES`) for ``vehicle`` (a name, a vehicle
+    file or a definition, ``vehicles.get``) on ``reference``.
 
     Args:
-        spec: the vehicle's spec (default: the vehicle module's ``SPEC``).
+        spec: the vehicle's spec (default: the definition's).
         params: its parameter dataclass (default: the tuned defaults, :func:`default_params`).
         safety: off-path limits and invalid-observation handling.
 
     Raises:
-        ValueError: unknown name or vehicle, Stanley on the Warthog, params of the wrong type.
+        ValueError: unknown name or vehicle, a control law the vehicle's commands do not fit
+            (Stanley on a skid-steer), params of the wrong type.
     """
-    _check_name(name, vehicle)
-    cls, pcls = _CLASSES[(name, vehicle)]
+    vdef = _check_name(name, vehicle)
+    cls, pcls = _CLASSES[(name, vdef.command_interface)]
     if spec is None:
-        spec = gem_vehicle.SPEC if vehicle == "gem" else warthog_vehicle.SPEC
-    if params is not None and not isinstance(params, pcls):
+        spec = vdef.spec
+    if params is None:
+        params = default_params(name, vdef)
+    if not isinstance(params, pcls):
         raise ValueError(
-            f"make_baseline({name!r}, {vehicle!r}): params must be {pcls.__name__}, "
+            f"make_baseline({name!r}, {vdef.name!r}): params must be {pcls.__name__}, "
             f"got {type(params).__name__}"
         )
     return cls(reference, spec, params, safety)
@@ -1134,5 +1174,6 @@ __all__ = [
     "lqr_gain",
     "make_baseline",
     "solve_dare",
+    "supports_baseline",
     "warthog_error_model",
 ]

@@ -1,4 +1,4 @@
-"""The `nnilqr` command line: wires the modules together (see DESIGN.md, "Data flow").
+"""The `nnilqr` command line: wires the modules together (docs/design.md, "Data flow").
 
 Commands (each has ``--help`` with an example):
 
@@ -12,6 +12,12 @@ Commands (each has ``--help`` with an example):
 - ``nnilqr track``: one closed-loop run of the iLQR MPC on a learned model -> log, metrics,
   figures.
 - ``nnilqr paper``: the paper's experiments end to end (``make demo``).
+- ``nnilqr faults``: the fault-injection campaign (every fault kind of ``nnilqr.faults`` on
+  both vehicles, several seeds) -> a table as Markdown and JSON, with its invariants.
+- ``nnilqr config show``: the controller's effective settings for a vehicle, with units.
+
+``--vehicle`` takes a built-in vehicle (``gem``, ``warthog``) or a vehicle file ``PATH.toml``
+(``nnilqr.vehicles.files``); nothing here knows a vehicle by name.
 
 Heavy imports (JAX, MuJoCo, commonroad) happen inside the commands so that ``--help`` and
 ``--version`` answer at once. A bad input (missing file, unusable log, bad option value) ends
@@ -22,7 +28,6 @@ environment variable ``NNILQR_TRACEBACK=1`` to see the traceback instead.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import math
 import os
 import time
@@ -59,16 +64,49 @@ ros2_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(ros2_app, name="ros2")
+config_app = typer.Typer(help="The controller's settings (mpc.toml).", no_args_is_help=True)
+app.add_typer(config_app, name="config")
 
 #: exit code of every user error (bad file, unusable log, bad option value)
 EXIT_USAGE = 2
 
 
-class Vehicle(StrEnum):
-    """Vehicles known to the command line."""
+VehicleOpt = Annotated[
+    str,
+    typer.Option(
+        "--vehicle",
+        "-v",
+        help="A built-in vehicle (gem, warthog) or a vehicle file PATH.toml (see the README, "
+        "'Add your vehicle').",
+        show_default=False,
+    ),
+]
+MapOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--map",
+        help="Log column of a channel, CHANNEL=COLUMN (repeat), for CSV/Parquet logs in any "
+        "layout, e.g. --map v=speed --map v_cmd=cmd_lin. Adds to the vehicle file's [log] map.",
+        show_default=False,
+    ),
+]
+TimeOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--time",
+        help="Time column of a generic CSV/Parquet log, COLUMN[:UNIT] with UNIT s, ms, us or ns "
+        "(default s), e.g. --time stamp:ns.",
+        show_default=False,
+    ),
+]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite the output file if it exists.")]
 
-    warthog = "warthog"
-    gem = "gem"
+
+def _vehicle(text: str) -> Any:
+    """The :class:`~nnilqr.vehicles.definition.VehicleDef` of ``--vehicle``."""
+    from nnilqr import vehicles
+
+    return vehicles.get(text)
 
 
 def _version_callback(value: bool) -> None:
@@ -95,10 +133,17 @@ def main(
 # ----------------------------------------------------------------------------------------------
 
 
+#: columns of the tables when the output is not a terminal (a pipe, a file, CI): wide enough
+#: that no table truncates its cells
+PIPE_WIDTH = 160
+
+
 def _console(quiet: bool = False) -> Any:
+    import sys
+
     from rich.console import Console
 
-    return Console(quiet=quiet)
+    return Console(quiet=quiet, width=None if sys.stdout.isatty() else PIPE_WIDTH)
 
 
 def _fail(message: str) -> typer.Exit:
@@ -132,23 +177,61 @@ def _user_errors() -> Iterator[None]:
         raise typer.Exit(1) from None
 
 
+#: exit code after Ctrl-C (128 + SIGINT, the shell's convention)
+EXIT_INTERRUPTED = 130
+
+
+@contextlib.contextmanager
+def _interrupt_is_one_line(what: str) -> Iterator[None]:
+    """Ctrl-C inside: one line on stderr (``interrupted: <what>``), exit code 130, no
+    traceback (the workers ignore SIGINT; the command stops them)."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        from rich.console import Console
+
+        Console(stderr=True).print(f"[yellow]interrupted:[/] {what}", soft_wrap=True)
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+
+
 def _check_files(paths: Sequence[Path], what: str = "data file") -> None:
     for p in paths:
         if not p.exists():
             raise _fail(f"{what} not found: {p}")
 
 
-def _check_out(path: Path, suffix: str, option: str) -> None:
+def _check_out(path: Path, suffix: str, option: str, force: bool = True) -> None:
     if path.suffix != suffix:
         raise _fail(f"{option} {path}: the file name must end in {suffix}")
+    if not force and path.exists():
+        raise _fail(f"{option} {path} exists: pass --force to overwrite it")
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
 
 
-def _dataset_spec(vehicle: Vehicle) -> Any:
-    from nnilqr import logs
-
-    return logs.WARTHOG if vehicle is Vehicle.warthog else logs.GEM
+def _log_options(
+    vdef: Any | None, fmt: str, mapping: list[str] | None, time_col: str | None
+) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
+    """``(format, mapping, options)`` for ``logs.read_log``: the vehicle's ``[log]`` table (none
+    when ``vdef`` is None) updated by ``--map`` and ``--time``; a mapping makes an undetected
+    layout a generic CSV/Parquet."""
+    if fmt == "auto" and vdef is not None and vdef.log_format != "auto":
+        fmt = vdef.log_format
+    mp = dict(vdef.log_mapping) if vdef is not None else {}
+    for item in mapping or []:
+        chan, sep, col = item.partition("=")
+        if not sep or not chan.strip() or not col.strip():
+            raise ValueError(f"--map {item!r}: expected CHANNEL=COLUMN, e.g. --map v=speed")
+        mp[chan.strip()] = col.strip()
+    opts: dict[str, Any] = {}
+    tc = time_col if time_col is not None or vdef is None else vdef.log_time
+    if tc:
+        col, _, unit = tc.partition(":")
+        unit = unit or "s"
+        if unit not in ("s", "ms", "us", "ns"):
+            raise ValueError(f"--time {tc!r}: unknown unit {unit!r}; use one of s, ms, us, ns")
+        opts = {"time": col, "time_unit": unit}
+    return fmt, (mp or None), opts
 
 
 def _pair_key(*ids: Any) -> Any:
@@ -186,14 +269,22 @@ def _holdout(ds: Any, fraction: float, block_s: float, seed: int) -> tuple[Any, 
 
 
 def _load_pairs(
-    data: Sequence[Path], fmt: str, spec: Any, console: Any, quiet: bool
+    data: Sequence[Path],
+    fmt: str,
+    spec: Any,
+    console: Any,
+    quiet: bool,
+    mapping: dict[str, str] | None = None,
+    options: dict[str, Any] | None = None,
+    labels: Sequence[str] | None = None,
 ) -> tuple[Any, list[Any]]:
     from nnilqr.logs import load_dataset, reports_table
 
     _check_files(data)
     ds, reports = load_dataset(
-        list(data), fmt, spec.state_names, spec.control_names, spec.dt, progress=not quiet
-    )
+        list(data), fmt, spec.state_names, spec.control_names, spec.dt, mapping=mapping,
+        progress=not quiet, labels=labels, **(options or {}),
+    )  # fmt: skip
     for r in reports:
         console.print(r.rich_table())
         if r.format != fmt:
@@ -201,6 +292,117 @@ def _load_pairs(
     if len(reports) > 1:
         console.print(reports_table(reports))
     return ds, reports
+
+
+def _data_labels(
+    data: Sequence[Path], labels: Sequence[str] | None
+) -> tuple[list[Path], list[str]]:
+    """Split ``--data PATH[:LABEL]`` into paths and session labels; ``--label`` (one per
+    ``--data``) overrides them; the default label is the file name without its suffix."""
+    paths, labs = [], []
+    for p in data:
+        head, sep, tail = str(p).rpartition(":")
+        if sep and head and tail and "/" not in tail and not p.exists():
+            paths.append(Path(head))
+            labs.append(tail)
+        else:
+            paths.append(p)
+            labs.append(p.stem)
+    if labels:
+        if len(labels) != len(paths):
+            raise _fail(f"--label given {len(labels)} times for {len(paths)} --data files")
+        labs = [str(v) for v in labels]
+    return paths, labs
+
+
+def _file_hashes(paths: Sequence[Path], labels: Sequence[str]) -> list[dict[str, Any]]:
+    """Provenance of each data file: path, session label, size and sha256."""
+    import hashlib
+
+    out = []
+    for p, lab in zip(paths, labels, strict=True):
+        h = hashlib.sha256()
+        with p.open("rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        out.append(
+            {"path": str(p), "label": lab, "bytes": p.stat().st_size, "sha256": h.hexdigest()}
+        )
+    return out
+
+
+def _command_line() -> list[str]:
+    """The running command as arguments: ``nnilqr <command>`` and its options as parsed
+    (defaults left out)."""
+    import click
+
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        import sys
+
+        return ["nnilqr", *sys.argv[1:]]
+    out = ["nnilqr", ctx.info_name or ""]
+    for param in ctx.command.params:
+        value = ctx.params.get(param.name or "")
+        if value is None or value == param.default or value == []:
+            continue
+        opt = param.opts[0] if param.opts else str(param.name)
+        for v in value if isinstance(value, list | tuple) else [value]:
+            out += [opt] if v is True else [opt, str(v)]
+    return out
+
+
+def _coverage_of(ds: Any) -> Any:
+    """The training coverage (ranges and GMM density) of a Dataset's (x, u)."""
+    from nnilqr.coverage import fit_coverage
+
+    units = dict(ds.units)
+    names = [*ds.state_names, *ds.control_names]
+    return fit_coverage(
+        ds.x, ds.u, names=names, units=[units.get(c, "") for c in names], method="gmm",
+        chunks=max(2, min(20, len(ds) // 50)),
+    )  # fmt: skip
+
+
+#: share of a log outside the training coverage above which validate warns
+OOD_WARN_FRACTION = 0.05
+
+
+def _coverage_line(cov: Any, ds: Any, console: Any, what: str) -> dict[str, Any]:
+    """Print (and return) how much of ``ds`` lies outside ``cov``; yellow above 5 %."""
+    summ = cov.summary(ds.x, ds.u)
+    worst = max(summ["outside_range_fraction_per_channel"].items(), key=lambda kv: kv[1])
+    line = (
+        f"coverage of {what}: {summ['outside_range_fraction']:.1%} of {summ['samples']} samples "
+        f"outside the training ranges (most: {worst[0]} {worst[1]:.1%}), "
+        f"{summ['ood_fraction']:.1%} with OOD score > 1"
+    )
+    if max(summ["outside_range_fraction"], summ["ood_fraction"]) > OOD_WARN_FRACTION:
+        console.print(
+            f"[yellow]warning: {line}: the model is asked about states and commands it was not "
+            "trained on; its figures there are extrapolation[/]"
+        )
+    else:
+        console.print(line)
+    return summ
+
+
+def _model_coverage(model: Any) -> Any:
+    """The Coverage stored in a model file, or None (older files have none)."""
+    from nnilqr.coverage import Coverage
+
+    d = model.metadata.get("coverage")
+    return None if d is None else Coverage.from_dict(d)
+
+
+def _write_json(path: Path, obj: Any, console: Any) -> None:
+    import json
+
+    from nnilqr.dynamics import _json_default
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=2, default=_json_default))
+    console.print(f"wrote {path}")
 
 
 def _report_dict(r: Any) -> dict[str, Any]:
@@ -252,6 +454,24 @@ DataOpt = Annotated[
         show_default=False,
     ),
 ]
+LabelOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--label",
+        help="Session label of each --data file, in order (repeat; or write --data PATH:LABEL). "
+        "Files with the same label form one session. Default: the file name.",
+        show_default=False,
+    ),
+]
+FigureOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--figure",
+        help="Write a figure (.png/.svg/.pdf): rollouts against the measured signals and the "
+        "log against the training coverage.",
+        show_default=False,
+    ),
+]
 FormatOpt = Annotated[
     str,
     typer.Option(
@@ -260,7 +480,8 @@ FormatOpt = Annotated[
         help=(
             "Log layout: 'auto' detects it from the header (and says which it chose), or a "
             "name: warthog-paired, warthog-streams, warthog-rellis, gem-tamu, gem-tamu-pairs, "
-            "drive-slip, drive-raw, iac, nnilqr-parquet, ros-bag."
+            "drive-slip, drive-raw, iac, nnilqr-parquet, ros-bag, csv, parquet (the last two "
+            "with --map). Default: the vehicle file's [log] format, else auto."
         ),
     ),
 ]
@@ -268,12 +489,13 @@ FormatOpt = Annotated[
 
 @app.command()
 def train(
-    vehicle: Annotated[
-        Vehicle, typer.Option("--vehicle", "-v", help="Which vehicle's model to learn.")
-    ],
+    vehicle: VehicleOpt,
     data: DataOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write (.npz).")],
     format: FormatOpt = "auto",
+    mapping: MapOpt = None,
+    time_col: TimeOpt = None,
+    force: ForceOpt = False,
     epochs: Annotated[int, typer.Option(help="Maximum training epochs (early stopping).")] = 100,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, splits and batches.")] = 0,
     test_fraction: Annotated[
@@ -284,22 +506,36 @@ def train(
         typer.Option(help="Length of the held-out time blocks, s (shortened for short logs)."),
     ] = 60.0,
     json_out: Annotated[
-        Path | None, typer.Option("--json", help="Also write the validation table as JSON.")
+        Path | None,
+        typer.Option(
+            "--json",
+            help="Also write everything shown as JSON: validation table and its context, "
+            "coverage, cleaning reports, training summary, provenance.",
+        ),
     ] = None,
+    labels: LabelOpt = None,
+    figure: FigureOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
 ) -> None:
     """Learn the vehicle's dynamics (the paper's MLP) from driving logs.
 
     Reads and cleans each log (prints the cleaning report), resamples it to the vehicle's rate
-    (Warthog 20 Hz: x = (v, w), u = (v_cmd, w_cmd); GEM 30 Hz: x = (v, steer_rate),
-    u = (throttle, brake, steer_rate_cmd)), holds out --test-fraction of the data in whole time
+    and channels (Warthog 20 Hz: x = (v, w), u = (v_cmd, w_cmd); GEM 30 Hz: x = (v,
+    steer_rate), u = (throttle, brake, steer_rate_cmd); a vehicle file: its [[state]] and
+    [[control]] channels), holds out --test-fraction of the data in whole time
     blocks, trains on the rest (with its own early-stopping split) and prints the validation
     table on the held-out blocks: one-step and 1 s / 3 s open-loop rollout RMSE of the MLP, the
-    linear ARX baseline and persistence, with the MLP's gain over ARX.
+    linear ARX baseline and persistence, with the MLP's gain over ARX. The model file also
+    holds the training coverage (per-channel ranges and a density model of (x, u), printed),
+    which `validate` and the MPC use to say when they leave it, and its provenance (files
+    with sha256 hashes and session labels, the command, the version).
 
     Example:
 
         nnilqr train --vehicle warthog --data warthog_dynamics_data.csv --out warthog.npz
+
+        nnilqr train --vehicle vehicles/rc_car.toml --data run.csv --map v=speed \
+            --map throttle=thr --map steer=servo --time stamp:ms --out rc.npz
     """
     if not 0.0 < test_fraction < 1.0:
         raise _fail(f"--test-fraction must lie in (0, 1), got {test_fraction}")
@@ -307,15 +543,18 @@ def train(
         raise _fail(f"--block-seconds must be positive, got {block_seconds}")
     if epochs < 1:
         raise _fail(f"--epochs must be >= 1, got {epochs}")
-    _check_out(out, ".npz", "--out")
+    _check_out(out, ".npz", "--out", force)
     console = _console(quiet)
     t0 = time.perf_counter()
     with _user_errors():
         from nnilqr.dynamics import FitConfig, fit, save
         from nnilqr.validation import validate
 
-        spec = _dataset_spec(vehicle)
-        ds, reports = _load_pairs(data, format, spec, console, quiet)
+        vdef = _vehicle(vehicle)
+        spec = vdef.dataset_spec
+        data, labs = _data_labels(data, labels)
+        fmt, mp, opts = _log_options(vdef, format, mapping, time_col)
+        ds, reports = _load_pairs(data, fmt, spec, console, quiet, mp, opts, labs)
         duration = len(ds) * ds.dt
         test_block = _auto_block(duration, block_seconds)
         train_ds, test_ds, _ = _holdout(ds, test_fraction, test_block, seed)
@@ -338,9 +577,14 @@ def train(
             t=train_ds.t,
             config=cfg,
             provenance={
-                "vehicle": vehicle.value,
+                "vehicle": vdef.name,
+                "vehicle_source": vdef.source,
                 "files": [str(p) for p in data],
-                "format": format,
+                "data": _file_hashes(data, labs),
+                "sessions": list(ds.sessions),
+                "command": _command_line(),
+                "format": fmt,
+                "mapping": mp,
                 "cleaning": [_report_dict(r) for r in reports],
                 "test_split": {
                     "fraction": test_fraction,
@@ -352,7 +596,10 @@ def train(
             },
             progress=not quiet,
         )
+        cov = _coverage_of(train_ds)
+        model = model.replace_metadata(coverage=cov.to_dict())
         save(model, out)
+        console.print(cov.rich_table())
         console.print(
             f"trained on {len(train_ds)} pairs ({summary.n_train} fit / {summary.n_val} early-"
             f"stopping) in {summary.wall_time_s:.1f} s: {summary.epochs_run} epochs, best "
@@ -371,28 +618,83 @@ def train(
         )
         console.print(table.rich_table())
         console.print(_gain_line(table))
+        test_cov = _coverage_line(cov, test_ds, console, "the held-out blocks")
+        if figure is not None:
+            from nnilqr.plots import plot_validation
+
+            plot_validation(
+                model, test_ds.x, test_ds.u, test_ds.segment, figure,
+                coverage=cov, title=f"{out.name}: held-out blocks",
+            )  # fmt: skip
+            console.print(f"wrote {figure}")
         if json_out is not None:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(table.dumps())
-            console.print(f"wrote {json_out}")
+            _write_json(
+                json_out,
+                {
+                    "validation": table.to_json(),
+                    "validation_info": table.info(),
+                    "units": units,
+                    "coverage": {
+                        "ranges": cov.rows(),
+                        "model": cov.to_dict(),
+                        "held_out": test_cov,
+                    },
+                    "training": summary.to_dict(history=False),
+                    "provenance": model.metadata["provenance"],
+                    "model": str(out),
+                },
+                console,
+            )
     console.print(f"total wall time {time.perf_counter() - t0:.1f} s")
 
 
 @app.command(name="validate")
 def validate_cmd(
-    model: Annotated[Path, typer.Option("--model", "-m", help="Model file from `nnilqr train`.")],
     data: DataOpt,
+    model: Annotated[
+        Path | None,
+        typer.Option(
+            "--model", "-m", help="Model file from `nnilqr train` (optional with --by-session)."
+        ),
+    ] = None,
     format: FormatOpt = "auto",
+    vehicle: Annotated[
+        str | None,
+        typer.Option(
+            "--vehicle",
+            "-v",
+            help="The vehicle (name or PATH.toml) whose [log] table reads the data; default: "
+            "the channels and rate stored in the model.",
+        ),
+    ] = None,
+    mapping: MapOpt = None,
+    time_col: TimeOpt = None,
     json_out: Annotated[
         Path | None,
         typer.Option(
             "--json",
             help=(
-                "Write the table as JSON: {output: {one_step_rmse|rollout_1s_rmse|"
-                "rollout_3s_rmse: {mlp, arx, persistence}}} (null where not computable)."
+                "Write everything shown as JSON: {validation: {output: {one_step_rmse|"
+                "rollout_1s_rmse|rollout_3s_rmse: {mlp, arx, persistence}}}, validation_info, "
+                "coverage, cleaning, by_session} (null where not computable)."
             ),
         ),
     ] = None,
+    labels: LabelOpt = None,
+    figure: FigureOpt = None,
+    by_session: Annotated[
+        bool,
+        typer.Option(
+            "--by-session",
+            help="Leave-one-session-out: for each session (--label / PATH:LABEL), train on "
+            "all the others and validate on it; one log alone is cut into --chunks sessions.",
+        ),
+    ] = False,
+    chunks: Annotated[
+        int, typer.Option(help="With --by-session and one session: contiguous parts to cut.")
+    ] = 5,
+    epochs: Annotated[int, typer.Option(help="With --by-session: maximum training epochs.")] = 100,
+    seed: Annotated[int, typer.Option(help="With --by-session: training seed.")] = 0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
 ) -> None:
     """Validate a trained model on a log: the same table as `train` prints.
@@ -401,20 +703,44 @@ def validate_cmd(
     the ARX baseline is the one fitted at training time (stored in the model file). Use data the
     model was not trained on (another session, another terrain).
 
+    With a model that carries its training coverage, it also reports the share of the log
+    outside the training ranges and above the OOD score threshold, in yellow above 5 %.
+
+    With --by-session it runs leave-one-session-out instead (train on all sessions but one,
+    validate on the held-out one, for each) and prints the per-session table; the channels
+    and rate are the --vehicle's (or the --model's).
+
     Example:
 
         nnilqr validate --model warthog.npz --data other_session.csv --json table.json
+
+        nnilqr validate --by-session --vehicle warthog --data a.csv:day1 --data b.csv:day2
     """
     console = _console(quiet)
-    _check_files([model], "model file")
+    if model is None and not (by_session and vehicle is not None):
+        raise _fail("--model is required (or --by-session with --vehicle)")
+    if model is not None:
+        _check_files([model], "model file")
+    if chunks < 2:
+        raise _fail(f"--chunks must be >= 2, got {chunks}")
     with _user_errors():
         from nnilqr.dynamics import load
         from nnilqr.logs import DatasetSpec
         from nnilqr.validation import validate
 
-        mdl = load(model)
-        spec = DatasetSpec(mdl.state_names, mdl.control_names, mdl.dt)
-        ds, _ = _load_pairs(data, format, spec, console, quiet)
+        mdl = load(model) if model is not None else None
+        vdef = _vehicle(vehicle) if vehicle is not None else None
+        if mdl is not None:
+            spec = DatasetSpec(mdl.state_names, mdl.control_names, mdl.dt)
+        else:
+            spec = vdef.dataset_spec
+        data, labs = _data_labels(data, labels)
+        fmt, mp, opts = _log_options(vdef, format, mapping, time_col)
+        ds, reports = _load_pairs(data, fmt, spec, console, quiet, mp, opts, labs)
+        if by_session:
+            _by_session(ds, reports, data, labs, chunks, epochs, seed, console, quiet, json_out)
+            return
+        assert mdl is not None and model is not None
         table = validate(
             mdl,
             ds.x,
@@ -426,10 +752,107 @@ def validate_cmd(
         )
         console.print(table.rich_table())
         console.print(_gain_line(table))
+        cov = _model_coverage(mdl)
+        cov_summary = None
+        if cov is None:
+            console.print("coverage: the model file holds no training coverage (older file)")
+        else:
+            cov_summary = _coverage_line(cov, ds, console, "the log")
+            per = {}
+            for i, lab in enumerate(ds.sessions):
+                part = ds.take(ds.session == i)
+                if len(part) and len(ds.sessions) > 1:
+                    per[lab] = cov.summary(part.x, part.u)
+            if per:
+                cov_summary = {**cov_summary, "per_session": per}
+        if figure is not None:
+            from nnilqr.plots import plot_validation
+
+            plot_validation(
+                mdl, ds.x, ds.u, ds.segment, figure, coverage=cov,
+                title=f"{model.name} on {', '.join(p.name for p in data)}",
+            )  # fmt: skip
+            console.print(f"wrote {figure}")
         if json_out is not None:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(table.dumps())
-            console.print(f"wrote {json_out}")
+            _write_json(
+                json_out,
+                {
+                    "validation": table.to_json(),
+                    "validation_info": table.info(),
+                    "units": dict(ds.units),
+                    "coverage": {
+                        "ranges": None if cov is None else cov.rows(),
+                        "log": cov_summary,
+                    },
+                    "cleaning": [_report_dict(r) for r in reports],
+                    "data": _file_hashes(data, labs),
+                    "model": str(model),
+                },
+                console,
+            )
+
+
+def _by_session(
+    ds: Any,
+    reports: Sequence[Any],
+    data: Sequence[Path],
+    labs: Sequence[str],
+    chunks: int,
+    epochs: int,
+    seed: int,
+    console: Any,
+    quiet: bool,
+    json_out: Path | None,
+) -> None:
+    """``validate --by-session``: leave-one-session-out on ``ds`` (one session alone is cut
+    into ``chunks`` contiguous parts), with the held-out session's coverage."""
+    import dataclasses
+
+    import numpy as np
+
+    from nnilqr.dynamics import FitConfig
+    from nnilqr.validation import leave_one_session_out, loso_table
+
+    sessions, ses = ds.sessions, ds.session
+    note = ""
+    if len(sessions) < 2:
+        K = len(ds)
+        ses = np.minimum((np.arange(K) * chunks) // max(K, 1), chunks - 1)
+        sessions = tuple(f"{sessions[0]}#{c + 1}/{chunks}" for c in range(chunks))
+        note = f" (one session: cut into {chunks} contiguous parts)"
+    # pair runs end at session borders, so no training window spans a held-out session
+    ds = dataclasses.replace(ds, segment=_pair_key(ds.segment, ses), session=ses, sessions=sessions)
+    units = dict(ds.units)
+    block = _auto_block(len(ds) * ds.dt * (1 - 1 / len(sessions)), FitConfig.block_seconds)
+    cfg = FitConfig(epochs=epochs, seed=seed, block_seconds=block)
+    folds = leave_one_session_out(
+        ds.x, ds.u, ds.x_next, ds.segment, ds.session, ds.sessions,
+        state_names=ds.state_names, control_names=ds.control_names, dt=ds.dt,
+        state_units=[units.get(c, "") for c in ds.state_names],
+        control_units=[units.get(c, "") for c in ds.control_names], t=ds.t, config=cfg,
+        progress=None if quiet else console.print,
+    )  # fmt: skip
+    console.print(loso_table(folds, title=f"leave-one-session-out{note}"))
+    out = []
+    for f in folds:
+        train = ds.take(ds.session != ds.sessions.index(f.session))
+        test = ds.take(ds.session == ds.sessions.index(f.session))
+        cov = _coverage_of(train)
+        summ = _coverage_line(cov, test, console, f"held-out session {f.session}")
+        out.append({**f.to_json(), "coverage": summ})
+    if json_out is not None:
+        _write_json(
+            json_out,
+            {
+                "by_session": out,
+                "units": units,
+                "note": note.strip(" ()"),
+                "fit_config": cfg.to_dict(),
+                "cleaning": [_report_dict(r) for r in reports],
+                "data": _file_hashes(data, labs),
+            },
+            console,
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -437,68 +860,55 @@ def validate_cmd(
 # ----------------------------------------------------------------------------------------------
 
 
-def _joystick(vehicle: Vehicle, plant: Any) -> Any:
-    """The vehicle module's ``joystick_command(stick [2], state [p]) -> u [m]``; the GEM's is
-    bound to the plant's own parameters (pedal idle, steering limit), e.g. from ``--plant``."""
-    import functools
-
-    mod = importlib.import_module(f"nnilqr.vehicles.{vehicle.value}")
-    if vehicle is Vehicle.gem:
-        return functools.partial(mod.joystick_command, params=plant.params)
-    return mod.joystick_command
+def _plant(vdef: Any, plant_file: Path | None, terrain: str | None) -> tuple[Any, dict[str, Any]]:
+    """The vehicle's plant (default parameters, a TOML from calibrate, or a learned model
+    ``.npz`` as the plant) and its parameters as a JSON-ready dict."""
+    return vdef.plant(plant_file, vdef.check_terrain(terrain))
 
 
-def _plant(vehicle: Vehicle, plant_toml: Path | None, terrain: str) -> tuple[Any, dict[str, Any]]:
-    """A plant (default or from a TOML) and its parameters as a JSON-ready dict."""
-    import dataclasses
-
-    if vehicle is Vehicle.warthog:
-        from nnilqr.vehicles.warthog import WarthogParams, WarthogPlant
-
-        params = WarthogParams.from_toml(plant_toml) if plant_toml else WarthogParams()
-        return WarthogPlant(params, terrain=terrain), params.to_dict()
-    from nnilqr.vehicles.gem import GemParams, GemPlant
-
-    if terrain != "asphalt":
-        raise ValueError(f"--terrain {terrain!r}: the GEM plant has no terrain option")
-    params = GemParams.from_toml(plant_toml) if plant_toml else GemParams()
-    return GemPlant(params), dataclasses.asdict(params)
-
-
-#: |v| (m/s) above which a simulated drive has diverged: twice the top speed (Warthog 4.5 m/s,
-#: GEM 25 mph = 11.2 m/s)
-_DIVERGED_SPEED = {Vehicle.warthog: 9.0, Vehicle.gem: 22.4}
-
-
-def _check_drive(rec: Any, vehicle: Vehicle) -> None:
+def _check_drive(rec: Any, vdef: Any) -> None:
     """Refuse to write a drive whose plant diverged (non-finite states, or |v| beyond twice the
-    top speed); the message names the first bad row and time so the plant bug can be replayed."""
+    vehicle's top speed); the message names the first bad row and time so the plant bug can be
+    replayed."""
     import numpy as np
 
     v = rec.true[:, rec.state_names.index("v")]
-    bad = ~np.isfinite(rec.true).all(axis=1) | (np.abs(v) > _DIVERGED_SPEED[vehicle])
+    bad = ~np.isfinite(rec.true).all(axis=1) | (np.abs(v) > 2.0 * vdef.top_speed)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
         raise RuntimeError(
-            f"the {vehicle.value} plant diverged at row {k} (t = {rec.t[k]:.2f} s, v = "
+            f"the {vdef.name} plant diverged at row {k} (t = {rec.t[k]:.2f} s, v = "
             f"{v[k]:.3g} m/s, {int(bad.sum())} of {bad.size} rows bad; command before it "
             f"{np.round(rec.commands[max(k - 1, 0)], 4).tolist()}); nothing written"
         )
 
 
+TerrainOpt = Annotated[
+    str | None,
+    typer.Option(
+        help="The plant's ground, for vehicles that have terrains (Warthog: asphalt, grass, "
+        "gravel, sand; default the first)."
+    ),
+]
+PlantOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--plant",
+        help="Plant parameters (TOML from `nnilqr calibrate`), or a learned model (.npz) to "
+        "use as the plant (a digital twin trained on other data).",
+    ),
+]
+
+
 @app.command()
 def collect(
-    vehicle: Annotated[Vehicle, typer.Option("--vehicle", "-v", help="Which plant to drive.")],
+    vehicle: VehicleOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="Log file to write (.parquet).")],
     minutes: Annotated[float, typer.Option(help="Simulated driving time, minutes.")] = 60.0,
     seed: Annotated[int, typer.Option(help="Seed of the stick signal, plant and noise.")] = 0,
-    terrain: Annotated[
-        str, typer.Option(help="Warthog ground: asphalt, grass, gravel or sand.")
-    ] = "asphalt",
-    plant_toml: Annotated[
-        Path | None,
-        typer.Option("--plant", help="Plant parameters (TOML from `nnilqr calibrate`)."),
-    ] = None,
+    terrain: TerrainOpt = None,
+    plant_toml: PlantOpt = None,
+    force: ForceOpt = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
 ) -> None:
     """Drive a simulated vehicle with a simulated joystick and write the log.
@@ -516,7 +926,7 @@ def collect(
     """
     if not (math.isfinite(minutes) and minutes > 0):
         raise _fail(f"--minutes must be positive, got {minutes}")
-    _check_out(out, ".parquet", "--out")
+    _check_out(out, ".parquet", "--out", force)
     if plant_toml is not None:
         _check_files([plant_toml], "plant file")
     console = _console(quiet)
@@ -526,18 +936,20 @@ def collect(
         from nnilqr.collect import OdometryNoise, drive, record_to_log
         from nnilqr.logs import write_parquet
 
-        plant, params = _plant(vehicle, plant_toml, terrain)
+        vdef = _vehicle(vehicle)
+        terrain = vdef.check_terrain(terrain)
+        plant, params = _plant(vdef, plant_toml, terrain)
         noise = OdometryNoise()
         t0 = time.perf_counter()
-        joystick = _joystick(vehicle, plant)
-        rec = drive(plant, joystick, minutes, seed, noise=noise, progress=not quiet)
+        rec = drive(plant, vdef.joystick(plant), minutes, seed, noise=noise, progress=not quiet)
         wall = time.perf_counter() - t0
-        _check_drive(rec, vehicle)
+        _check_drive(rec, vdef)
         meta = {
-            "vehicle": vehicle.value,
+            "vehicle": vdef.name,
+            "vehicle_source": vdef.source,
             "seed": seed,
             "minutes": minutes,
-            "terrain": terrain if vehicle is Vehicle.warthog else None,
+            "terrain": terrain,
             "plant_file": str(plant_toml) if plant_toml else None,
             "plant_params": params,
             "noise_sigma": dict(noise.sigma),
@@ -546,13 +958,12 @@ def collect(
             "time_source": "simulation clock",
             "generator": "nnilqr collect",
         }
-        mod = importlib.import_module(f"nnilqr.vehicles.{vehicle.value}")
-        source = f"nnilqr collect --vehicle {vehicle.value} --seed {seed}"
-        log = record_to_log(rec, mod.LOG_CHANNELS, source=source, meta=meta)
+        source = f"nnilqr collect --vehicle {vehicle} --seed {seed}"
+        log = record_to_log(rec, vdef.log_channels, source=source, meta=meta)
         write_parquet(log, out)
     from rich.table import Table
 
-    tab = Table(title=f"collected {minutes:g} min of {vehicle.value} driving -> {out.name}")
+    tab = Table(title=f"collected {minutes:g} min of {vdef.name} driving -> {out.name}")
     for col in ("channel", "unit", "min", "max"):
         tab.add_column(col, justify="left" if col in ("channel", "unit") else "right")
     for name in log.names:
@@ -576,21 +987,26 @@ def _replay_blocks(log: Any, window_s: float, holdout: float, seed: int) -> tupl
 
 @app.command()
 def calibrate(
-    vehicle: Annotated[Vehicle, typer.Option("--vehicle", "-v", help="Which plant to fit.")],
+    vehicle: VehicleOpt,
     data: Annotated[Path, typer.Option("--data", "-d", help="A real driving log of the vehicle.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Plant parameters to write (.toml).")],
     format: FormatOpt = "auto",
     terrain: Annotated[
-        str, typer.Option(help="Warthog: the ground the log was driven on (friction fitted).")
-    ] = "asphalt",
+        str | None,
+        typer.Option(
+            help="The ground the log was driven on, for plants with terrains (its "
+            "friction can be fitted; Warthog: asphalt, grass, gravel, sand)."
+        ),
+    ] = None,
     free: Annotated[
         list[str] | None,
         typer.Option(
             "--free",
             help=(
-                "Parameter to fit (repeat for several). Default: the vehicle module's default set "
+                "Parameter to fit (repeat for several). Default: the vehicle's default set "
                 "(Warthog: torsional, max_torque, max_accel, max_yaw_accel; GEM: drive gains, "
-                "deadband, coast, lag, brake, rolling)."
+                "deadband, coast, lag, brake, rolling; a vehicle file: its family's pedal maps "
+                "and lags, nnilqr.vehicles.fit_plant.DEFAULT_FREE)."
             ),
             show_default=False,
         ),
@@ -612,8 +1028,8 @@ def calibrate(
     --holdout of them (whole windows, seeded) are kept out of the fit. The fitted parameters go
     to a TOML file that `nnilqr collect --plant` (and the plant classes) load. The table shows
     the replay RMSE on the held-out windows of the fitted plant, of the starting parameters and
-    of a naive first-order lag fitted on the same windows (issue targets: Warthog v <= 0.3 m/s,
-    w <= 0.3 rad/s; GEM speed <= 0.4 m/s).
+    of a naive first-order lag fitted on the same windows (targets of the built-in plants:
+    Warthog v <= 0.3 m/s, w <= 0.3 rad/s; GEM speed <= 0.4 m/s).
 
     Example:
 
@@ -633,28 +1049,38 @@ def calibrate(
     with _user_errors():
         from nnilqr.logs import read_log, resample
 
-        spec = _dataset_spec(vehicle)
+        vdef = _vehicle(vehicle)
+        if vdef.calibration is None:
+            raise ValueError(f"the {vdef.name} plant has no calibration ({vdef.source})")
+        terrain = vdef.check_terrain(terrain)
         log, report = read_log(data, format)
         console.print(report.rich_table())
         if report.format != format:
             console.print(f"format auto -> [bold]{report.format}[/] for {data}")
-        chans = [*spec.state_names, *spec.control_names]
-        if vehicle is Vehicle.gem:
-            chans = ["v", *spec.control_names] + (["steer"] if "steer" in log else [])
-        u = resample(log.select(list(dict.fromkeys(chans))), spec.dt)
+        own = (*vdef.spec.state_names, *vdef.spec.control_names)  # required; others if logged
+        need = [c for c in vdef.calibration_channels if c in own or c in log]
+        missing = [c for c in need if c not in log]
+        if missing:
+            raise ValueError(f"{data}: the {vdef.name} calibration needs channel(s) {missing}; "
+                             f"the log has {list(log.names)}")  # fmt: skip
+        u = resample(log.select(need), vdef.spec.dt)
         sp, seg = _replay_blocks(u, window_s, holdout, seed)
         t0 = time.perf_counter()
-        if vehicle is Vehicle.warthog:
-            rows, params = _calibrate_warthog(
-                u, sp, seg, terrain, free, window_s, max_evals, start, console, quiet
-            )
-            names = ("v RMSE m/s", "w RMSE rad/s")
-        else:
-            if terrain != "asphalt":
-                raise ValueError(f"--terrain {terrain!r}: the GEM plant has no terrain option")
-            rows, params = _calibrate_gem(u, sp, seg, free, window_s, max_evals, start, console)
-            names = ("v RMSE m/s",)
-        params.to_toml(out)
+        from rich.progress import Progress
+
+        with Progress(disable=quiet, transient=True, console=console) as bar:
+            task = bar.add_task(f"calibrating {vdef.name}", total=max_evals + 2)
+
+            def tick(k: int, cost: float) -> None:
+                bar.update(task, completed=k, description=f"calibrating (cost {cost:.4f})")
+
+            result = vdef.calibration(
+                u, sp.train, sp.val, seg, terrain=terrain, free=tuple(free) if free else None,
+                start=start, window_s=window_s, budget=max_evals, progress=tick,
+            )  # fmt: skip
+        console.print(result.report.summary())
+        result.write(out)
+        rows, names = result.rows, result.columns
     from rich.table import Table
 
     n_fit = len({int(s) for s in seg[sp.train]})
@@ -672,86 +1098,6 @@ def calibrate(
     console.print(f"calibrated in {time.perf_counter() - t0:.1f} s; wrote {out}")
 
 
-def _calibrate_warthog(
-    u: Any, sp: Any, seg: Any, terrain: str, free: list[str] | None, window_s: float,
-    max_evals: int, start: Path | None, console: Any, quiet: bool,
-) -> tuple[list[tuple[str, tuple[float, ...]]], Any]:  # fmt: skip
-    import numpy as np
-    from rich.progress import Progress
-
-    from nnilqr.vehicles import warthog as wm
-
-    U = np.column_stack([u["v_cmd"], u["w_cmd"]])
-    Y = np.column_stack([u["v"], u["w"]])
-    tr, va = sp.train, sp.val
-    x0 = wm.WarthogParams.from_toml(start) if start else wm.WarthogParams()
-    with Progress(disable=quiet, transient=True, console=console) as bar:
-        task = bar.add_task("calibrating warthog", total=max_evals + 2)
-
-        def tick(k: int, cost: float) -> None:
-            bar.update(task, completed=k, description=f"calibrating warthog (cost {cost:.4f})")
-
-        params, rep = wm.calibrate(
-            U[tr], Y[tr], seg[tr], wm.SPEC.dt, terrain=terrain,
-            free=tuple(free) if free else wm.DEFAULT_FREE, x0=x0, window_s=window_s,
-            max_evaluations=max_evals, progress=tick,
-        )  # fmt: skip
-    console.print(
-        f"fitted {dict(zip(rep.free, (round(x, 5) for x in rep.x), strict=True))} from "
-        f"{dict(zip(rep.free, (round(x, 5) for x in rep.x0), strict=True))}: fit-window RMSE "
-        f"v {rep.rmse_v0:.4f} -> {rep.rmse_v:.4f} m/s, w {rep.rmse_w0:.4f} -> {rep.rmse_w:.4f} "
-        f"rad/s ({rep.n_evaluations} evaluations, {rep.n_windows} windows; {rep.message})"
-    )
-    lag = wm.FirstOrderLag.fit(U[tr], Y[tr], seg[tr], wm.SPEC.dt)
-    held = (U[va], Y[va], seg[va], wm.SPEC.dt)
-    rows = [
-        ("plant, calibrated", wm.replay_rmse(params, *held, terrain=terrain, window_s=window_s)),
-        ("plant, start parameters", wm.replay_rmse(x0, *held, terrain=terrain, window_s=window_s)),
-        ("first-order lag", lag.replay_rmse(*held, window_s=window_s)),
-    ]
-    return rows, params
-
-
-def _calibrate_gem(
-    u: Any, sp: Any, seg: Any, free: list[str] | None, window_s: float, max_evals: int,
-    start: Path | None, console: Any,
-) -> tuple[list[tuple[str, tuple[float, ...]]], Any]:  # fmt: skip
-    import inspect
-
-    import numpy as np
-
-    from nnilqr.vehicles import gem as gm
-
-    cmd = np.column_stack([u[c] for c in gm.SPEC.control_names])
-    v = u["v"]
-    steer = u["steer"] if "steer" in u else None
-    tr, va = sp.train, sp.val
-    x0 = gm.GemParams.from_toml(start) if start else gm.GemParams()
-    default_free = inspect.signature(gm.calibrate).parameters["free"].default
-    st_tr = None if steer is None else steer[tr]
-    st_va = None if steer is None else steer[va]
-    with console.status("calibrating gem (scipy least_squares over the replay windows)"):
-        params, rep = gm.calibrate(
-            cmd[tr], v[tr], seg[tr], gm.SPEC.dt, steer=st_tr,
-            free=tuple(free) if free else default_free, x0=x0, window_s=window_s,
-            max_nfev=max_evals,
-        )  # fmt: skip
-    console.print(
-        f"fitted {dict(zip(rep.free, (round(x, 5) for x in rep.fitted), strict=True))} from "
-        f"{dict(zip(rep.free, (round(x, 5) for x in rep.initial), strict=True))}: fit-window "
-        f"speed RMSE {rep.rmse_initial:.4f} -> {rep.rmse_fitted:.4f} m/s ({rep.nfev} "
-        f"evaluations, {rep.n_windows} windows; {rep.message})"
-    )
-    lag = gm.fit_first_order_lag(cmd[tr], v[tr], seg[tr], gm.SPEC.dt)
-    held = (cmd[va], v[va], seg[va], gm.SPEC.dt)
-    rows = [
-        ("plant, calibrated", (gm.replay_rmse(params, *held, steer=st_va, window_s=window_s),)),
-        ("plant, start parameters", (gm.replay_rmse(x0, *held, steer=st_va, window_s=window_s),)),
-        ("first-order lag", (gm.lag_replay_rmse(lag, *held, window_s=window_s),)),
-    ]
-    return rows, params
-
-
 # ----------------------------------------------------------------------------------------------
 # tracks
 # ----------------------------------------------------------------------------------------------
@@ -760,7 +1106,7 @@ def _calibrate_gem(
 @tracks_app.command("list")
 def tracks_list(
     vehicle: Annotated[
-        Vehicle | None, typer.Option("--vehicle", "-v", help="Only this vehicle's tracks.")
+        str | None, typer.Option("--vehicle", "-v", help="Only this vehicle's tracks.")
     ] = None,
 ) -> None:
     """List the tracks: name, vehicle, length, speed range, description.
@@ -782,7 +1128,7 @@ def tracks_list(
     tab = Table(title="tracks")
     for col in ("name", "vehicle", "length m", "speed m/s", "description"):
         tab.add_column(col, justify="right" if col in ("length m", "speed m/s") else "left")
-    for name in tracks.list_tracks(vehicle.value if vehicle else None):
+    for name in tracks.list_tracks(_vehicle(vehicle).name if vehicle else None):
         if name in tracks.TRACKS:
             s = tracks.TRACKS[name]
             g = tracks.ideal_geometry(name)
@@ -839,11 +1185,51 @@ def tracks_show(
 # ----------------------------------------------------------------------------------------------
 
 
+MpcConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--mpc-config",
+        help="The controller's settings (TOML: formulation, [mpc] horizon/iterations/bounds, "
+        "[weights] incl. control_rate); `nnilqr config show` prints the effective values.",
+    ),
+]
+
+
+def _controller_config(
+    vdef: Any,
+    path: Path | None,
+    formulation: Any = None,
+    horizon: int | None = None,
+    iterations: int | None = None,
+) -> Any:
+    """The effective controller settings: the vehicle's defaults, the file, then the options."""
+    from nnilqr.control_config import effective
+
+    over: dict[str, Any] = {}
+    if formulation is not None:
+        over["formulation"] = str(formulation.value)
+    if horizon is not None:
+        over["mpc.horizon"] = horizon
+    if iterations is not None:
+        over["mpc.iterations"] = iterations
+    return effective(vdef, path, over)
+
+
 class Formulation(StrEnum):
     """Error-state formulations of the tracking problem."""
 
     frenet = "frenet"
     paper = "paper"
+
+
+#: the files ``nnilqr track`` writes into its --out folder
+RUN_FILES: tuple[str, ...] = (
+    "log.parquet",
+    "metrics.json",
+    "path.png",
+    "speed.png",
+    "commands.png",
+)
 
 
 class TrackController(StrEnum):
@@ -859,7 +1245,7 @@ class TrackController(StrEnum):
 
 @app.command()
 def track(
-    vehicle: Annotated[Vehicle, typer.Option("--vehicle", "-v", help="Which vehicle.")],
+    vehicle: VehicleOpt,
     reference: Annotated[
         str,
         typer.Option(
@@ -886,16 +1272,26 @@ def track(
         str, typer.Option(help="Coordinates of a reference CSV: xy, utm or latlon.")
     ] = "xy",
     utm_zone: Annotated[int | None, typer.Option(help="UTM zone of a utm reference CSV.")] = None,
-    plant: Annotated[
-        Path | None, typer.Option("--plant", help="Plant parameters (.toml, from calibrate).")
-    ] = None,
-    terrain: Annotated[str, typer.Option(help="Warthog: ground of the plant.")] = "asphalt",
+    plant: PlantOpt = None,
+    terrain: TerrainOpt = None,
+    mpc_config: MpcConfigOpt = None,
     formulation: Annotated[
-        Formulation,
-        typer.Option(help="iLQR error-state formulation (frenet: curvature-correct)."),
-    ] = Formulation.frenet,
-    iterations: Annotated[int, typer.Option(help="iLQR iterations per MPC step.")] = 3,
+        Formulation | None,
+        typer.Option(
+            help="iLQR error-state formulation (frenet: curvature-correct). Default: the "
+            "--mpc-config file's, else frenet."
+        ),
+    ] = None,
+    horizon: Annotated[
+        int | None, typer.Option(help="MPC horizon, steps (default: the config's / vehicle's).")
+    ] = None,
+    iterations: Annotated[
+        int | None, typer.Option(help="iLQR iterations per MPC step (default 3).")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the sensors, the plant and the reference.")] = 0,
+    force: Annotated[
+        bool, typer.Option("--force", help="Overwrite the run files already in OUT.")
+    ] = False,
 ) -> None:
     """Track a reference in closed loop: the iLQR MPC on a learned model (default), the iLQR
     MPC on the nominal model, or a classical baseline.
@@ -909,12 +1305,18 @@ def track(
         nnilqr track --vehicle warthog --model w.npz --reference warthog-combination --out runs/w
 
         nnilqr track --vehicle gem --controller stanley --reference gem-oval --out runs/stanley
+
+        nnilqr track --vehicle vehicles/rc_car.toml --controller ilqr-nominal \
+            --reference path.csv --mpc-config mpc.toml --out runs/rc
     """
     from rich.table import Table
 
     name = controller.value
     if name == TrackController.nnilqr and model is None:
         raise _fail("--model is required with --controller nnilqr (a model from `nnilqr train`)")
+    there = [f for f in RUN_FILES if (out / f).exists()]
+    if there and not force:
+        raise _fail(f"--out {out} holds a run ({', '.join(there)}): pass --force to overwrite it")
     if model is not None:
         _check_files([model], "model file")
     if plant is not None:
@@ -922,27 +1324,25 @@ def track(
     with _user_errors():
         from nnilqr import dynamics, experiments, tracks
 
+        vdef = _vehicle(vehicle)
+        cfg = _controller_config(vdef, mpc_config, formulation, horizon, iterations)
         mdl = dynamics.load(model) if model is not None and name == "nnilqr" else None
         ref = tracks.load_reference(
-            reference, vehicle=vehicle.value, seed=seed, coords=coords, utm_zone=utm_zone
+            reference, vehicle=vdef.name, seed=seed, coords=coords, utm_zone=utm_zone
         )
-        plant_obj, _ = _plant(vehicle, plant, terrain)
+        plant_obj, _ = _plant(vdef, plant, terrain)
         ctrl = experiments.make_controller(
-            name,
-            vehicle.value,
-            ref,
-            model=mdl,
-            formulation=formulation.value,
-            iterations=iterations,
-        )
-        form = formulation.value if name in experiments.ILQR_CONTROLLERS else "-"
-        label = f"{reference}: {experiments.run_label(name, form)}"
+            name, vdef, ref, model=mdl, formulation=cfg.formulation, config=cfg.mpc,
+            weights=cfg.weights,
+        )  # fmt: skip
+        form = cfg.formulation if name in experiments.ILQR_CONTROLLERS else "-"
+        label = f"{Path(reference).name}: {experiments.run_label(name, form)}"
         result, figs = experiments.run_track(
-            vehicle.value, ctrl, ref, seed=seed, out_dir=out, label=label, plant=plant_obj,
+            vdef, ctrl, ref, seed=seed, out_dir=out, label=label, plant=plant_obj,
             progress=True,
         )  # fmt: skip
     m = result.metrics
-    tab = Table(title=f"{vehicle.value} on {label}: {result.reason}")
+    tab = Table(title=f"{vdef.name} on {label}: {result.reason}")
     for col in ("", "ACE m", "MCE m", "AVE m/s", "MVE m/s"):
         tab.add_column(col, justify="right")
     for row_name, e in (("true position", m.true), ("as the GPS saw it", m.measured)):
@@ -951,7 +1351,8 @@ def track(
     console.print(tab)
     console.print(
         f"solve time p50 {m.solve_ms_p50:.2f} ms, p99 {m.solve_ms_p99:.2f} ms, max "
-        f"{m.solve_ms_max:.2f} ms; {m.fallback_steps} fallback and {m.safe_stop_steps} "
+        f"{m.solve_ms_max:.2f} ms (the first solve, compiling: {m.compile_ms:.0f} ms); "
+        f"{m.fallback_steps} fallback and {m.safe_stop_steps} "
         f"safe-stop steps of {m.steps}; {result.out_of_bounds} commands out of bounds"
     )
     console.print(f"wrote {out}/log.parquet, metrics.json, " + ", ".join(p.name for p in figs))
@@ -971,8 +1372,10 @@ def paper(
     epochs: Annotated[int | None, typer.Option(help="Training epochs (default 200).")] = None,
     seed: Annotated[int, typer.Option(help="Seeds everything.")] = 0,
     vehicles: Annotated[
-        list[Vehicle] | None, typer.Option("--vehicle", help="Vehicles to run (default both).")
+        list[str] | None,
+        typer.Option("--vehicle", help="Vehicles to run (default both of the paper's)."),
     ] = None,
+    mpc_config: MpcConfigOpt = None,
     formulations: Annotated[
         list[Formulation] | None,
         typer.Option("--formulation", help="Formulations to run (default both)."),
@@ -1001,6 +1404,10 @@ def paper(
             "Results do not depend on it.",
         ),
     ] = None,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Replace OUT if it exists (once the new run is complete)."),
+    ] = False,
 ) -> None:
     """The paper's experiments end to end: for each vehicle collect simulated joystick data,
     train the MLP, track all of its paper tracks with every selected controller (the iLQR ones
@@ -1012,8 +1419,14 @@ def paper(
         nnilqr paper --quick --out runs/quick
 
         nnilqr paper --vehicle warthog --controllers nnilqr,ilqr-real,lqr --out runs/real
+
+    OUT is written whole or not at all (a temporary folder beside it, renamed at the end);
+    Ctrl-C stops the workers and leaves OUT as it was.
     """
     from nnilqr import experiments
+
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not force:
+        raise _fail(f"--out {out} exists and is not empty: pass --force to replace it")
 
     kw: dict[str, Any] = {"seed": seed}
     if minutes is not None:
@@ -1021,7 +1434,9 @@ def paper(
     if epochs is not None:
         kw["epochs"] = epochs
     if vehicles:
-        kw["vehicles"] = tuple(v.value for v in vehicles)
+        kw["vehicles"] = tuple(vehicles)
+    if mpc_config is not None:
+        kw["mpc_config"] = mpc_config
     if formulations:
         kw["formulations"] = tuple(f.value for f in formulations)
     if real_data is not None:
@@ -1033,7 +1448,8 @@ def paper(
         if controllers is not None:
             kw["controllers"] = experiments.parse_controllers(controllers)
         config = experiments.PaperConfig.quick(**kw) if quick else experiments.PaperConfig(**kw)
-        results = experiments.paper(out, config, console=console)
+        with _interrupt_is_one_line(f"{out} left as it was"):
+            results = experiments.paper(out, config, console=console, force=force)
     console.print((out / "table.md").read_text())
     t = results["timings"]
     console.print(
@@ -1042,6 +1458,131 @@ def paper(
         f"{t['report_s']:.0f} s); wrote "
         f"{out}/results.json, table.md, report.html"
     )
+
+
+@app.command(name="faults")
+def faults_cmd(
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder for faults.md and faults.json.")
+    ] = Path("runs/faults"),
+    quick: Annotated[
+        bool,
+        typer.Option("--quick", help="Pure pursuit, one seed, short tracks (under 2 minutes)."),
+    ] = False,
+    vehicles: Annotated[
+        list[str] | None,
+        typer.Option("--vehicle", help="Vehicles (default gem and warthog; repeat)."),
+    ] = None,
+    kinds: Annotated[
+        str | None,
+        typer.Option("--faults", help="Comma-separated fault kinds (default all; see --list)."),
+    ] = None,
+    controllers: Annotated[
+        str | None,
+        typer.Option(
+            "--controllers",
+            help="Comma-separated: ilqr-nominal, pure-pursuit (default both; quick: pure-pursuit).",
+        ),
+    ] = None,
+    seeds: Annotated[
+        int | None, typer.Option(min=1, help="Seeds per run (default 5; quick 1).")
+    ] = None,
+    jobs: Annotated[
+        int | None,
+        typer.Option("--jobs", "-j", min=1, help="Worker processes (default: the CPU cores)."),
+    ] = None,
+    list_kinds: Annotated[
+        bool, typer.Option("--list", help="List the fault kinds with what each models.")
+    ] = False,
+    force: ForceOpt = False,
+) -> None:
+    """Fault-injection campaign: every fault kind (GNSS dropout, latency, bias jumps, sensor
+    NaN, frozen estimator, command delay, stuck actuator, payload, friction and terrain
+    changes, model NaN, clock faults, ...) on each vehicle, controller and seed, in a process
+    pool. Writes OUT/faults.md and OUT/faults.json: per fault completed / resumed / safe stop /
+    failed runs, bad commands, max cross-track, time from fault to stop, and the invariants (0
+    bad commands; complete or safe stop within 1 s of tracking becoming impossible; the plant
+    within its top speed, no speed gained without throttle). Exit code 1 when an invariant
+    fails.
+
+    Example:
+
+        nnilqr faults --quick --out runs/faults-quick
+
+        nnilqr faults --vehicle warthog --faults gnss-dropout,odometry-nan --seeds 3
+    """
+    from nnilqr.faults import FAULTS
+
+    console = _console()
+    if list_kinds:
+        for kind, cls in FAULTS.items():
+            doc = " ".join((cls.__doc__ or "").split("\n\n")[0].split())
+            console.print(f"[bold]{kind}[/] ({cls.unit}): {doc}", soft_wrap=True)
+        return
+    paths = [out / "faults.json", out / "faults.md"]
+    there = [p.name for p in paths if p.exists()]
+    if there and not force:
+        raise _fail(f"--out {out} holds {', '.join(there)}: pass --force to overwrite")
+    with _user_errors():
+        from nnilqr import fault_campaign
+
+        kw: dict[str, Any] = {}
+        if vehicles:
+            kw["vehicles"] = tuple(vehicles)
+        if kinds is not None:
+            kw["kinds"] = tuple(k.strip() for k in kinds.split(",") if k.strip())
+        if controllers is not None:
+            kw["controllers"] = tuple(c.strip() for c in controllers.split(",") if c.strip())
+        if seeds is not None:
+            kw["seeds"] = seeds
+        if jobs is not None:
+            kw["jobs"] = jobs
+        make = fault_campaign.CampaignConfig.quick if quick else fault_campaign.CampaignConfig
+        config = make(**kw)
+        with _interrupt_is_one_line("fault campaign stopped, nothing written"):
+            results = fault_campaign.run_campaign(config, console=console)
+        written = fault_campaign.write(results, out, force=True)
+    console.print(written["markdown"].read_text())
+    console.print(f"wrote {written['markdown']}, {written['json']}")
+    if not results["invariants"]["ok"]:
+        raise typer.Exit(1)
+
+
+@config_app.command("show")
+def config_show(
+    vehicle: VehicleOpt,
+    mpc_config: MpcConfigOpt = None,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print the values as JSON (ROS 2 parameter names).")
+    ] = False,
+) -> None:
+    """Print the controller's effective settings for a vehicle, with units: the vehicle's
+    defaults, updated by --mpc-config. The same names are the ROS 2 control node's parameters.
+
+    Example:
+
+        nnilqr config show --vehicle gem --mpc-config mpc.toml
+    """
+    import json
+
+    from rich.table import Table
+
+    with _user_errors():
+        vdef = _vehicle(vehicle)
+        cfg = _controller_config(vdef, mpc_config)
+    if json_out:
+        typer.echo(json.dumps(cfg.ros_parameters(), indent=2))
+        return
+    tab = Table(title=f"controller settings for {vdef.name} ({cfg.source})")
+    for col in ("setting", "value", "unit"):
+        tab.add_column(col)
+    for key, value, unit in cfg.rows():
+        tab.add_row(key, value, unit)
+    names = ", ".join(
+        f"{n} [{u}]" for n, u in zip(vdef.spec.control_names, vdef.spec.control_units, strict=True)
+    )
+    _console().print(tab)
+    _console().print(f"commands (order of control and control_rate): {names}")
 
 
 # ----------------------------------------------------------------------------------------------

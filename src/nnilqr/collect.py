@@ -123,7 +123,7 @@ class OdometryNoise:
     """Seeded white measurement noise on named plant states (standard deviations).
 
     The defaults are estimates of wheel odometry with IMU yaw rate: speed 0.03 m/s, yaw rate
-    0.02 rad/s, and the VN-300-like figures of DESIGN.md for pose (a GNSS/INS gives the log's
+    0.02 rad/s, and the VN-300-like figures of docs/design.md for pose (a GNSS/INS gives the log's
     x, y, heading: 0.25 m is its slowly varying offset, taken here as white for training logs,
     where position does not enter the model).
     """
@@ -245,7 +245,7 @@ def record_to_log(
 
     Args:
         rec: the drive.
-        channels: log channel <- plant state name (the vehicle module's ``LOG_CHANNELS``),
+        channels: log channel <- plant state name (``VehicleDef.log_channels``),
             taken from the MEASURED states (with noise, as a real log would be); commands are
             added under their control names. ``heading`` is wrapped to (-π, π].
         source: provenance text.

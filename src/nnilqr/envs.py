@@ -5,7 +5,9 @@ command (a ``Box`` over the spec's bounds), the observation the plant's true sta
 (``plant.state_names``), one step one control period. The default task rewards holding a target
 speed, ``r = -(v - v_target)^2``; pass ``reward`` to set another.
 
-Registered ids (``gymnasium.make``): ``nnilqr/Gem-v0`` and ``nnilqr/Warthog-v0``.
+Registered ids (``gymnasium.make``): ``nnilqr/Vehicle-v0`` (``vehicle=NAME`` or
+``vehicle="PATH.toml"``, ``plant=``, ``terrain=``), and ``nnilqr/Gem-v0``, ``nnilqr/Warthog-v0``
+for the paper's two vehicles.
 """
 
 from __future__ import annotations
@@ -97,20 +99,28 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         return obs, r, not finite, truncated, self._info()
 
 
-def make_gem_env(**kwargs: Any) -> PlantEnv:
-    """``nnilqr/Gem-v0``: the GEM e6 plant (kwargs go to :class:`PlantEnv`)."""
-    from nnilqr.vehicles.gem import GemPlant
+def make_env(
+    vehicle: str,
+    plant: str | None = None,
+    terrain: str | None = None,
+    **kwargs: Any,
+) -> PlantEnv:
+    """``nnilqr/Vehicle-v0``: the plant of ``vehicle`` (a built-in name or a vehicle file
+    ``PATH.toml``), with parameters from ``plant`` (a TOML, or a learned model ``.npz`` as the
+    plant) on ``terrain``; other kwargs go to :class:`PlantEnv`."""
+    from nnilqr import vehicles
 
-    return PlantEnv(GemPlant(), **kwargs)
+    vdef = vehicles.get(vehicle)
+    return PlantEnv(vdef.plant(plant, vdef.check_terrain(terrain))[0], **kwargs)
 
 
-def make_warthog_env(terrain: str = "asphalt", **kwargs: Any) -> PlantEnv:
-    """``nnilqr/Warthog-v0``: the MuJoCo Warthog plant on ``terrain``."""
-    from nnilqr.vehicles.warthog import WarthogPlant
+#: registered ids: a vehicle given by name or file, and the paper's two vehicles
+_IDS: dict[str, dict[str, Any]] = {
+    "nnilqr/Vehicle-v0": {},
+    "nnilqr/Gem-v0": {"vehicle": "gem"},
+    "nnilqr/Warthog-v0": {"vehicle": "warthog"},
+}
 
-    return PlantEnv(WarthogPlant(terrain=terrain), **kwargs)
-
-
-for _id, _entry in (("nnilqr/Gem-v0", make_gem_env), ("nnilqr/Warthog-v0", make_warthog_env)):
+for _id, _kw in _IDS.items():
     if _id not in gym.registry:
-        gym.register(id=_id, entry_point=_entry)
+        gym.register(id=_id, entry_point=make_env, kwargs=_kw)

@@ -46,7 +46,7 @@ def wrap_angle(a: NDArray[np.float64] | float) -> NDArray[np.float64] | float:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    """Noise figures of the pose filter (standard deviations; DESIGN.md's VN-300 estimates).
+    """Noise figures of the pose filter (standard deviations; docs/design.md's VN-300 estimates).
 
     Attributes:
         sigma_v: odometry speed noise, m/s.

@@ -15,16 +15,16 @@ Controllers (``PaperConfig.controllers``, ``nnilqr paper --controllers``):
   ``baselines.py`` (tuned once, see there); they have no error-state formulation, their rows
   say ``formulation = "-"`` (:data:`NO_FORMULATION`).
 - ``"ilqr-nominal"`` -- ablation 1, no learning: the same iLQR-MPC and tracking problem on a
-  NOMINAL model of the velocity states with first-order actuator lags
-  (:class:`GemNominal`, :class:`WarthogNominal`); once per formulation.
-- ``"ilqr-real"`` -- ablation 2 (Warthog only), and issue 6's sim-to-real gap: the same
-  iLQR-MPC on an MLP trained on the REAL TAMU Warthog log (``warthog_tamu/
-  warthog_dynamics_data__*.csv`` under the real-data folder, :func:`train_on_real_warthog_log`)
-  instead of simulated driving, run on the same (TAMU-calibrated) plant. When the real-data
-  folder is absent it is skipped with a printed note (and a ``notes`` entry in results.json).
+  NOMINAL model of the velocity states (each vehicle definition's ``nominal_model``, e.g.
+  ``gem.GemNominal``, ``warthog.WarthogNominal``); once per formulation.
+- ``"ilqr-real"`` -- ablation 2, the sim-to-real gap, for vehicles whose definition names a
+  real log (``VehicleDef.real_log``: the Warthog's TAMU paired log): the same iLQR-MPC on an
+  MLP trained on the REAL log under the real-data folder (:func:`train_on_real_log`) instead of
+  simulated driving, run on the same (calibrated) plant. When the real-data folder is absent it
+  is skipped with a printed note (and a ``notes`` entry in results.json).
 
-A controller a vehicle does not support (Stanley on the skid-steer Warthog, ``ilqr-real`` on
-the GEM) is skipped for that vehicle with a note.
+A controller a vehicle does not support (Stanley on a skid-steer robot, ``ilqr-real`` on a
+vehicle without a real log) is skipped for that vehicle with a note.
 
 Output layout: ``<vehicle>/model.npz`` (and ``<vehicle>/model-real.npz``); per run
 ``<vehicle>/<track>/<formulation>/`` for ``nnilqr`` (the layout of earlier versions),
@@ -54,27 +54,27 @@ import json
 import math
 import multiprocessing
 import os
+import shutil
+import signal
+import tempfile
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from nnilqr import collect, dynamics, logs, plots, report, sim, tracks
-from nnilqr.baselines import BASELINES, SUPPORTED, make_baseline
+from nnilqr import collect, dynamics, logs, plots, report, sim, tracks, vehicles
+from nnilqr.baselines import BASELINES, make_baseline, supports_baseline
+from nnilqr.coverage import Coverage
 from nnilqr.mpc import MPC, Controller, MPCConfig
 from nnilqr.reference import Reference
-from nnilqr.vehicles import gem as gem_vehicle
-from nnilqr.vehicles import get as get_vehicle
-from nnilqr.vehicles import warthog as warthog_vehicle
-from nnilqr.vehicles.tracking import TrackingProblem, gem_problem, warthog_problem
+from nnilqr.vehicles.definition import VehicleDef
 
 #: the paper's tracks per vehicle (Table I)
 PAPER_TRACKS: dict[str, tuple[str, ...]] = {
@@ -93,13 +93,20 @@ REAL_LOG = "ilqr-real"
 ILQR_CONTROLLERS: tuple[str, ...] = (NNILQR, NOMINAL, REAL_LOG)
 #: every controller ``nnilqr paper`` knows, in report order
 CONTROLLERS: tuple[str, ...] = (NNILQR, *BASELINES, NOMINAL, REAL_LOG)
-#: vehicles each controller supports
-CONTROLLER_VEHICLES: dict[str, tuple[str, ...]] = {
-    NNILQR: ("gem", "warthog"),
-    NOMINAL: ("gem", "warthog"),
-    REAL_LOG: ("warthog",),
-    **SUPPORTED,
-}
+
+
+def supports(controller: str, vehicle: str | VehicleDef) -> bool:
+    """Whether ``controller`` (:data:`CONTROLLERS`) can drive ``vehicle``: the iLQR ones on
+    any vehicle (``ilqr-real`` needs a definition that names a real log), a baseline on the
+    vehicles whose command interface it knows (``baselines.supports_baseline``)."""
+    vdef = vehicles.get(vehicle)
+    if controller in (NNILQR, NOMINAL):
+        return True
+    if controller == REAL_LOG:
+        return vdef.real_log is not None
+    return supports_baseline(controller, vdef)
+
+
 #: the ``formulation`` of a baseline's results row (baselines have no error-state formulation)
 NO_FORMULATION = "-"
 #: the default selection: ours and every baseline. The ablations cost one more MPC run per
@@ -108,8 +115,6 @@ NO_FORMULATION = "-"
 #: ``--controllers all`` or ``--controllers nnilqr,ilqr-nominal,ilqr-real``. A baseline run
 #: costs little CPU next to an MPC run (no solver), so all of them are in by default.
 DEFAULT_CONTROLLERS: tuple[str, ...] = (NNILQR, *BASELINES)
-#: the real TAMU Warthog paired log, relative to the real-data folder
-REAL_WARTHOG_GLOB = "warthog_tamu/warthog_dynamics_data__*.csv"
 
 
 def default_real_data() -> Path:
@@ -158,13 +163,15 @@ class PaperConfig:
         iterations: iLQR iterations per MPC step.
         controllers: which controllers (:data:`CONTROLLERS`, module docstring); default
             :data:`DEFAULT_CONTROLLERS` = ``nnilqr`` and every baseline. Each runs on the
-            vehicles it supports (:data:`CONTROLLER_VEHICLES`); the others are skipped with a
-            note.
+            vehicles it supports (:func:`supports`); the others are skipped with a note.
         real_data: folder of the real logs for ``ilqr-real`` (None: :func:`default_real_data`).
         progress: show progress bars.
         sim: sensors, estimator and stopping rules of every run (default ``SimConfig()``).
         jobs: worker processes for the trainings and runs (:func:`paper`); None (default): the
             number of CPU cores (``os.cpu_count()``). Results do not depend on it.
+        mpc_config: a controller settings file (``control_config``: horizon, weights, rate
+            penalties) for the iLQR controllers, or None for each vehicle's defaults; its
+            formulation is ignored (``formulations`` decides), ``iterations`` wins over it.
     """
 
     vehicles: tuple[str, ...] = ("gem", "warthog")
@@ -179,13 +186,20 @@ class PaperConfig:
     progress: bool = True
     jobs: int | None = None
     sim: sim.SimConfig = field(default_factory=sim.SimConfig)
+    mpc_config: Path | None = None
 
     def __post_init__(self) -> None:
         j = self.jobs
         if j is not None and (isinstance(j, bool) or not isinstance(j, int) or j < 1):
             raise ValueError(f"PaperConfig.jobs must be an integer >= 1 or None, got {j!r}")
         for v in self.vehicles:
-            get_vehicle(v)
+            vehicles.get(v)
+            if v not in PAPER_TRACKS and not self.tracks.get(v):
+                raise ValueError(
+                    f"PaperConfig: no tracks for vehicle {v!r} (the paper's tracks are "
+                    f"{', '.join(f'{k}: {len(t)}' for k, t in PAPER_TRACKS.items())}); track "
+                    "another vehicle with `nnilqr track`"
+                )
         if not (np.isfinite(self.minutes) and self.minutes > 0):
             raise ValueError(f"PaperConfig.minutes must be positive, got {self.minutes}")
         if self.epochs < 1:
@@ -217,198 +231,7 @@ class PaperConfig:
 
     def controllers_for(self, vehicle: str) -> tuple[str, ...]:
         """The selected controllers that ``vehicle`` supports, in selection order."""
-        return tuple(c for c in self.controllers if vehicle in CONTROLLER_VEHICLES[c])
-
-
-# ---------------------------------------------------------------------------- nominal models
-def _softplus_hinge(x: jax.Array, width: float) -> jax.Array:
-    """``max(x, 0)`` smoothed over ``width``: ``width * softplus(x / width)`` (so a pedal below
-    its dead band still has a small, nonzero derivative for iLQR to follow)."""
-    return width * jax.nn.softplus(x / width)
-
-
-_GEM_P = gem_vehicle.GemParams()
-_G = 9.81
-
-
-@dataclass(frozen=True)
-class GemNominal:
-    """Nominal GEM model of the learned state ``(v, steer_rate)`` (ablation 1, no learning).
-
-    ``model_step(xm [2], u [3], None) -> xm_next [2]`` (:func:`nominal_model_step`)::
-
-        a        = a_drive(throttle, v) - a_brake(brake) - resist_accel tanh(v / 0.2) - drag v^2
-        v'       = max(v + a dt, 0)                                   # no reversing
-        rate'    = rate + (1 - exp(-dt / steer_tau)) (steer_rate_cmd - rate)
-
-    with ``a_drive = min(drive_accel h(throttle - pedal_zero) / (1 - pedal_zero), power_accel /
-    max(v, 0.5))`` and ``a_brake = brake_accel h(brake - brake_zero) / (1 - brake_zero)``, ``h``
-    the hinge ``max(x, 0)`` smoothed over ``deadband_width`` (:func:`_softplus_hinge`).
-
-    Lags per channel: steering rate, first order with ``steer_tau`` (exact discretisation);
-    throttle and brake, quasi-static (lag 0): the learned model's state ``(v, steer_rate)``
-    has no place for a lagged force (the tracking problems carry only that state), so the
-    plant's drivetrain lag (0.29 s) and brake lag (0.10 s) are not modelled -- like the
-    learned MLP, which sees the same state. The numbers are the plant's own
-    (:class:`~nnilqr.vehicles.gem.GemParams` defaults: the TAMU calibration and the published
-    motor power): the ablation asks what LEARNING buys over a physics model with the right
-    parameters, not over a wrong one. Tyres, slip, the governor and coasting regeneration are
-    left out.
-
-    Attributes:
-        steer_tau: s, steering actuator lag (GemParams.steer_tau = 0.1, an estimate).
-        drive_accel: m/s^2 at full pedal: drive_force_max / mass = 2851 / 900.
-        power_accel: m^2/s^3, motor power / mass = 6500 / 900 (accel <= power_accel / v).
-        pedal_zero: end of the pedal dead band (GemParams.pedal_zero).
-        brake_accel: m/s^2 at full brake: brake_force_max / mass = 3690 / 900.
-        brake_zero: end of the brake dead band (GemParams.brake_zero).
-        resist_accel: m/s^2, rolling resistance c_rr g = 0.0111 * 9.81.
-        drag: 1/m, 0.5 rho C_d A / mass = 0.5 * 1.2 * 1.9 / 900.
-        deadband_width: smoothing width of the dead-band hinges, in pedal travel. Default 0.1:
-            wide enough that iLQR, starting from released pedals, sees the throttle's effect
-            through the dead band (measured: with 0.02 the derivative there is ~1e-6 m/s^2 per
-            unit of pedal, the MPC never pressed the pedal and the car sat at the start until
-            the time limit). Its price: at the dead band's edge the model predicts 0.3 m/s^2
-            the plant does not give.
-    """
-
-    steer_tau: float = _GEM_P.steer_tau
-    drive_accel: float = _GEM_P.drive_force_max / _GEM_P.mass
-    power_accel: float = _GEM_P.drive_power_max / _GEM_P.mass
-    pedal_zero: float = _GEM_P.pedal_zero
-    brake_accel: float = _GEM_P.brake_force_max / _GEM_P.mass
-    brake_zero: float = _GEM_P.brake_zero
-    resist_accel: float = _GEM_P.rolling_resistance * _G
-    drag: float = 0.5 * _GEM_P.air_density * _GEM_P.drag_area / _GEM_P.mass
-    deadband_width: float = 0.1
-
-    def __post_init__(self) -> None:
-        for name in ("steer_tau", "drive_accel", "power_accel", "brake_accel", "deadband_width"):
-            _check_positive(self, name)
-        for name in ("resist_accel", "drag"):
-            _check_positive(self, name, strict=False)
-        for name in ("pedal_zero", "brake_zero"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and 0.0 <= v < 1.0):
-                raise ValueError(f"GemNominal.{name} must lie in [0, 1), got {v!r}")
-
-
-@dataclass(frozen=True)
-class WarthogNominal:
-    """Nominal Warthog model of the learned state ``(v, w)`` (ablation 1, no learning).
-
-    ``model_step(xm [2], u [2], None) -> xm_next [2]``: one first-order lag per channel, exact
-    discretisation at ``dt`` (:func:`nominal_model_step`)::
-
-        v' = v + (1 - exp(-dt / v_tau)) (v_gain v_cmd - v)
-        w' = w + (1 - exp(-dt / w_tau)) (w_gain w_cmd - w)
-
-    Nominal means the unicycle kinematics a skid-steer's datasheet promises: the robot does
-    what it is told, after a lag (gains 1). The real robot turns far less than commanded
-    (w / w_cmd about 0.3-0.5, ../shared/data/README.md, reproduced by the plant): that is the
-    skid the learned model has to discover, and what this ablation leaves out on purpose.
-
-    Attributes:
-        v_tau: s, speed lag. Estimate, 0.3 s: the low-level controller's 2 m/s^2 limit
-            (WarthogParams.max_accel) takes about that long for the 0.5 m/s steps of tracking.
-        w_tau: s, yaw-rate lag. Estimate, 0.2 s (5 rad/s^2 limit, 1 rad/s steps).
-        v_gain: steady-state v / v_cmd (nominal 1).
-        w_gain: steady-state w / w_cmd (nominal 1: no skid knowledge).
-    """
-
-    v_tau: float = 0.3
-    w_tau: float = 0.2
-    v_gain: float = 1.0
-    w_gain: float = 1.0
-
-    def __post_init__(self) -> None:
-        for name in ("v_tau", "w_tau", "v_gain", "w_gain"):
-            _check_positive(self, name)
-
-
-def _check_positive(obj: Any, name: str, strict: bool = True) -> None:
-    v = getattr(obj, name)
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-    if not ok or (v <= 0 if strict else v < 0):
-        rel = "> 0" if strict else ">= 0"
-        raise ValueError(f"{type(obj).__name__}.{name} must be finite and {rel}, got {v!r}")
-
-
-def nominal_model_step(
-    vehicle: str, nominal: GemNominal | WarthogNominal | None = None
-) -> Callable[[jax.Array, jax.Array, Any], jax.Array]:
-    """The nominal model of ``vehicle`` as a tracking problem's ``model_step``.
-
-    Returns:
-        ``model_step(xm [2], u [m], model_params) -> xm_next [2]``, a pure JAX function
-        (``model_params`` is unused: pass None); see :class:`GemNominal`,
-        :class:`WarthogNominal`.
-
-    Raises:
-        ValueError: unknown vehicle, or ``nominal`` of the other vehicle.
-    """
-    if vehicle == "gem":
-        g = GemNominal() if nominal is None else nominal
-        if not isinstance(g, GemNominal):
-            raise ValueError(f"nominal_model_step('gem'): need a GemNominal, got {g!r}")
-        dt = gem_vehicle.SPEC.dt
-        keep_s = math.exp(-dt / g.steer_tau)
-
-        def gem_step(xm: jax.Array, u: jax.Array, model_params: Any) -> jax.Array:
-            v, rate = xm[0], xm[1]
-            w = g.deadband_width
-            drive = g.drive_accel * _softplus_hinge(u[0] - g.pedal_zero, w) / (1 - g.pedal_zero)
-            drive = jnp.minimum(drive, g.power_accel / jnp.maximum(v, 0.5))
-            brake = g.brake_accel * _softplus_hinge(u[1] - g.brake_zero, w) / (1 - g.brake_zero)
-            a = drive - brake - g.resist_accel * jnp.tanh(v / 0.2) - g.drag * v * v
-            v_next = jnp.maximum(v + a * dt, 0.0)
-            rate_next = keep_s * rate + (1.0 - keep_s) * u[2]
-            return jnp.stack([v_next, rate_next])
-
-        return gem_step
-    if vehicle == "warthog":
-        h = WarthogNominal() if nominal is None else nominal
-        if not isinstance(h, WarthogNominal):
-            raise ValueError(f"nominal_model_step('warthog'): need a WarthogNominal, got {h!r}")
-        dt = warthog_vehicle.SPEC.dt
-        kv = 1.0 - math.exp(-dt / h.v_tau)
-        kw = 1.0 - math.exp(-dt / h.w_tau)
-
-        def warthog_step(xm: jax.Array, u: jax.Array, model_params: Any) -> jax.Array:
-            return jnp.stack(
-                [xm[0] + kv * (h.v_gain * u[0] - xm[0]), xm[1] + kw * (h.w_gain * u[1] - xm[1])]
-            )
-
-        return warthog_step
-    raise ValueError(f"nominal_model_step: unknown vehicle {vehicle!r}; use 'gem' or 'warthog'")
-
-
-def nominal_problem(
-    vehicle: str,
-    horizon_points: int,
-    formulation: str = "frenet",
-    nominal: GemNominal | WarthogNominal | None = None,
-) -> tuple[TrackingProblem, None]:
-    """The vehicle's tracking problem (same builder, bounds, weights, geometry as
-    ``<vehicle>.tracking_problem``) on its nominal model; returns ``(problem, None)``."""
-    step = nominal_model_step(vehicle, nominal)
-    if vehicle == "gem":
-        spec = gem_vehicle.SPEC
-        problem = gem_problem(
-            step,
-            _GEM_P.wheelbase,
-            spec.dt,
-            horizon_points,
-            formulation=formulation,
-            bounds=(spec.lower, spec.upper),
-            max_steer=_GEM_P.max_steer,
-        )
-    else:
-        spec = warthog_vehicle.SPEC
-        problem = warthog_problem(
-            step, spec.dt, horizon_points, formulation=formulation, bounds=(spec.lower, spec.upper)
-        )
-    return problem, None
+        return tuple(c for c in self.controllers if supports(c, vehicle))
 
 
 # ---------------------------------------------------------------------------- training
@@ -431,17 +254,17 @@ def train_on_simulated_driving(
     Returns:
         ``(model, training summary, the collected log)``.
     """
-    mod = get_vehicle(vehicle)
+    vdef = vehicles.get(vehicle)
     t0 = time.perf_counter()
-    plant = tracks.default_plant(vehicle) if plant is None else plant
-    rec = collect.drive(plant, mod.joystick_command, minutes, seed, progress=progress)
+    plant = vdef.make_plant(None, None)[0] if plant is None else plant
+    rec = collect.drive(plant, vdef.joystick(plant), minutes, seed, progress=progress)
     log = collect.record_to_log(
         rec,
-        mod.LOG_CHANNELS,
-        source=f"simulated joystick driving, {vehicle}, {minutes:g} min, seed {seed}",
-        meta={"vehicle": vehicle, "seed": seed, "minutes": minutes},
+        vdef.log_channels,
+        source=f"simulated joystick driving, {vdef.name}, {minutes:g} min, seed {seed}",
+        meta={"vehicle": vdef.name, "seed": seed, "minutes": minutes},
     )
-    ds = logs.to_dataset(log, mod.SPEC.state_names, mod.SPEC.control_names)
+    ds = logs.to_dataset(log, vdef.spec.state_names, vdef.spec.control_names)
     t1 = time.perf_counter()
     model, summary = dynamics.fit(
         ds.x,
@@ -461,36 +284,42 @@ def train_on_simulated_driving(
     return model, summary, log
 
 
-def real_warthog_log(real_data: str | Path | None = None) -> Path:
-    """The real TAMU Warthog paired log (:data:`REAL_WARTHOG_GLOB`) under ``real_data``.
+def real_log(vehicle: str | VehicleDef, real_data: str | Path | None = None) -> Path:
+    """The vehicle's real driving log (``VehicleDef.real_log``) under ``real_data``.
 
     Raises:
-        FileNotFoundError: the folder or the log is absent (naming the path).
+        FileNotFoundError: the folder or the log is absent (naming the path), or the vehicle
+            names no real log.
     """
+    vdef = vehicles.get(vehicle)
+    if vdef.real_log is None:
+        raise FileNotFoundError(f"the {vdef.name} definition names no real log")
     root = default_real_data() if real_data is None else Path(real_data)
     if not root.is_dir():
         raise FileNotFoundError(f"real-data folder {root} not found (../shared is absent?)")
-    found = sorted(root.glob(REAL_WARTHOG_GLOB))
+    found = sorted(root.glob(vdef.real_log))
     if not found:
-        raise FileNotFoundError(f"no {REAL_WARTHOG_GLOB} under {root}")
+        raise FileNotFoundError(f"no {vdef.real_log} under {root}")
     return found[-1]
 
 
-def train_on_real_warthog_log(
-    path: str | Path, seed: int, epochs: int, *, progress: bool = True
+def train_on_real_log(
+    vehicle: str | VehicleDef, path: str | Path, seed: int, epochs: int, *, progress: bool = True
 ) -> tuple[dynamics.MLPModel, dynamics.TrainSummary, logs.Dataset, list[logs.CleaningReport]]:
-    """Fit the Warthog MLP on the real TAMU paired log (the ``ilqr-real`` ablation).
+    """Fit the vehicle's MLP on a real log (the ``ilqr-real`` ablation).
 
-    The log is read, cleaned and paired by ``logs.load_dataset(..., "warthog-paired", ("v",
-    "w"), ("v_cmd", "w_cmd"), 0.05)`` (its cleaning report says what was removed) and fitted
-    with the same ``dynamics.FitConfig`` as the simulated data, but for the epochs and seed.
+    The log is read, cleaned and paired by ``logs.load_dataset`` in the vehicle's layout
+    (``VehicleDef.log_format``, detected when ``"auto"``; its cleaning report says what was
+    removed) and fitted with the same ``dynamics.FitConfig`` as the simulated data, but for the
+    epochs and seed.
 
     Returns:
         ``(model, training summary, the dataset, the cleaning reports)``.
     """
-    spec = warthog_vehicle.SPEC
+    vdef = vehicles.get(vehicle)
+    spec = vdef.spec
     ds, reports = logs.load_dataset(
-        [Path(path)], "warthog-paired", spec.state_names, spec.control_names, spec.dt
+        [Path(path)], vdef.log_format, spec.state_names, spec.control_names, spec.dt
     )
     model, summary = dynamics.fit(
         ds.x,
@@ -502,14 +331,14 @@ def train_on_real_warthog_log(
         dt=ds.dt,
         t=ds.t,
         config=dynamics.FitConfig(epochs=epochs, seed=seed),
-        provenance={"source": str(path), "format": "warthog-paired", "pairs": len(ds)},
+        provenance={"source": str(path), "format": vdef.log_format, "pairs": len(ds)},
         progress=progress,
     )
     return model, summary, ds, reports
 
 
 def make_mpc(
-    vehicle: str,
+    vehicle: str | VehicleDef,
     model: dynamics.MLPModel | None,
     reference: Reference,
     formulation: str = "frenet",
@@ -517,72 +346,90 @@ def make_mpc(
     iterations: int = 3,
     cache: dict[tuple[str, ...], Any] | None = None,
     controller: str = NNILQR,
+    config: MPCConfig | None = None,
+    weights: Any = None,
 ) -> MPC:
     """The iLQR-MPC ``controller`` (one of :data:`ILQR_CONTROLLERS`) of ``vehicle`` tracking
     ``reference``.
 
     Args:
+        vehicle: a vehicle name, file or definition (``vehicles.get``).
         model: the learned model (``nnilqr``: trained on simulated driving; ``ilqr-real``: on
             the real log); unused (may be None) for ``ilqr-nominal``.
+        iterations: iLQR iterations per step (ignored when ``config`` is given).
         cache: reuses problems (and so compiled solvers) across tracks, keyed by
             ``(vehicle, controller, formulation)``.
+        config: the receding-horizon settings (default: the vehicle's horizon, ``iterations``).
+        weights: cost weights (``TrackingWeights``; default the vehicle's).
 
     Raises:
         ValueError: unknown controller, or a learned controller without a model.
     """
     if controller not in ILQR_CONTROLLERS:
         raise ValueError(f"make_mpc: {controller!r} is not one of {ILQR_CONTROLLERS}")
-    mod = get_vehicle(vehicle)
-    config = MPCConfig(horizon=mod.DEFAULT_HORIZON, iterations=iterations)
-    key = (vehicle, controller, formulation)
+    vdef = vehicles.get(vehicle)
+    if config is None:
+        config = MPCConfig(horizon=vdef.default_horizon, iterations=iterations)
+    key = (vdef.name, controller, formulation)
     if cache is not None and key in cache:
         problem, params = cache[key]
     else:
         if controller == NOMINAL:
-            problem, params = nominal_problem(vehicle, config.window_points, formulation)
+            problem, params = vdef.nominal_problem(config.window_points, formulation, weights)
         else:
             if model is None:
                 raise ValueError(f"make_mpc: controller {controller!r} needs a learned model")
-            problem, params = mod.tracking_problem(model, config.window_points, formulation)
+            problem, params = vdef.tracking_problem(
+                model, config.window_points, formulation, weights
+            )
         if cache is not None:
             cache[key] = (problem, params)
-    return MPC(problem, params, reference, mod.SPEC, config, name=controller)
+    coverage = None
+    if controller != NOMINAL and model is not None and "coverage" in model.metadata:
+        coverage = Coverage.from_dict(model.metadata["coverage"])
+    return MPC(problem, params, reference, vdef.spec, config, name=controller, coverage=coverage)
 
 
 def make_controller(
     name: str,
-    vehicle: str,
+    vehicle: str | VehicleDef,
     reference: Reference,
     *,
     model: dynamics.MLPModel | None = None,
     formulation: str = "frenet",
     iterations: int = 3,
     cache: dict[tuple[str, ...], Any] | None = None,
+    config: MPCConfig | None = None,
+    weights: Any = None,
 ) -> Controller:
     """Any controller of :data:`CONTROLLERS` for ``vehicle`` on ``reference``: an iLQR-MPC
-    (:func:`make_mpc`; ``model`` and ``formulation`` apply) or a baseline
-    (``baselines.make_baseline`` with its tuned defaults; both are ignored).
+    (:func:`make_mpc`; ``model``, ``formulation``, ``config`` and ``weights`` apply) or a
+    baseline (``baselines.make_baseline`` with its tuned defaults; they are ignored).
 
     Raises:
         ValueError: unknown name, or a controller the vehicle does not support.
     """
     _check_controllers((name,), "controller")
-    if vehicle not in CONTROLLER_VEHICLES[name]:
+    vdef = vehicles.get(vehicle)
+    if not supports(name, vdef):
+        able = [c for c in CONTROLLERS if supports(c, vdef)]
         raise ValueError(
-            f"controller {name!r} is not available for the {vehicle!r} (it supports "
-            f"{', '.join(CONTROLLER_VEHICLES[name])})"
+            f"controller {name!r} is not available for the {vdef.name} "
+            f"({vdef.command_interface} commands; it takes {', '.join(able)})"
         )
     if name in ILQR_CONTROLLERS:
         return make_mpc(
-            vehicle,
+            vdef,
             model,
             reference,
             formulation,
             iterations=iterations,
             cache=cache,
             controller=name,
+            config=config,
+            weights=weights,
         )
-    return make_baseline(name, vehicle, reference)
+    return make_baseline(name, vdef, reference)
 
 
 def run_dir(out: Path, vehicle: str, track: str, controller: str, formulation: str) -> Path:
@@ -601,7 +448,7 @@ def run_label(controller: str, formulation: str) -> str:
 
 
 def run_track(
-    vehicle: str,
+    vehicle: str | VehicleDef,
     controller: Controller,
     reference: Reference,
     *,
@@ -613,13 +460,13 @@ def run_track(
     progress: bool = False,
 ) -> tuple[sim.RunResult, list[Path]]:
     """One closed-loop run; with ``out_dir`` also its log (Parquet) and figures."""
-    mod = get_vehicle(vehicle)
-    plant = tracks.default_plant(vehicle) if plant is None else plant
+    vdef = vehicles.get(vehicle)
+    plant = vdef.make_plant(None, None)[0] if plant is None else plant
     result = sim.run(
         plant,
         controller,
         reference,
-        mod.MODEL_STATE_NAMES,
+        vdef.spec.state_names,
         seed=seed,
         config=sim.SimConfig() if sim_config is None else sim_config,
         progress=progress,
@@ -633,7 +480,7 @@ def run_track(
             json.dumps(result.metrics.to_dict() | {"completed": result.completed}, indent=2)
         )
         tab = reference.table(max(reference.length / 3000, 0.05))
-        spec = mod.SPEC
+        spec = vdef.spec
         speed_cmd = "v_cmd" if "v_cmd" in spec.control_names else None
         figs = [
             plots.plot_path(result.log, tab.x, tab.y, out_dir / "path.png", title=label),
@@ -706,6 +553,7 @@ TIMING_FIELDS: tuple[str, ...] = (
     "solve_ms_p50",
     "solve_ms_p99",
     "solve_ms_max",
+    "compile_ms",
 )
 
 
@@ -781,6 +629,42 @@ _WORKER: _WorkerState | None = None
 def _worker_init() -> None:
     global _WORKER
     _WORKER = _WorkerState()
+    ignore_interrupt()
+
+
+def ignore_interrupt() -> None:
+    """In a worker process: ignore SIGINT. Ctrl-C reaches every process of the terminal's
+    group; the parent handles it (stops the workers, one line), so no worker prints a
+    ``KeyboardInterrupt`` traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@contextlib.contextmanager
+def interrupts_ignored() -> Iterator[None]:
+    """SIGINT ignored while worker processes are spawned inside (a pool spawns them in
+    ``submit``): a spawned process inherits the ignored signal and Python keeps it ignored, so
+    a worker never prints a ``KeyboardInterrupt`` traceback, even while it is still importing
+    (before its initializer runs :func:`ignore_interrupt`). A Ctrl-C inside is lost; the
+    parent's handler is restored after. Outside the main thread it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool's workers at once, running tasks included (after Ctrl-C or a failure)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(timeout=5)
 
 
 def _worker_ready() -> int:
@@ -805,8 +689,8 @@ def _train_job(job: _TrainJob, config: PaperConfig) -> dict[str, Any]:
     else:
         assert job.real_log is not None
         t1 = time.perf_counter()
-        model, summary, ds, reports = train_on_real_warthog_log(
-            job.real_log, config.seed, config.epochs, progress=False
+        model, summary, ds, reports = train_on_real_log(
+            job.vehicle, job.real_log, config.seed, config.epochs, progress=False
         )
         phases = {"train_s": time.perf_counter() - t1}
         read = sum(r.rows_read for r in reports)
@@ -835,6 +719,13 @@ def _run_job(
         if key not in state.models:
             state.models[key] = dynamics.load(model_path)
         model = state.models[key]
+    mpc_config, weights = None, None
+    if config.mpc_config is not None:
+        from nnilqr.control_config import effective
+
+        cc = effective(vehicles.get(spec.vehicle), config.mpc_config,
+                       {"mpc.iterations": config.iterations})  # fmt: skip
+        mpc_config, weights = cc.mpc, cc.weights
     ctrl = make_controller(
         spec.controller,
         spec.vehicle,
@@ -843,6 +734,8 @@ def _run_job(
         formulation=spec.formulation,
         iterations=config.iterations,
         cache=state.problems,
+        config=mpc_config,
+        weights=weights,
     )
     result, figs = run_track(
         spec.vehicle,
@@ -919,13 +812,14 @@ def _progress_bar(console: Console, enabled: bool) -> Progress:
     )
 
 
-def paper(
+def _paper_into(
     out_dir: str | Path,
     config: PaperConfig = PaperConfig(),
     console: Console | None = None,
     on_run: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
-    """Run the paper's experiments (module docstring) into ``out_dir``.
+    """Run the paper's experiments (module docstring) into ``out_dir`` (:func:`paper` gives it
+    a temporary folder and renames it at the end).
 
     Writes ``results.json``, ``table.md`` (Table I and the controller comparison),
     ``report.html``, per vehicle the model(s), per run the run log, metrics and figures
@@ -968,7 +862,7 @@ def paper(
             train_jobs.append(_TrainJob(vehicle, NNILQR, out / vehicle / "model.npz"))
         if REAL_LOG in picked:
             try:
-                path = real_warthog_log(config.real_data)
+                path = real_log(vehicle, config.real_data)
             except FileNotFoundError as err:
                 note = f"{vehicle}: {REAL_LOG} skipped: {err}"
                 console.print(f"[yellow]note:[/] {note}")
@@ -996,7 +890,8 @@ def paper(
                 t0 = time.perf_counter()
                 with _worker_environment():
                     slots = [_Slot() for _ in range(min(config.workers, n_tasks))]
-                    started = [slot.pool.submit(_worker_ready) for slot in slots]
+                    with interrupts_ignored():  # the workers are spawned by these submits
+                        started = [slot.pool.submit(_worker_ready) for slot in slots]
                     for f in started:
                         f.result()  # a worker that cannot start raises here
                 timings["workers_start_s"] = time.perf_counter() - t0
@@ -1081,9 +976,12 @@ def paper(
                         f"{row['mce']:.2f} m, AVE {row['ave']:.2f} m/s, solve p50 "
                         f"{row['solve_ms_p50']:.1f} ms ({row['wall_s']:.0f} s)"
                     )
-    finally:
+    except BaseException:  # Ctrl-C or a failed task: stop the workers now, running tasks too
         for slot in slots:
-            slot.pool.shutdown(wait=True, cancel_futures=True)
+            stop_pool(slot.pool)
+        raise
+    for slot in slots:
+        slot.pool.shutdown(wait=True, cancel_futures=True)
     t_report = time.perf_counter()
     rows: list[dict[str, Any]] = []
     figures: dict[str, Sequence[Path]] = {}
@@ -1116,4 +1014,47 @@ def paper(
     results = json.loads(paths["results"].read_text())
     results["timings"] = timings
     paths["results"].write_text(json.dumps(results, indent=2) + "\n")
+    return results
+
+
+def paper(
+    out_dir: str | Path,
+    config: PaperConfig = PaperConfig(),
+    console: Console | None = None,
+    on_run: Callable[[dict[str, Any]], None] | None = None,
+    force: bool = False,
+) -> dict[str, Any]:
+    """Run the paper's experiments (module docstring) into the new folder ``out_dir``: all of
+    ``results.json``, ``table.md``, ``report.html``, the models, the run logs, metrics and
+    figures (:func:`run_dir`) and the overlays, or nothing.
+
+    Everything is written to a temporary folder beside ``out_dir`` that is renamed to it at the
+    end; an interrupted or failed run (Ctrl-C: the workers are stopped at once) removes it and
+    leaves ``out_dir`` as it was. With ``force`` an existing ``out_dir`` is replaced (only once
+    the new one is complete). Returns the results dictionary (``runs``, ``paper``,
+    ``comparison``, ``notes``, ``timings``; :func:`_paper_into` has the details).
+
+    Raises:
+        FileExistsError: ``out_dir`` exists, is not empty, and ``force`` is False.
+    """
+    final = Path(out_dir)
+    if final.exists() and not final.is_dir():
+        raise FileExistsError(f"{final} exists and is not a folder")
+    if final.is_dir() and any(final.iterdir()) and not force:
+        raise FileExistsError(f"{final} exists and is not empty: pass --force to replace it")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    try:
+        results = _paper_into(tmp, config, console, on_run)
+        if final.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".old", dir=final.parent))
+            old.rmdir()
+            final.rename(old)
+            tmp.rename(final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     return results

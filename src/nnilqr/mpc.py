@@ -2,7 +2,9 @@
 
 Each step of :class:`MPC`:
 
-1. checks the observation (a non-finite pose or state counts as a failed step);
+1. checks the observation (a non-finite pose or state counts as a failed step; before the
+   first finite pose it waits at the safe command instead, up to
+   ``MPCConfig.startup_timeout``, then stops with status ``"no_fix_timeout"``);
 2. projects the estimated pose on the reference, continuing from the last projection (so a
    figure eight never jumps branches), and cuts the reference window for the horizon: a fixed
    number of points (``MPCConfig.window_points``, so the jitted solver never retraces) spaced
@@ -13,7 +15,8 @@ Each step of :class:`MPC`:
    (``MPCConfig.iterations``). Error state, params and solve are ONE jit-compiled function
    (:func:`fused_step`, compiled once per problem and settings): a step makes one call into
    XLA and one transfer back, instead of dozens of small eager operations (the plan is
-   shifted in numpy afterwards);
+   shifted in numpy afterwards). With ``MPCConfig.backend = "numba"`` the same solve runs as
+   one compiled CPU kernel (:mod:`nnilqr.ilqr_numba`, tested equal to the JAX solve);
 4. on a usable solve (converged or out of iterations with a finite cost) applies its first
    command; on a failed one applies the previous plan shifted (fallback); after
    ``max_failures`` consecutive failures, or when the vehicle is off the path (cross-track or
@@ -31,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
@@ -39,8 +43,9 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nnilqr import ilqr
-from nnilqr.reference import Reference
+from nnilqr import ilqr, ilqr_numba
+from nnilqr.coverage import Coverage
+from nnilqr.reference import Reference, progress_window
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
 from nnilqr.vehicles.tracking import TrackingProblem
 
@@ -84,7 +89,9 @@ class StepRecord:
 
     Attributes:
         status: the solver's status name (``"converged"``, ``"max_iterations"``, ...), or
-            ``"safe_stop"``, ``"invalid_observation"``, or the baseline's name.
+            ``"safe_stop"``, ``"invalid_observation"``, ``"waiting_for_fix"`` and
+            ``"no_fix_timeout"`` (:class:`StartupWait`), ``"ood_stop"`` (``MPCConfig.ood_policy``),
+            or the baseline's name.
         iterations: solver iterations run this step (0 when none ran).
         cost: the plan's cost (NaN when none).
         solve_ms: wall time of the step, projection and solve included, ms.
@@ -94,6 +101,8 @@ class StepRecord:
         cross_track: signed cross-track error of the estimated pose, m (left positive).
         heading_error: heading error, rad in (-pi, pi].
         v_ref: reference speed at the projection, m/s.
+        ood: out-of-distribution score of the current (model state, last command) against
+            the model's training coverage (> 1: outside it; NaN without a coverage).
     """
 
     status: str
@@ -106,6 +115,53 @@ class StepRecord:
     cross_track: float
     heading_error: float
     v_ref: float
+    ood: float = math.nan
+
+
+class StartupWait:
+    """The wait for the first fix, shared by the MPC and the baselines.
+
+    Until an observation with a finite pose arrives, an observation whose pose is non-finite
+    but whose other numbers are finite is a wait, not a failure. Past ``timeout`` seconds of
+    waiting (observation time) the wait has timed out, latched until :meth:`reset`.
+
+    Args:
+        timeout: s, the longest wait (finite, > 0).
+    """
+
+    def __init__(self, timeout: float) -> None:
+        if not (math.isfinite(timeout) and timeout > 0):
+            raise ValueError(f"StartupWait: timeout must be positive and finite, got {timeout!r}")
+        self.timeout = float(timeout)
+        self.reset()
+
+    def reset(self) -> None:
+        """Wait again from the next observation."""
+        self.initialised = False  # an observation with a finite pose has arrived
+        self.timed_out = False
+        self._t0: float | None = None  # time of the first observation waited on
+
+    def check(self, obs: Observation) -> str | None:
+        """``"waiting_for_fix"`` or ``"no_fix_timeout"`` while ``obs`` comes before the first
+        pose; None once the controller should handle observations itself."""
+        if self.timed_out:
+            return "no_fix_timeout"
+        if self.initialised:
+            return None
+        rest = [np.asarray(obs.model_state, float), np.asarray([obs.lever, obs.t], float)]
+        if obs.steer is not None:
+            rest.append(np.asarray([obs.steer], float))
+        if not all(np.all(np.isfinite(r)) for r in rest):
+            return None  # something besides the pose is missing: the controller's failure
+        if np.all(np.isfinite(np.asarray(obs.pose, float))):
+            self.initialised = True
+            return None
+        if self._t0 is None:
+            self._t0 = float(obs.t)
+        if obs.t - self._t0 > self.timeout:
+            self.timed_out = True
+            return "no_fix_timeout"
+        return "waiting_for_fix"
 
 
 class Controller(Protocol):
@@ -133,6 +189,12 @@ class MPCConfig:
         iterations: iLQR iterations per step from the warm start (a small fixed budget keeps
             the step time bounded; 3 measured enough when warm-started).
         bounds: iLQR bound handling, ``"box"`` (default) or ``"clamp"`` (the paper's).
+        backend: ``"numba"`` (default: the compiled CPU kernel of :mod:`nnilqr.ilqr_numba`,
+            tested equal to the JAX solve; measured about 2x less CPU per warm closed-loop
+            step, ``benchmarks/bench_mpc.py``) or ``"jax"`` (:func:`fused_step`, one jitted
+            call per solve: the reference, and the path for user-defined problems). A problem
+            the kernel does not know (a kinematics family or model it has not compiled) is
+            solved with JAX; ``MPC.backend`` says which one runs, ``MPC.backend_note`` why.
         cold_start_solves: at the first step there is no previous plan; the solver runs this
             many warm-started budgets in a row (same compiled function) to converge first.
         max_failures: consecutive failed steps (solver failure or invalid observation) that
@@ -144,11 +206,24 @@ class MPCConfig:
         window_margin: the window covers ``margin * horizon * dt * top speed`` of path.
         min_window_ds: smallest spacing of the window rows, m.
         projection_window: search half-width in m of arc length around the last projection.
+        startup_timeout: s. Until the first observation with a finite pose (a GNSS receiver
+            takes seconds to its first fix, and a latency delays it), the controller waits:
+            it commands the vehicle's safe command, status ``"waiting_for_fix"``, and these
+            steps are not failures. Past this time without a pose it stops with status
+            ``"no_fix_timeout"`` (latched until :meth:`MPC.reset`). Default 5 s.
+        ood_policy: what a step does when the OOD score (``StepRecord.ood``, from the MPC's
+            ``coverage``) exceeds ``ood_threshold``: ``"warn"`` (default) records it and warns
+            once per run, ``"slow"`` also scales the reference speed by ``ood_slow_factor``,
+            ``"stop"`` makes a safe stop (status ``"ood_stop"``, latched like the others).
+        ood_threshold: the score above which a step is out of distribution (1: beyond the
+            calibration quantile of held-out training data).
+        ood_slow_factor: reference-speed scale of the ``"slow"`` policy, in (0, 1].
     """
 
     horizon: int = 60
     iterations: int = 3
     bounds: str = "box"
+    backend: str = "numba"
     cold_start_solves: int = 10
     max_failures: int = 5
     max_cross_track: float = 4.0
@@ -157,6 +232,10 @@ class MPCConfig:
     window_margin: float = 1.5
     min_window_ds: float = 0.05
     projection_window: float = 10.0
+    startup_timeout: float = 5.0
+    ood_policy: str = "warn"
+    ood_threshold: float = 1.0
+    ood_slow_factor: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("horizon", "iterations", "cold_start_solves", "max_failures"):
@@ -167,12 +246,24 @@ class MPCConfig:
             raise ValueError(f"MPCConfig.window_points must be >= 2, got {self.window_points}")
         if self.bounds not in ("box", "clamp"):
             raise ValueError(f"MPCConfig.bounds must be 'box' or 'clamp', got {self.bounds!r}")
+        if self.backend not in ("jax", "numba"):
+            raise ValueError(f"MPCConfig.backend must be 'jax' or 'numba', got {self.backend!r}")
+        if self.ood_policy not in ("warn", "slow", "stop"):
+            raise ValueError(
+                f"MPCConfig.ood_policy must be 'warn', 'slow' or 'stop', got {self.ood_policy!r}"
+            )
+        if not 0.0 < self.ood_slow_factor <= 1.0:
+            raise ValueError(
+                f"MPCConfig.ood_slow_factor must lie in (0, 1], got {self.ood_slow_factor}"
+            )
         for name in (
             "max_cross_track",
             "max_heading_error",
             "window_margin",
             "min_window_ds",
             "projection_window",
+            "startup_timeout",
+            "ood_threshold",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -288,6 +379,7 @@ class MPC:
         spec: VehicleSpec,
         config: MPCConfig = MPCConfig(),
         name: str = "nnilqr",
+        coverage: Coverage | None = None,
     ) -> None:
         if problem.horizon_points != config.window_points:
             raise ValueError(
@@ -307,7 +399,21 @@ class MPC:
         self.spec = spec
         self.config = config
         self.name = name
+        #: the model's training coverage: the OOD score of each step (None: no score)
+        self.coverage = coverage
         self._settings = config.settings
+        #: the backend that solves (``config.backend``, or "jax" when the compiled kernel does
+        #: not know the problem; ``backend_note`` then says why)
+        self.backend = "jax"
+        self.backend_note = ""
+        self._numba: ilqr_numba.Solver | None = None
+        if config.backend == "numba":
+            try:
+                self._numba = ilqr_numba.Solver(problem, self._settings)
+                self._numba.model(model_params)  # packs and checks the model once
+                self.backend = "numba"
+            except ValueError as exc:
+                self._numba, self.backend_note = None, str(exc)
         self.lower = np.maximum(problem.lower, spec.lower_array)
         self.upper = np.minimum(problem.upper, spec.upper_array)
         top = float(np.max(reference.table(max(reference.length / 2000, 0.05)).speed))
@@ -338,13 +444,17 @@ class MPC:
         if s0 is not None and not math.isfinite(s0):
             raise ValueError(f"MPC.reset: s0 must be finite, got {s0}")
         self.s_prev: float | None = s0
+        self._t_proj: float | None = None  # time of the last projection
         self.failures = 0
         self.stopping = False
         self.started = False
         self.u_last = np.clip(np.asarray(self.spec.safe_command, float), self.lower, self.upper)
         self._v_prev: float | None = None
         self._t_prev: float | None = None  # time of the last observation that was solved
+        self.startup = StartupWait(self.config.startup_timeout)
         self._accel = 0.0
+        self._ood = math.nan
+        self._ood_warned = False
 
     # -- helpers --------------------------------------------------------------------------
     def _window_table(self, s0: float, r: Any) -> NDArray[np.float64]:
@@ -361,6 +471,7 @@ class MPC:
             cross_track=math.nan if proj is None else float(proj.cross_track),
             heading_error=math.nan if proj is None else float(proj.heading_error),
             v_ref=math.nan if proj is None else float(proj.speed),
+            ood=self._ood,
         )
         base.update(kw)
         return StepRecord(status=status, **base)
@@ -394,17 +505,52 @@ class MPC:
         ms = (time.perf_counter() - t0) * 1e3
         return u, self._record(status, proj, fallback=True, safe_stop=stop, solve_ms=ms)
 
+    def _wait_for_fix(self, obs: Observation, t0: float) -> tuple[NDArray, StepRecord] | None:
+        """Before the first finite pose (:class:`StartupWait`): the safe command, not counted
+        as a failure; None when ``obs`` is not such a step."""
+        status = self.startup.check(obs)
+        if status is None:
+            return None
+        u = self._emit(safe_stop_command(self.u_last, self.spec))
+        ms = (time.perf_counter() - t0) * 1e3
+        return u, self._record(status, None, safe_stop=status == "no_fix_timeout", solve_ms=ms)
+
+    def _ood_score(self, model_state: ArrayLike) -> float:
+        """OOD score of (model state ``[n]``, last command ``[m]``); NaN without coverage.
+        Warns once per run (after :meth:`reset`) when it first exceeds the threshold."""
+        if self.coverage is None:
+            return math.nan
+        score = self.coverage.score_one(np.asarray(model_state, float), self.u_last)
+        if score > self.config.ood_threshold and not self._ood_warned:
+            self._ood_warned = True
+            warnings.warn(
+                f"{self.name}: state/command outside the model's training coverage (OOD score "
+                f"{score:.2f} > {self.config.ood_threshold:g}); policy {self.config.ood_policy}",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+        return score
+
     # -- the step -------------------------------------------------------------------------
     def step(self, obs: Observation) -> tuple[NDArray[np.float64], StepRecord]:
         """One control period (module docstring). Returns ``(u [m], record)``."""
         t0 = time.perf_counter()
+        waiting = self._wait_for_fix(obs, t0)
+        if waiting is not None:
+            return waiting
         if not obs.finite or (self._needs_steer and obs.steer is None):
             return self._fallback(None, t0, "invalid_observation")
         pose = np.asarray(obs.pose, dtype=np.float64)
-        proj = self.reference.project(
-            pose[0], pose[1], pose[2], s_prev=self.s_prev, window=self.config.projection_window
-        )
+        window = self.config.projection_window
+        if self._t_proj is not None:  # progress bounded by the speed: no jump across a crossing
+            window = progress_window(window, float(obs.model_state[0]), obs.t - self._t_proj)
+        proj = self.reference.project(pose[0], pose[1], pose[2], s_prev=self.s_prev, window=window)
         self.s_prev = float(proj.s)
+        self._t_proj = float(obs.t)
+        self._ood = self._ood_score(obs.model_state)
+        ood = self._ood > self.config.ood_threshold
+        if ood and self.config.ood_policy == "stop":
+            return self._safe_stop(proj, t0, "ood_stop")
         if self.stopping:
             return self._safe_stop(proj, t0)
         if (
@@ -432,31 +578,40 @@ class MPC:
             dtype=np.float64,
         )
         window = self._window_table(point[0], self.reference.sample(point[0] + self._offsets))
+        if ood and self.config.ood_policy == "slow":  # the speed columns of point and window
+            point[5] *= self.config.ood_slow_factor
+            window[:, 5] *= self.config.ood_slow_factor
         steer = 0.0 if obs.steer is None else float(obs.steer)
         U0 = self.plan
         repeats = 1 if self.started else self.config.cold_start_solves
         out = None
         iterations = 0
         for _ in range(repeats):
-            out = jax.device_get(
-                fused_step(
-                    self.problem,
-                    self._settings,
-                    pose,
-                    xm,
-                    point,
-                    steer,
-                    self._accel,
-                    self.u_last,
-                    float(obs.lever),
-                    window,
-                    self.model_params,
-                    U0,
-                    self.mu,
-                    self._lower_N,
-                    self._upper_N,
+            if self._numba is not None:  # the compiled CPU kernel (ilqr_numba)
+                out = self._numba.step(
+                    pose, xm, point, steer, self._accel, self.u_last, float(obs.lever), window,
+                    self.model_params, U0, self.mu, self.lower, self.upper,
+                )  # fmt: skip
+            else:
+                out = jax.device_get(
+                    fused_step(
+                        self.problem,
+                        self._settings,
+                        pose,
+                        xm,
+                        point,
+                        steer,
+                        self._accel,
+                        self.u_last,
+                        float(obs.lever),
+                        window,
+                        self.model_params,
+                        U0,
+                        self.mu,
+                        self._lower_N,
+                        self._upper_N,
+                    )
                 )
-            )
             status = ilqr.Status(int(out.status))
             iterations += int(out.iterations)
             if status not in USABLE:

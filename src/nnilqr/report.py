@@ -17,8 +17,8 @@ a classical baseline's row has ``formulation`` :data:`NO_FORMULATION` (``"-"``: 
 formulation), which is how this module tells baselines from iLQR controllers (it imports no
 controller). ``comparison`` has one entry per run of ``nnilqr`` (each formulation): its true ACE
 against the lowest true ACE of a COMPLETED baseline run on the same track, ``ace_reduction =
-1 - ace / best_baseline_ace`` and ``target_met = ace_reduction >= ACE_TARGET`` (issue 9: at
-least 30 % lower ACE than the best baseline on every track).
+1 - ace / best_baseline_ace`` and ``target_met = ace_reduction >= ACE_TARGET`` (the target:
+at least 30 % lower ACE than the best baseline on every track).
 
 The paper's errors were measured from the GPS the vehicles saw, so they compare with the
 ``*_measured`` columns; the plain columns are the honest figures against the true position.
@@ -36,7 +36,7 @@ from typing import Any
 NO_FORMULATION = "-"
 #: the paper's controller
 OURS = "nnilqr"
-#: the target ACE reduction against the best baseline (issue 9)
+#: the target ACE reduction against the best baseline
 ACE_TARGET = 0.30
 
 #: Nagariya & Saripalli, Table I: (vehicle, track) -> (ACE m, MCE m, AVE m/s, MVE m/s)

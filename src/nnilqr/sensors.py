@@ -1,7 +1,7 @@
 """A VectorNav VN-300-like GNSS/INS sensor: what the vehicle "sees" of its own pose and speed.
 
 The paper's vehicles localize with a VN-300 (dual-antenna GNSS-aided INS), quoted at 20-30 cm.
-Its position error is modelled as it behaves (DESIGN.md, "Sensors, estimation and what the
+Its position error is modelled as it behaves (docs/design.md, "Sensors, estimation and what the
 metrics measure"): mostly a slowly varying offset plus a little white noise, with fresh fixes
 only at the receiver's rate.
 

@@ -69,7 +69,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import cumulative_simpson
 
-from nnilqr.reference import Reference
+from nnilqr import vehicles
+from nnilqr.reference import CleanOptions, LocalFrame, Reference, clean_path
 from nnilqr.sensors import Gps, GpsConfig, wrap_angle
 from nnilqr.vehicles.base import Plant
 
@@ -231,7 +232,7 @@ class TrackSpec:
 
     Attributes:
         name: registry key, ``<vehicle>-<shape>``.
-        vehicle: ``"gem"`` or ``"warthog"``.
+        vehicle: the name of the vehicle that drives it (``nnilqr.vehicles.get``).
         description: one line on the geometry and speeds (estimates, see the module docstring).
         pieces: the geometry, chained from the origin at heading ``heading0``.
         closed: the geometry is a loop (it returns to its start pose).
@@ -258,8 +259,11 @@ class TrackSpec:
     heading0: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.vehicle not in ("gem", "warthog"):
-            raise ValueError(f"TrackSpec {self.name!r}: vehicle must be gem or warthog")
+        if self.vehicle not in vehicles.names():
+            raise ValueError(
+                f"TrackSpec {self.name!r}: vehicle must be a built-in vehicle "
+                f"({', '.join(vehicles.names())}), got {self.vehicle!r}"
+            )
         for name in ("v_cruise", "a_lat", "a_accel", "a_decel"):
             val = getattr(self, name)
             if not (math.isfinite(val) and val > 0):
@@ -287,6 +291,12 @@ class RealReferenceSpec:
         x, y, v: column names of the two coordinates and the speed.
         gps_sigma: m, white position noise assumed by the spline fit.
         min_speed: m/s, rows slower than this are dropped (stand-still, reversing) and counted.
+        outer: a track's outer boundary (file glob; ``pattern`` is then the inner one, both
+            headerless ``x, y`` in local metres): the reference is the centreline between the
+            boundaries, driven once from rest to rest with the speed profile of ``v_cruise``
+            and ``a_lat`` (:func:`centreline_reference`); ``v`` is then unused.
+        v_cruise: m/s, cruise speed of a centreline reference.
+        a_lat: m/s^2, lateral acceleration that caps its speed in curves.
     """
 
     name: str
@@ -301,6 +311,9 @@ class RealReferenceSpec:
     columns: tuple[str, ...] = ()
     gps_sigma: float = 0.05
     min_speed: float = 0.3
+    outer: str | None = None
+    v_cruise: float = 15.0
+    a_lat: float = 4.0
 
 
 def _lane_change(offset: float, length: float) -> tuple[Clothoid, ...]:
@@ -463,6 +476,20 @@ REAL_REFERENCES: Mapping[str, RealReferenceSpec] = {
             x="x",
             y="y",
             v="v",
+        ),
+        RealReferenceSpec(
+            "lvms-centreline",
+            "iac",
+            "Las Vegas Motor Speedway, the centreline between the deep-dynamics data set's "
+            "inner and outer bounds: one 2.47 km lap from rest to rest, 15 m/s cruise",
+            "car_iac_deepdynamics/lvms_inner_bound.csv",
+            "xy",
+            header=False,
+            columns=("x", "y"),
+            x="x",
+            y="y",
+            v="",
+            outer="car_iac_deepdynamics/lvms_outer_bound.csv",
         ),
         RealReferenceSpec(
             "gem-tamu-path",
@@ -735,19 +762,9 @@ class DriverConfig:
 
 
 def default_driver(vehicle: str) -> DriverConfig:
-    """The driver used for ``vehicle``'s recordings (Warthog: shorter look-ahead, slower)."""
-    if vehicle == "warthog":
-        return DriverConfig(
-            pursuit_offset=0.0,
-            lookahead_time=1.0,
-            lookahead_min=2.0,
-            lookahead_max=5.0,
-            speed_kp=1.0,
-            speed_ki=0.5,
-            wobble_steer=0.002,
-            wobble_speed=0.03,
-        )
-    return DriverConfig()
+    """The driver used for ``vehicle``'s recordings: :class:`DriverConfig` with the vehicle
+    definition's overrides (``VehicleDef.driver``; the Warthog's: shorter look-ahead, slower)."""
+    return DriverConfig(**dict(vehicles.get(vehicle).driver))
 
 
 class HumanDriver:
@@ -941,16 +958,8 @@ class Recording:
 
 
 def default_plant(vehicle: str) -> Plant:
-    """A fresh default plant of ``vehicle`` ("gem": GemPlant, "warthog": WarthogPlant)."""
-    if vehicle == "gem":
-        from nnilqr.vehicles.gem import GemPlant
-
-        return GemPlant()
-    if vehicle == "warthog":
-        from nnilqr.vehicles.warthog import WarthogPlant
-
-        return WarthogPlant()
-    raise ValueError(f"unknown vehicle {vehicle!r}; known: gem, warthog")
+    """A fresh plant of ``vehicle`` with its default parameters (``VehicleDef.make_plant``)."""
+    return vehicles.get(vehicle).make_plant(None, None)[0]
 
 
 def record_run(
@@ -1147,22 +1156,130 @@ def _read_real(spec: RealReferenceSpec, folder: Path) -> tuple[Path, NDArray, ND
             f"{path}: {int(bad.sum())} row(s) with non-finite values, first row "
             f"{int(np.flatnonzero(bad)[0])}"
         )
-    slow = a[:, 2] < spec.min_speed
-    if slow.any():
-        warnings.warn(
-            f"{spec.name}: dropped {int(slow.sum())} of {len(a)} rows of {path.name} slower than "
-            f"{spec.min_speed} m/s (stand-still or reversing; min speed {a[:, 2].min():.2f} m/s)",
-            stacklevel=4,
-        )
-    a = a[~slow]
     return path, a[:, 0], a[:, 1], a[:, 2]
 
 
-def _load_real(spec: RealReferenceSpec, folder: Path) -> Reference:
-    _, x, y, v = _read_real(spec, folder)
+def _cleaned_reference(
+    label: str,
+    x: NDArray,
+    y: NDArray,
+    v: NDArray,
+    *,
+    utm_zone: int | None,
+    frame: LocalFrame | None,
+    gps_sigma: float | None,
+    min_speed: float,
+    segment: int | None,
+) -> Reference:
+    """Clean a recorded path x, y [M] (metres: UTM with ``utm_zone``, else local in ``frame``),
+    v [M] (m/s) with :func:`~nnilqr.reference.clean_path`, keep one segment between its cusps
+    (``segment``; None: the longest driven forward), drop its points slower than
+    ``min_speed`` and fit the reference. Anything merged, dropped or cut is one warning."""
+    cleaned = clean_path(x, y, v, options=CleanOptions())
+    rep = cleaned.report
+    segs = rep.segments
+    if segment is None:
+        k = cleaned.longest(direction=1)
+    elif isinstance(segment, int | np.integer) and -len(segs) <= segment < len(segs):
+        k = int(segment) % len(segs)
+    else:
+        raise ValueError(
+            f"{label}: segment must be an integer in 0..{len(segs) - 1} (the path has "
+            f"{len(segs)} segment(s) between cusps: {rep.summary()}), got {segment!r}"
+        )
+    seg = segs[k]
+    xs, ys, vs = cleaned.segment(k)
+    slow = vs < min_speed
+    xs, ys, vs = xs[~slow], ys[~slow], vs[~slow]
+    notes = []
+    if len(segs) > 1:
+        notes.append(
+            f"kept segment {k} of {len(segs)} (s = {seg.s_start:.1f}-{seg.s_end:.1f} m, rows "
+            f"{seg.first_row}-{seg.last_row}, "
+            f"{'forward' if seg.direction > 0 else 'reverse'}): cut at its cusps"
+        )
+    if slow.any():
+        notes.append(f"dropped {int(slow.sum())} of its points slower than {min_speed} m/s")
+    if rep.n_jitter_merged or rep.n_duplicates or notes:
+        warnings.warn(f"{label}: {rep.summary()}; " + "; ".join(notes), stacklevel=4)
+    if utm_zone is not None:
+        ref = Reference.from_utm(xs, ys, vs, zone=utm_zone, gps_sigma=gps_sigma)
+    else:
+        ref = Reference.from_xy(xs, ys, vs, gps_sigma=gps_sigma, frame=frame)
+    return dataclasses.replace(ref, path_report=rep)
+
+
+def centreline_reference(
+    inner: NDArray[np.float64],
+    outer: NDArray[np.float64],
+    v_cruise: float,
+    a_lat: float,
+    a_accel: float = 1.5,
+    a_decel: float = 2.0,
+    spacing: float = 2.0,
+) -> Reference:
+    """The centreline between a track's two boundaries, driven once from rest to rest.
+
+    Each boundary ``[K, 2]`` (local metres, a closed loop or not) is resampled every
+    ``spacing`` m; a centreline point is the midpoint of an inner point and the nearest outer
+    point. The speed profile is :func:`speed_profile` of the centreline's curvature.
+
+    Raises:
+        ValueError: boundaries that are not ``[K, 2]`` finite arrays of at least 4 points, or
+            more than 100 m apart somewhere (not the two sides of one track).
+    """
+    from scipy.spatial import cKDTree
+
+    pts = []
+    for name, b in (("inner", inner), ("outer", outer)):
+        b = np.asarray(b, dtype=np.float64)
+        if b.ndim != 2 or b.shape[1] != 2 or len(b) < 4 or not np.isfinite(b).all():
+            raise ValueError(f"centreline: the {name} boundary must be [K >= 4, 2] finite")
+        seg = np.r_[0.0, np.cumsum(np.hypot(*np.diff(b, axis=0).T))]
+        keep = np.r_[True, np.diff(seg) > 1e-9]
+        s = np.arange(0.0, seg[keep][-1], spacing)
+        pts.append(np.column_stack([np.interp(s, seg[keep], b[keep, i]) for i in (0, 1)]))
+    dist, idx = cKDTree(pts[1]).query(pts[0])
+    if np.max(dist) > 100.0:
+        raise ValueError(
+            f"centreline: the boundaries are {np.max(dist):.0f} m apart at inner point "
+            f"{int(np.argmax(dist))} (not the two sides of one track?)"
+        )
+    mid = 0.5 * (pts[0] + pts[1][idx])
+    coarse = Reference.from_xy(mid[:, 0], mid[:, 1], np.full(len(mid), v_cruise), gps_sigma=0.05)
+    tab = coarse.table(spacing)
+    v = speed_profile(tab.s, tab.curvature, v_cruise, a_lat, a_accel, a_decel, 0.0, 0.0)
+    return Reference.from_xy(tab.x, tab.y, v, gps_sigma=0.05)
+
+
+def _load_centreline(spec: RealReferenceSpec, folder: Path) -> Reference:
+    assert spec.outer is not None
+    bounds = []
+    for pattern in (spec.pattern, spec.outer):
+        files = sorted(folder.glob(pattern))
+        if not files:
+            raise FileNotFoundError(
+                f"{spec.name}: no file matching {folder / pattern} (the real data live in "
+                "../shared/data/real, absent on a fresh clone)"
+            )
+        try:
+            bounds.append(np.loadtxt(files[0], delimiter=",", ndmin=2)[:, :2])
+        except ValueError as err:
+            raise ValueError(f"{files[0]}: not a headerless x, y CSV ({err})") from None
+    return centreline_reference(bounds[0], bounds[1], spec.v_cruise, spec.a_lat)
+
+
+def _load_real(spec: RealReferenceSpec, folder: Path, segment: int | None = None) -> Reference:
+    if spec.outer is not None:
+        return _load_centreline(spec, folder)
+    path, x, y, v = _read_real(spec, folder)
+    label = f"{spec.name} ({path.name})"
+    common = {"gps_sigma": spec.gps_sigma, "min_speed": spec.min_speed, "segment": segment}
     if spec.coords == "utm14":
-        return Reference.from_utm(x, y, v, zone=14, gps_sigma=spec.gps_sigma)
-    return Reference.from_latlon(x, y, v, gps_sigma=spec.gps_sigma)
+        return _cleaned_reference(label, x, y, v, utm_zone=14, frame=None, **common)
+    frame = LocalFrame(float(x[0]), float(y[0]))
+    lx, ly = frame.to_local(x, y)
+    return _cleaned_reference(label, lx, ly, v, utm_zone=None, frame=frame, **common)
 
 
 def load_reference(
@@ -1176,6 +1293,7 @@ def load_reference(
     coords: str = "xy",
     utm_zone: int | None = None,
     gps_sigma: float | None = None,
+    segment: int | None = None,
 ) -> Reference:
     """A reference by name or file.
 
@@ -1186,9 +1304,15 @@ def load_reference(
     ``coords`` ``"xy"`` (local metres), ``"utm"`` (needs ``utm_zone``) or ``"latlon"``
     (x = latitude, y = longitude, degrees).
 
+    Recorded paths (real references and files) are cleaned first
+    (:func:`~nnilqr.reference.clean_path`: stops merged, duplicates dropped, cusps and
+    self-crossings found) and cut at their cusps into segments driven one way; the reference
+    is segment ``segment`` (None: the longest driven forward). What was merged, dropped or
+    cut is one warning and ``Reference.path_report``.
+
     Raises:
         ValueError: unknown name (listing the known ones), a reference of another vehicle,
-            bad columns.
+            bad columns, a segment the path does not have.
         FileNotFoundError: the file (or the real-data folder) is missing.
     """
     text = str(name_or_path)
@@ -1197,7 +1321,7 @@ def load_reference(
         full = _resolve(text, vehicle)
         if full in REAL_REFERENCES:
             folder = Path(real_data_dir) if real_data_dir is not None else _default_real_dir()
-            return _load_real(REAL_REFERENCES[full], folder)
+            return _load_real(REAL_REFERENCES[full], folder, segment)
         return recorded(full, seed, glitch, closed).reference
     import pandas as pd
 
@@ -1209,12 +1333,17 @@ def load_reference(
     if "x" not in df.columns or "y" not in df.columns or vcol is None:
         raise ValueError(f"{path}: needs columns x, y and v (or vel/speed); has {list(df.columns)}")
     x, y, v = (df[c].to_numpy(float) for c in ("x", "y", vcol))
+    common = {"gps_sigma": gps_sigma, "min_speed": 0.0, "segment": segment}
     if coords == "xy":
-        return Reference.from_xy(x, y, v, gps_sigma=gps_sigma)
+        return _cleaned_reference(str(path), x, y, v, utm_zone=None, frame=None, **common)
     if coords == "utm":
-        return Reference.from_utm(x, y, v, zone=utm_zone, gps_sigma=gps_sigma)
+        if utm_zone is None:
+            raise ValueError(f"{path}: coords='utm' needs utm_zone (e.g. 14 for RELLIS/TAMU)")
+        return _cleaned_reference(str(path), x, y, v, utm_zone=utm_zone, frame=None, **common)
     if coords == "latlon":
-        return Reference.from_latlon(x, y, v, gps_sigma=gps_sigma)
+        frame = LocalFrame(float(x[0]), float(y[0]))
+        lx, ly = frame.to_local(x, y)
+        return _cleaned_reference(str(path), lx, ly, v, utm_zone=None, frame=frame, **common)
     raise ValueError(f"coords must be xy, utm or latlon, got {coords!r}")
 
 

@@ -3,11 +3,15 @@
 ``python -m nnilqr.ros2.bag --out DIR (--vehicle V | --topic NAME=pkg/msg/Type ...)``
 
 The recorder subscribes to each topic in raw (serialized CDR) form and writes the bytes as they
-arrive, stamped with the wall-clock receive time, into a rosbag2 folder (``metadata.yaml`` plus
+arrive, stamped with the receive time on the node's clock (wall time, or ``/clock`` with
+``use_sim_time:=true``), into a rosbag2 folder (``metadata.yaml`` plus
 one ``.mcap`` file) through :class:`rosbags.rosbag2.Writer`; the message definitions come from
 rosbags' Kilted typestore. ``nnilqr.logs.read_log(DIR, format="ros-bag")`` reads it back into a
 ``Log`` (odometry -> ``v, w, x, y, heading``, ``/cmd_vel`` -> ``v_cmd, w_cmd``; GEM command
 topics through ``mapping``, see :data:`GEM_MAPPING`), so a recording trains a model unchanged.
+
+With ``twist_stamped:=true`` (the control and sim nodes' parameter of that name) the twist
+topics are recorded as ``geometry_msgs/TwistStamped``.
 
 The bag is finalised (metadata written) when the node is interrupted (SIGINT / SIGTERM).
 """
@@ -17,20 +21,20 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
-#: topics recorded with ``--vehicle``: name -> message type
-VEHICLE_TOPICS: dict[str, dict[str, str]] = {
-    "warthog": {
+#: topics recorded with ``--vehicle``, by the vehicle's command interface
+#: (``VehicleDef.command_interface``): name -> message type
+INTERFACE_TOPICS: dict[str, dict[str, str]] = {
+    "twist": {
         "/odom": "nav_msgs/msg/Odometry",
         "/ground_truth/odom": "nav_msgs/msg/Odometry",
         "/fix": "sensor_msgs/msg/NavSatFix",
         "/cmd_vel": "geometry_msgs/msg/Twist",
         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
     },
-    "gem": {
+    "pedals-steer-rate": {
         "/odom": "nav_msgs/msg/Odometry",
         "/ground_truth/odom": "nav_msgs/msg/Odometry",
         "/fix": "sensor_msgs/msg/NavSatFix",
@@ -42,6 +46,9 @@ VEHICLE_TOPICS: dict[str, dict[str, str]] = {
         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
     },
 }
+
+#: the message type of the twist topics with ``twist_stamped:=true``
+TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 
 #: ``mapping`` for ``read_log(..., format="ros-bag")`` of a GEM recording (Float64 topics)
 GEM_MAPPING: dict[str, str] = {
@@ -69,7 +76,7 @@ def parser() -> argparse.ArgumentParser:
         description="Record ROS 2 topics to an MCAP bag with rosbags.",
     )
     p.add_argument("--out", type=Path, required=True, help="bag folder to create (must not exist)")
-    p.add_argument("--vehicle", choices=sorted(VEHICLE_TOPICS), help="record its topic set")
+    p.add_argument("--vehicle", help="record the topic set of this vehicle (a name or a PATH.toml)")
     p.add_argument("--topic", action="append", default=[], help="/name=pkg/msg/Type (repeat)")
     return p
 
@@ -87,7 +94,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(remove_ros_args(args=["prog", *argv])[1:])
-    topics = dict(VEHICLE_TOPICS.get(args.vehicle, {}))
+    topics: dict[str, str] = {}
+    if args.vehicle:
+        from nnilqr import vehicles
+
+        interface = vehicles.get(args.vehicle).command_interface
+        if interface not in INTERFACE_TOPICS:
+            parser().error(f"no topic set for {interface!r} commands: give --topic")
+        topics = dict(INTERFACE_TOPICS[interface])
     topics.update(parse_topic(s) for s in args.topic)
     if not topics:
         parser().error("give --vehicle or at least one --topic")
@@ -101,13 +115,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     counts = dict.fromkeys(topics, 0)
     try:
         qos = declare_qos(node)
+        if bool(node.declare_parameter("twist_stamped", False).value):
+            topics = {
+                n: TWIST_STAMPED if k == "geometry_msgs/msg/Twist" else k for n, k in topics.items()
+            }
+        clock = node.get_clock()  # wall time, or /clock with use_sim_time:=true
         for name, kind in topics.items():
             pkg, _, cls = kind.split("/")
             msg_type = getattr(importlib.import_module(f"{pkg}.msg"), cls)
             conn = writer.add_connection(name, kind, typestore=store)
 
             def on_msg(data: bytes, conn=conn, name=name) -> None:
-                writer.write(conn, time.time_ns(), data)
+                writer.write(conn, clock.now().nanoseconds, data)
                 counts[name] += 1
 
             node.create_subscription(msg_type, name, on_msg, qos, raw=True)

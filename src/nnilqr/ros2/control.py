@@ -1,7 +1,36 @@
-"""The ``control`` node: the MPC on a wall-clock timer at the vehicle's rate.
+"""The ``control`` node: the MPC on a timer at the vehicle's rate, on the node's ROS clock.
 
-``python -m nnilqr.ros2.control --vehicle V --model MODEL.npz --reference NAME|FILE
-[--ros-args -p name:=value ...]``
+``python -m nnilqr.ros2.control --vehicle V --model MODEL.npz (--reference NAME|FILE |
+--reference-topic /plan) [--mpc-config mpc.toml] [--ros-args --params-file mpc.yaml -p
+name:=value ...]``
+
+Controller settings: every knob of :class:`~nnilqr.control_config.ControllerConfig` is a ROS
+parameter under its flat name (``formulation``, ``mpc.horizon``, ``mpc.iterations``,
+``mpc.bounds``, ``weights.heading``, ``weights.control``, ``weights.control_rate``, ...), so a
+``--params-file`` sets them::
+
+    nnilqr_control:
+      ros__parameters:
+        mpc: {horizon: 30, iterations: 3}
+        weights: {heading: 3.0, control_rate: [0.0, 0.05]}
+
+They are merged by :func:`nnilqr.ros2.core.controller_config`: the vehicle's defaults, then
+``--mpc-config`` (the ``mpc.toml`` of ``nnilqr track``), then the ``--formulation``,
+``--horizon``, ``--iterations`` and ``--window-points`` options, then the ROS parameters; the
+node logs the result. They are read once, at start.
+
+Reference: ``--reference`` (a track name or CSV) and/or a ``nav_msgs/Path`` topic
+(``--reference-topic`` or the ``reference_topic`` parameter), poses in the reference's local
+frame (the odometry's). Each new path replaces the reference (fitted in the solver thread; the
+plan carries over as the warm start; a path equal to the current one is ignored). Speeds: the
+``reference_speed`` parameter (m/s) when positive, else the poses' spacing in time (their
+header stamps, as a timed plan carries them). Until a reference is there the node publishes the
+safe command (status ``no_reference``, a safe stop, not latched).
+
+Time: the tick timer, the odometry's and fixes' ages and the command stamps all use the node's
+clock, which with ``use_sim_time:=true`` follows ``/clock`` (e.g. the sim node's
+``publish_clock:=true``); without it, the wall clock. (With simulated time the node only runs
+while ``/clock`` advances: when the clock's source stops, so does the controller.)
 
 Subscriptions:
 
@@ -9,27 +38,30 @@ Subscriptions:
   reference's local frame) and twist (``twist.linear.x`` the speed, ``twist.angular.z`` the yaw
   rate);
 - ``fix_topic`` (``/fix``, ``sensor_msgs/NavSatFix``) when ``estimator:=fix`` (or ``--fix``);
-- GEM only: ``steer_topic`` (``/steering_angle``) and ``steer_rate_topic`` (``/steering_rate``),
-  ``std_msgs/Float64``, the road-wheel angle (rad, left positive) and its rate (rad/s). With
-  PACMod 3 these come from ``/pacmod/steering_rpt`` (``output``, a steering-WHEEL angle:
-  divide by the steering ratio).
+- pedals and steering only: ``steer_topic`` (``/steering_angle``) and ``steer_rate_topic``
+  (``/steering_rate``), ``std_msgs/Float64``, the road-wheel angle (rad, left positive) and its rate
+  (rad/s). With PACMod 3 these come from ``/pacmod/steering_rpt`` (``output``, a steering-WHEEL
+  angle: divide by the steering ratio).
 
 Publications:
 
-- Warthog: ``cmd_topic`` (``/cmd_vel``, ``geometry_msgs/Twist``: ``linear.x`` m/s,
-  ``angular.z`` rad/s);
-- GEM: three ``std_msgs/Float64`` topics, ``throttle_topic`` (``/nnilqr/accel_cmd``, pedal in
-  [0, 1]), ``brake_topic`` (``/nnilqr/brake_cmd``, [0, 1]) and ``steer_rate_cmd_topic``
-  (``/nnilqr/steer_rate_cmd``, road-wheel rate rad/s in [-60, 60] deg/s). They correspond to
-  PACMod 3's ``/pacmod/accel_cmd`` (``pacmod3_msgs/SystemCmdFloat.command``),
+- a vehicle that takes a twist (``command_interface`` ``"twist"``, the Warthog):
+  ``cmd_topic`` (``/cmd_vel``, ``geometry_msgs/Twist``: ``linear.x`` m/s, ``angular.z``
+  rad/s); with ``twist_stamped:=true`` a ``geometry_msgs/TwistStamped`` stamped with the node's
+  clock, frame ``cmd_frame_id`` (``base_link``);
+- pedals and steering (the GEM): three ``std_msgs/Float64`` topics, ``throttle_topic``
+  (``/nnilqr/accel_cmd``, pedal in [0, 1]), ``brake_topic`` (``/nnilqr/brake_cmd``, [0, 1]) and
+  ``steer_rate_cmd_topic`` (``/nnilqr/steer_rate_cmd``, road-wheel rate rad/s in [-60, 60] deg/s).
+  They correspond to PACMod 3's ``/pacmod/accel_cmd`` (``pacmod3_msgs/SystemCmdFloat.command``),
   ``/pacmod/brake_cmd`` (``SystemCmdFloat.command``) and ``/pacmod/steering_cmd``
-  (``pacmod3_msgs/SteeringCmd``: ``rotation_rate`` = |rate| x steering ratio, ``command`` =
-  the wheel angle being steered toward); a relay node maps them (pacmod3_msgs is not on PyPI);
+  (``pacmod3_msgs/SteeringCmd``: ``rotation_rate`` = |rate| x steering ratio, ``command`` = the
+  wheel angle being steered toward); a relay node maps them (pacmod3_msgs is not on PyPI);
 - ``diagnostics_topic`` (``/diagnostics``, ``diagnostic_msgs/DiagnosticArray``), one status
   ``nnilqr/control`` per tick: level OK / WARN (fallback) / ERROR (safe stop), message the
   status, values ``status, safe_stop, latched, solve_ms, cross_track, odom_age,
   deadline_misses, ticks, fallback, iterations, tick_ms, plan_age, advanced, solves,
-  solve_overruns, late_ticks`` (:class:`~nnilqr.ros2.core.TickReport`).
+  solve_overruns, late_ticks, ood`` (:class:`~nnilqr.ros2.core.TickReport`; ``ood`` is the
+  OOD score against the model's training coverage, NaN without one).
 
 Threads: the MPC runs in its own solver thread (:class:`~nnilqr.ros2.core.SolverThread`, one
 solve per fresh odometry message); a ``SingleThreadedExecutor`` runs the subscriptions and the
@@ -41,8 +73,9 @@ bounds how long the executor thread waits for the GIL behind the solver thread.
 QoS: ``qos_depth``, ``qos_reliability``, ``qos_durability`` (see :mod:`nnilqr.ros2.qos`).
 Watchdog and estimator: :mod:`nnilqr.ros2.core` (``odom_timeout``, ``plan_timeout``,
 ``estimator``, ``origin_lat``, ``origin_lon`` parameters). The odometry's age is measured from
-its header stamp on the wall clock (publisher and controller clocks synchronized, as on one
-machine or with chrony), so messages that queued up in transit do not count as fresh. The
+its header stamp on the node's clock (publisher and controller clocks synchronized, as on one
+machine, with chrony, or both on ``/clock``), so messages that queued up in transit do not
+count as fresh. The
 controller is compiled (two warm-up solves) before the timer starts; the node logs ``ready``
 then.
 """
@@ -51,21 +84,25 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
-from nnilqr.mpc import MPCConfig
+from nnilqr.control_config import ControllerConfig
 from nnilqr.ros2.core import (
     DEFAULT_ORIGIN,
-    VEHICLES,
     ControlLoop,
     LoopConfig,
+    PathMPC,
     SolverThread,
     TickReport,
-    build_mpc,
-    default_horizon,
+    controller_config,
     load_reference,
+    mpc_factory,
+    parameter_defaults,
     quaternion_to_yaw,
+    reference_from_path,
+    vehicle_def,
     warm_up,
 )
 
@@ -78,23 +115,78 @@ def parser() -> argparse.ArgumentParser:
         "out. Topic names, QoS and watchdog settings are ROS parameters "
         "(--ros-args -p odom_topic:=/my/odom ...).",
     )
-    p.add_argument("--vehicle", required=True, choices=VEHICLES)
+    p.add_argument(
+        "--vehicle", required=True, help="a built-in vehicle (gem, warthog) or a PATH.toml"
+    )
     p.add_argument("--model", required=True, help="model file (.npz) from `nnilqr train`")
-    p.add_argument("--reference", required=True, help="track name or reference CSV (x, y, v)")
-    p.add_argument("--formulation", default="frenet", choices=("frenet", "paper"))
+    p.add_argument(
+        "--reference", default=None, help="track name or reference CSV (x, y, v) to start with"
+    )
+    p.add_argument(
+        "--reference-topic",
+        default=None,
+        help="nav_msgs/Path topic to track (e.g. /plan); the latest path replaces the reference",
+    )
+    p.add_argument("--mpc-config", type=Path, default=None, help="controller settings (mpc.toml)")
+    p.add_argument("--formulation", default=None, choices=("frenet", "paper"))
     p.add_argument("--horizon", type=int, default=None, help="MPC steps (default: about 2 s)")
-    p.add_argument("--iterations", type=int, default=3, help="iLQR iterations per tick")
-    p.add_argument("--window-points", type=int, default=128, help="reference window rows")
+    p.add_argument("--iterations", type=int, default=None, help="iLQR iterations per tick")
+    p.add_argument("--window-points", type=int, default=None, help="reference window rows")
     p.add_argument("--fix", action="store_true", help="fuse /fix (estimator:=fix)")
     return p
 
 
-def message_time(stamp, arrival: float) -> float:
-    """The time a message's data was taken, s on the wall clock: its header stamp, or the
+def cli_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """The controller settings given as command-line options, under their ROS 2 parameter
+    names (those not given: None)."""
+    return {
+        "formulation": args.formulation,
+        "mpc.horizon": args.horizon,
+        "mpc.iterations": args.iterations,
+        "mpc.window_points": args.window_points,
+    }
+
+
+def settings_line(config: ControllerConfig) -> str:
+    """One log line of the controller's main settings."""
+    w = config.weights
+    return (
+        f"controller ({config.source}): {config.formulation}, horizon {config.mpc.horizon}, "
+        f"{config.mpc.iterations} iterations, bounds {config.mpc.bounds}, window "
+        f"{config.mpc.window_points} rows; weights cross_track {w.cross_track:g}, heading "
+        f"{w.heading:g}, speed {w.speed:g}, control {list(w.control)}, control_rate "
+        f"{None if w.control_rate is None else list(w.control_rate)}"
+    )
+
+
+def path_poses(msg: Any) -> tuple[list[float], list[float], list[float]]:
+    """``(x, y, t)`` of the poses of a ``nav_msgs/Path`` (``t`` from the poses' stamps, s)."""
+    xs, ys, ts = [], [], []
+    for p in msg.poses:
+        xs.append(float(p.pose.position.x))
+        ys.append(float(p.pose.position.y))
+        ts.append(float(p.header.stamp.sec) + 1e-9 * float(p.header.stamp.nanosec))
+    return xs, ys, ts
+
+
+def message_time(stamp: Any, arrival: float) -> float:
+    """The time a message's data was taken, s on the node's clock: its header stamp, or the
     arrival time when the stamp is unset (0) or lies in the future (clock skew). A backlog of
     old messages therefore never looks fresh to the watchdog."""
     t = float(stamp.sec) + 1e-9 * float(stamp.nanosec)
     return arrival if t <= 0.0 else min(t, arrival)
+
+
+def declare_controller(node: Any, defaults: Mapping[str, Any]) -> dict[str, Any]:
+    """Declare the controller's parameters on ``node`` with ``defaults`` (dynamically typed:
+    a YAML ``3`` for a weight is as good as ``3.0``); returns their values (None: unset)."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    out = {}
+    for name, default in defaults.items():
+        desc = ParameterDescriptor(dynamic_typing=True, description=f"controller: {name}")
+        out[name] = node.declare_parameter(name, default, desc).value
+    return out
 
 
 def _percentiles(values: Sequence[float]) -> str:
@@ -132,6 +224,7 @@ def _status_msg(rep: TickReport, stamp):  # -> DiagnosticArray
         "plan_age": f"{rep.plan_age:.4f}",
         "advanced": str(rep.advanced),
         "solves": str(rep.solves),
+        "ood": f"{rep.ood:.3f}",
         "solve_overruns": str(rep.solve_overruns),
         "late_ticks": str(rep.late_ticks),
     }
@@ -150,10 +243,12 @@ def _status_msg(rep: TickReport, stamp):  # -> DiagnosticArray
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the node until interrupted (Ctrl-C / SIGINT / SIGTERM). Returns the exit code."""
+    import numpy as np
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from geometry_msgs.msg import Twist
+    from geometry_msgs.msg import Twist, TwistStamped
     from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
@@ -175,29 +270,36 @@ def main(argv: Sequence[str] | None = None) -> int:
             float(param(node, "origin_lat", DEFAULT_ORIGIN[0])),
             float(param(node, "origin_lon", DEFAULT_ORIGIN[1])),
         )
-        reference = load_reference(args.reference, args.vehicle)
-        horizon = args.horizon or default_horizon(args.vehicle)
-        mpc = build_mpc(
-            args.vehicle,
-            args.model,
-            reference,
-            formulation=args.formulation,
-            config=MPCConfig(
-                horizon=horizon, iterations=args.iterations, window_points=args.window_points
-            ),
+        reference_topic = str(param(node, "reference_topic", args.reference_topic or ""))
+        reference_speed = float(param(node, "reference_speed", 0.0))
+        twist_stamped = bool(param(node, "twist_stamped", False))
+        if not args.reference and not reference_topic:
+            raise SystemExit("nnilqr_control: give --reference, --reference-topic, or both")
+        vdef = vehicle_def(args.vehicle)
+        cli = cli_overrides(args)
+        declared = parameter_defaults(controller_config(vdef, args.mpc_config, cli))
+        settings = controller_config(vdef, args.mpc_config, cli, declare_controller(node, declared))
+        node.get_logger().info(settings_line(settings))
+        make = mpc_factory(args.vehicle, args.model, settings)
+        reference = load_reference(args.reference, args.vehicle) if args.reference else None
+        controller = PathMPC(make, vdef.spec, reference)
+        ros_clock = node.get_clock()  # follows /clock with use_sim_time:=true
+
+        def clock() -> float:
+            return ros_clock.now().nanoseconds * 1e-9
+
+        loop_cfg = LoopConfig(
+            odom_timeout=odom_timeout,
+            plan_timeout=plan_timeout,
+            estimator=estimator,
+            origin=origin,
         )
-        clock = time.time  # wall clock: the odometry's age is judged by its header stamp
-        loop = ControlLoop(
-            mpc,
-            LoopConfig(
-                odom_timeout=odom_timeout,
-                plan_timeout=plan_timeout,
-                estimator=estimator,
-                origin=origin,
-            ),
-            clock=clock,
+        # compile before going live, on the first reference or a stand-in of the same shape
+        warm_ref = reference or reference_from_path(
+            np.arange(0.0, 40.0, 0.5), np.zeros(80), speed=1.0
         )
-        spent = warm_up(loop, reference)
+        spent = warm_up(ControlLoop(make(warm_ref), loop_cfg, clock=clock), warm_ref)
+        loop = ControlLoop(controller, loop_cfg, clock=clock)
         node.get_logger().info(f"controller compiled in {spent:.1f} s")
 
         def on_odom(msg: Odometry) -> None:
@@ -211,8 +313,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                 tw.angular.z,
             )
 
+        def on_path(msg: PathMsg) -> None:
+            xs, ys, ts = path_poses(msg)
+            try:
+                speed = reference_speed if reference_speed > 0 else None
+                fresh = controller.set_path(xs, ys, None if speed else ts, speed)
+            except ValueError as err:
+                node.get_logger().warning(f"{reference_topic}: path ignored: {err}")
+                return
+            if fresh:
+                node.get_logger().info(f"{reference_topic}: new path of {len(xs)} poses")
+
         odom_topic = param(node, "odom_topic", "/odom")
         node.create_subscription(Odometry, odom_topic, on_odom, qos)
+        if reference_topic:
+            node.create_subscription(PathMsg, reference_topic, on_path, qos)
         if estimator == "fix":
             node.create_subscription(
                 NavSatFix,
@@ -223,7 +338,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                 qos,
             )
         spec = loop.spec
-        if args.vehicle == "warthog":
+        if vdef.command_interface == "twist" and twist_stamped:
+            pub = node.create_publisher(TwistStamped, param(node, "cmd_topic", "/cmd_vel"), qos)
+            frame_id = str(param(node, "cmd_frame_id", "base_link"))
+
+            def publish(u) -> None:
+                msg = TwistStamped()
+                msg.header.stamp = ros_clock.now().to_msg()
+                msg.header.frame_id = frame_id
+                msg.twist.linear.x, msg.twist.angular.z = float(u[0]), float(u[1])
+                pub.publish(msg)
+
+        elif vdef.command_interface == "twist":
             pub = node.create_publisher(Twist, param(node, "cmd_topic", "/cmd_vel"), qos)
 
             def publish(u) -> None:
@@ -264,12 +390,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         tick_ms: list[float] = []
         solve_ms: list[float] = []
         seen = [0]
+        refs = [controller.references, controller.rejected]
         solver = SolverThread(loop)
 
         def on_tick() -> None:
             u, rep = loop.tick(clock())
             publish(u)
-            diag.publish(_status_msg(rep, node.get_clock().now().to_msg()))
+            diag.publish(_status_msg(rep, ros_clock.now().to_msg()))
+            if refs != [controller.references, controller.rejected]:
+                refs[:] = [controller.references, controller.rejected]
+                if controller.error is not None:
+                    node.get_logger().warning(f"reference rejected: {controller.error}")
+                else:
+                    ref = controller.reference
+                    length = 0.0 if ref is None else ref.length
+                    node.get_logger().info(f"tracking reference {refs[0]} ({length:.1f} m)")
             tick_ms.append(rep.tick_ms)
             if rep.solves != seen[0]:  # a new plan since the last tick: its solve time
                 seen[0] = rep.solves
@@ -291,9 +426,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.setswitchinterval(float(param(node, "gil_switch_interval", 0.001)))
         solver.start()
         node.create_timer(spec.dt, on_tick)
-        node.get_logger().info(
-            f"ready: {args.vehicle} at {1 / spec.dt:.0f} Hz, estimator {estimator}, "
+        source = (
             f"reference {args.reference} ({reference.length:.1f} m)"
+            if reference is not None
+            else f"waiting for a path on {reference_topic}"
+        )
+        node.get_logger().info(
+            f"ready: {vdef.name} at {1 / spec.dt:.0f} Hz, estimator {estimator}, {source}"
         )
         executor = SingleThreadedExecutor()
         executor.add_node(node)

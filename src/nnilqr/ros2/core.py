@@ -8,7 +8,7 @@ a solve (a real-time loop: the rate holds whatever a solve costs):
   :meth:`ControlLoop.solve` runs the estimator and the MPC on it and publishes a
   :class:`Plan`, the solve's first command followed by the MPC's shifted plan (``MPC.plan``),
   time-indexed from the time of the state it was solved from;
-- the tick (:meth:`ControlLoop.tick`, the node's wall-clock timer at the vehicle's rate; well
+- the tick (:meth:`ControlLoop.tick`, the node's timer at the vehicle's rate; well
   under a millisecond of work): the watchdog, then the latest plan's command for now, row
   ``k = floor((now - plan.t) / dt)`` (``k = 0``, the solve's first command, when the solve
   ran on the latest odometry; a later row when the solver fell behind), returning the command
@@ -40,14 +40,25 @@ propagation with the odometry's speed and yaw rate, updates with fresh GNSS fixe
 the reference's local frame by :class:`~nnilqr.reference.LocalFrame`) and with the odometry's
 heading (the INS heading).
 
+Settings and references: :func:`controller_config` layers the vehicle's defaults, an
+``mpc.toml``, command-line options and the node's ROS parameters into one
+:class:`~nnilqr.control_config.ControllerConfig`; :class:`PathMPC` is the controller whose
+reference arrives at run time (a ``nav_msgs/Path``, :func:`reference_from_path`).
+
+Clock: the loop takes its times from ``clock`` or the ``now`` given; the node passes its ROS
+clock (wall time, or ``/clock`` with ``use_sim_time``), the tests their own numbers. Only the
+work times (``solve_ms``, ``tick_ms``) are measured on the wall clock.
+
 Shapes: a command ``u`` is ``[m]`` (``m = len(spec.control_names)``), a pose ``[3]``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,14 +66,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nnilqr import dynamics
+from nnilqr import control_config, dynamics
+from nnilqr.control_config import ControllerConfig
+from nnilqr.coverage import Coverage
 from nnilqr.estimate import FilterConfig, PoseFilter
-from nnilqr.mpc import MPC, Controller, MPCConfig, Observation
+from nnilqr.mpc import MPC, Controller, MPCConfig, Observation, StepRecord
 from nnilqr.reference import LocalFrame, Reference
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
-
-#: vehicles with a node: name -> vehicle module
-VEHICLES: tuple[str, ...] = ("warthog", "gem")
+from nnilqr.vehicles.definition import VehicleDef
 
 #: origin (lat, lon in deg) of the local frame in which references in metres are given, used to
 #: convert NavSatFix messages; an arbitrary default on the Texas A&M campus (the paper's site)
@@ -74,6 +85,8 @@ STALE_ODOMETRY = "stale_odometry"
 NO_FIX = "no_fix"
 NO_PLAN = "no_plan"
 STALE_PLAN = "stale_plan"
+#: status of :class:`PathMPC` before its first reference has arrived
+NO_REFERENCE = "no_reference"
 
 
 def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
@@ -86,32 +99,33 @@ def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def vehicle_spec(vehicle: str) -> VehicleSpec:
-    """The :class:`VehicleSpec` of ``vehicle`` (``"warthog"`` or ``"gem"``)."""
-    return _vehicle_module(vehicle).SPEC
-
-
-def _vehicle_module(vehicle: str) -> Any:
-    if vehicle not in VEHICLES:
-        raise ValueError(f"vehicle must be one of {VEHICLES}, got {vehicle!r}")
+def vehicle_def(vehicle: str | VehicleDef) -> VehicleDef:
+    """The definition of ``vehicle``: a built-in name or a vehicle file (``vehicles.get``)."""
     from nnilqr import vehicles
 
     return vehicles.get(vehicle)
 
 
-def default_horizon(vehicle: str) -> int:
-    """The vehicle's default MPC horizon (its module's ``DEFAULT_HORIZON``, about 2 s)."""
-    return int(_vehicle_module(vehicle).DEFAULT_HORIZON)
+def vehicle_spec(vehicle: str | VehicleDef) -> VehicleSpec:
+    """The :class:`VehicleSpec` of ``vehicle`` (a name or a vehicle file)."""
+    return vehicle_def(vehicle).spec
+
+
+def default_horizon(vehicle: str | VehicleDef) -> int:
+    """The vehicle's default MPC horizon (``VehicleDef.default_horizon``, about 2 s)."""
+    return int(vehicle_def(vehicle).default_horizon)
 
 
 def build_problem(
-    vehicle: str, model: dynamics.MLPModel, horizon_points: int, formulation: str
+    vehicle: str | VehicleDef,
+    model: dynamics.MLPModel,
+    horizon_points: int,
+    formulation: str,
+    weights: Any = None,
 ) -> tuple[Any, Any]:
     """``(problem, model_params)``: the vehicle's tracking problem on the learned ``model``
-    with a reference window of ``horizon_points`` rows (the vehicle module's
-    ``tracking_problem``)."""
-    mod = _vehicle_module(vehicle)
-    return mod.tracking_problem(model, horizon_points, formulation=formulation)
+    with a reference window of ``horizon_points`` rows (``VehicleDef.tracking_problem``)."""
+    return vehicle_def(vehicle).tracking_problem(model, horizon_points, formulation, weights)
 
 
 def load_model(vehicle: str, path: str | Path) -> dynamics.MLPModel:
@@ -144,16 +158,301 @@ def build_mpc(
     *,
     formulation: str = "frenet",
     config: MPCConfig | None = None,
+    weights: Any = None,
 ) -> MPC:
     """The MPC of ``vehicle`` on the model in ``model_path`` along ``reference``.
 
     ``config`` defaults to :class:`~nnilqr.mpc.MPCConfig` with the vehicle's horizon
-    (:func:`default_horizon`).
+    (:func:`default_horizon`), ``weights`` to the vehicle's cost weights.
     """
     model = load_model(vehicle, model_path)
     cfg = config if config is not None else MPCConfig(horizon=default_horizon(vehicle))
-    problem, params = build_problem(vehicle, model, cfg.window_points, formulation)
-    return MPC(problem, params, reference, vehicle_spec(vehicle), cfg)
+    problem, params = build_problem(vehicle, model, cfg.window_points, formulation, weights)
+    return MPC(problem, params, reference, vehicle_spec(vehicle), cfg, coverage=_coverage(model))
+
+
+def _coverage(model: dynamics.MLPModel) -> Coverage | None:
+    """The training coverage stored in the model file (None in older files)."""
+    d = model.metadata.get("coverage")
+    return None if d is None else Coverage.from_dict(d)
+
+
+def mpc_factory(
+    vehicle: str, model_path: str | Path, config: ControllerConfig
+) -> Callable[[Reference], MPC]:
+    """``make(reference) -> MPC``: the vehicle's MPC on the model in ``model_path`` with the
+    settings, weights and formulation of ``config``, along any reference. The tracking problem
+    is built once, so every MPC it makes shares one compiled solver (compiled at the first
+    step of the first of them)."""
+    model = load_model(vehicle, model_path)
+    problem, params = build_problem(
+        vehicle, model, config.mpc.window_points, config.formulation, config.weights
+    )
+    spec = vehicle_spec(vehicle)
+    coverage = _coverage(model)
+
+    def make(reference: Reference) -> MPC:
+        return MPC(problem, params, reference, spec, config.mpc, coverage=coverage)
+
+    return make
+
+
+# -- the controller's settings as ROS 2 parameters ------------------------------------------
+def parameter_defaults(config: ControllerConfig) -> dict[str, Any]:
+    """What the control node declares: every knob of ``config`` under its flat ROS 2 name
+    (:meth:`~nnilqr.control_config.ControllerConfig.ros_parameters`: ``mpc.horizon``,
+    ``weights.heading``, ``formulation``, ...), with its value in ``config`` as the default;
+    tuples as lists, and None for an optional knob that is unset (``weights.control_rate``)."""
+    names = {"formulation": None}
+    for prefix, obj in (("mpc", config.mpc), ("weights", config.weights)):
+        names.update({f"{prefix}.{f.name}": None for f in dataclasses.fields(obj)})
+    names.update(config.ros_parameters())
+    return names
+
+
+def _coerce(value: Any, default: Any) -> Any:
+    """A ROS parameter's value in the type of the knob's default: an integral float for an
+    integer knob (YAML ``30.0``), an int for a float knob, a list for a tuple."""
+    if isinstance(default, bool) or isinstance(value, bool):
+        return value
+    if isinstance(default, int) and isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(default, float) and isinstance(value, int):
+        return float(value)
+    if isinstance(value, list | tuple) and not value:
+        return None  # an empty list: the optional knob unset
+    if isinstance(value, list | tuple):
+        return tuple(float(v) if isinstance(v, int) else v for v in value)
+    return value
+
+
+def controller_config(
+    vehicle: str | VehicleDef,
+    mpc_config: str | Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    parameters: Mapping[str, Any] | None = None,
+) -> ControllerConfig:
+    """The control node's settings: the vehicle's defaults, then the file ``mpc_config``
+    (``mpc.toml``, :mod:`nnilqr.control_config`), then ``overrides`` (the node's command-line
+    options, flat names), then ``parameters`` (the ROS 2 parameters' values, from ``-p`` or a
+    ``--params-file``; None: not set).
+
+    Raises:
+        FileNotFoundError: ``mpc_config`` does not exist.
+        ValueError: an unknown name or a bad value, naming the file or parameter and the key.
+    """
+    vdef = vehicle_def(vehicle)
+    merged = {k: v for k, v in (overrides or {}).items() if v is not None}
+    base = parameter_defaults(control_config.effective(vdef, mpc_config, merged))
+    for name, value in (parameters or {}).items():
+        if value is None:
+            continue
+        if name not in base:
+            raise ValueError(
+                f"ROS parameter {name!r}: not a controller setting; known: {', '.join(base)}"
+            )
+        merged[name] = _coerce(value, base[name])
+    try:
+        return control_config.effective(vdef, mpc_config, merged)
+    except ValueError as err:
+        raise ValueError(f"{err} (with the ROS parameters {sorted(parameters or {})})") from None
+
+
+# -- a reference from a nav_msgs/Path --------------------------------------------------------
+def path_speeds(
+    x: ArrayLike, y: ArrayLike, t: ArrayLike | None = None, speed: float | None = None
+) -> NDArray[np.float64]:
+    """Reference speeds ``[M]`` (m/s) for path poses ``x, y [M]`` (m).
+
+    ``speed`` (m/s, >= 0) gives every pose that speed. Without it the poses' times ``t [M]``
+    (s, strictly increasing: a trajectory, as the poses' header stamps of a ``nav_msgs/Path``
+    from a planner that times its plan) give each pose the mean speed of the segments next to
+    it (distance over time).
+
+    Raises:
+        ValueError: no ``speed`` and no usable times (missing, not finite, or not strictly
+            increasing: a geometric path, whose poses carry no time), or a negative ``speed``.
+    """
+    xa, ya = np.asarray(x, float).ravel(), np.asarray(y, float).ravel()
+    if xa.shape != ya.shape:
+        raise ValueError(f"path: {xa.size} x but {ya.size} y")
+    if speed is not None:
+        if not (math.isfinite(speed) and speed >= 0):
+            raise ValueError(f"reference speed must be finite and >= 0 m/s, got {speed}")
+        return np.full(xa.shape, float(speed))
+    if t is None:
+        raise ValueError("path poses without times: give a reference speed")
+    ta = np.asarray(t, float).ravel()
+    if ta.shape != xa.shape:
+        raise ValueError(f"path: {xa.size} poses but {ta.size} times")
+    dt = np.diff(ta)
+    if xa.size < 2 or not (np.all(np.isfinite(ta)) and np.all(dt > 0)):
+        raise ValueError(
+            "path poses carry no strictly increasing times (a geometric path): give a "
+            "reference speed"
+        )
+    seg = np.hypot(np.diff(xa), np.diff(ya)) / dt  # [M - 1]
+    v = np.empty(xa.shape)
+    v[0], v[-1] = seg[0], seg[-1]
+    v[1:-1] = 0.5 * (seg[:-1] + seg[1:])
+    return v
+
+
+def reference_from_path(
+    x: ArrayLike, y: ArrayLike, t: ArrayLike | None = None, speed: float | None = None
+) -> Reference:
+    """A :class:`~nnilqr.reference.Reference` through path poses ``x, y [M]`` (m, the
+    reference's local frame), with speeds from :func:`path_speeds`. Consecutive repeated
+    points (a planner's duplicates) are dropped before the fit.
+
+    Raises:
+        ValueError: as :func:`path_speeds`, or a path the reference cannot be fitted to (too
+            few distinct points, zero length, non-finite values).
+    """
+    xa, ya = np.asarray(x, float).ravel(), np.asarray(y, float).ravel()
+    return _fit_path(xa, ya, path_speeds(xa, ya, t, speed))
+
+
+def _fit_path(x: NDArray, y: NDArray, v: NDArray) -> Reference:
+    keep = np.ones(x.shape, bool)
+    keep[1:] = np.hypot(np.diff(x), np.diff(y)) > 1e-6
+    return Reference.from_xy(x[keep], y[keep], v[keep])
+
+
+class PathMPC:
+    """An MPC whose reference arrives while it runs (a ``nav_msgs/Path`` topic), as a
+    :class:`~nnilqr.mpc.Controller`.
+
+    Until the first reference has arrived every step returns the safe-stop command (eased from
+    the previous one) with status :data:`NO_REFERENCE` (a safe stop, not latched). A new
+    reference is handed over with :meth:`set_reference` (a ready
+    :class:`~nnilqr.reference.Reference`) or :meth:`set_path` (poses, fitted later); either only
+    records it, so the subscriber's thread never waits for a fit or a solve. The next
+    :meth:`step` (the solver's thread) fits it, builds an MPC on it with ``make`` and steps
+    that; the previous MPC's plan, regularization and latched stop carry over (a new reference
+    does not clear a safe stop, and warm-starts the solve). A reference that cannot be fitted
+    is rejected (:attr:`error`) and the previous one kept. A path equal to the current one is
+    ignored (a planner that republishes its plan costs nothing).
+
+    Args:
+        make: ``make(reference) -> MPC`` (:func:`mpc_factory`).
+        spec: the vehicle.
+        reference: a first reference, or None to wait for one.
+    """
+
+    def __init__(
+        self,
+        make: Callable[[Reference], MPC],
+        spec: VehicleSpec,
+        reference: Reference | None = None,
+    ) -> None:
+        self.make = make
+        self.spec = spec
+        self.name = "nnilqr"
+        self._lock = threading.Lock()
+        self._pending: Callable[[], Reference] | None = None
+        self._key: tuple[bytes, ...] | None = None
+        self.mpc: MPC | None = None if reference is None else make(reference)
+        self.references = 0 if reference is None else 1
+        self.error: str | None = None
+        self.rejected = 0
+        self.u_last = np.clip(
+            np.asarray(spec.safe_command, float), spec.lower_array, spec.upper_array
+        )
+
+    @property
+    def reference(self) -> Reference | None:
+        """The reference tracked now (None before the first)."""
+        return None if self.mpc is None else self.mpc.reference
+
+    @property
+    def plan(self) -> NDArray[np.float64] | None:
+        """The current MPC's shifted plan ``[N, m]`` (``MPC.plan``); None without an MPC."""
+        return None if self.mpc is None else self.mpc.plan
+
+    def set_reference(self, reference: Reference) -> None:
+        """Track ``reference`` from the next step on."""
+        with self._lock:
+            self._key = None
+            self._pending = lambda: reference
+
+    def set_path(
+        self, x: ArrayLike, y: ArrayLike, t: ArrayLike | None = None, speed: float | None = None
+    ) -> bool:
+        """Track the path through ``x, y [M]`` (m) from the next step on, speeds from the
+        poses' times ``t [M]`` (s) or ``speed`` (m/s, :func:`path_speeds`); the fit runs in the
+        next step. Returns False (and records nothing) when the path is the one tracked or
+        pending already (times compared relative to the first pose's).
+
+        Raises:
+            ValueError: the path has no speeds (:func:`path_speeds`); nothing is recorded.
+        """
+        xa, ya = np.asarray(x, float).ravel(), np.asarray(y, float).ravel()
+        ta = None if t is None else np.asarray(t, float).ravel()
+        v = path_speeds(xa, ya, ta, speed)
+        rel = b"" if ta is None or ta.size == 0 else (ta - ta[0]).tobytes()
+        key = (xa.tobytes(), ya.tobytes(), rel, repr(speed).encode())
+        with self._lock:
+            if key == self._key:
+                return False
+            self._key = key
+            self._pending = lambda: _fit_path(xa, ya, v)
+        return True
+
+    def _adopt(self) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        try:
+            new = self.make(pending())
+        except ValueError as err:
+            self.error = str(err)
+            self.rejected += 1
+            return
+        old = self.mpc
+        if old is not None:  # warm start, regularization and a latched stop carry over
+            new.plan = old.plan.copy()
+            new.mu = old.mu
+            new.started = old.started
+            new.u_last = old.u_last.copy()
+            new.stopping = old.stopping
+            new.failures = old.failures
+            new.startup = old.startup
+        self.mpc = new
+        self.references += 1
+        self.error = None
+
+    def reset(self) -> None:
+        """Reset the current MPC (the reference stays); a pending one is kept."""
+        if self.mpc is not None:
+            self.mpc.reset()
+        self.u_last = np.clip(
+            np.asarray(self.spec.safe_command, float), self.spec.lower_array, self.spec.upper_array
+        )
+
+    def step(self, obs: Observation) -> tuple[NDArray[np.float64], StepRecord]:
+        """Adopt a pending reference, then the MPC's step; the safe command before any."""
+        self._adopt()
+        if self.mpc is not None:
+            u, rec = self.mpc.step(obs)
+            self.u_last = u
+            return u, rec
+        u = safe_stop_command(self.u_last, self.spec)
+        u, _ = sanitize_command(u, self.spec)
+        self.u_last = u
+        return u, StepRecord(
+            status=NO_REFERENCE,
+            iterations=0,
+            cost=math.nan,
+            solve_ms=0.0,
+            fallback=False,
+            safe_stop=True,
+            s=math.nan,
+            cross_track=math.nan,
+            heading_error=math.nan,
+            v_ref=math.nan,
+        )
 
 
 @dataclass(frozen=True)
@@ -166,7 +465,7 @@ class LoopConfig:
             tick reached 0.15-0.19 s while tracking, and ticks came up to 0.17 s apart, so
             0.3 s leaves a margin on both sides: no false stop, and the stop (the timeout
             plus at most one, possibly late, tick) begins within 0.5 s of the last odometry.
-            Must lie in (0, 0.5] (issue 8: "older than 0.5 s" is the most that is allowed).
+            Must lie in (0, 0.5] (the requirement: odometry older than 0.5 s must stop the vehicle).
         plan_timeout: s, a plan whose state is older than this (the solver has produced
             nothing newer: stuck, or starved of CPU) is not advanced further: safe-stop
             commands until a fresh plan arrives (not latched). Default 0.5 s, a third of a
@@ -219,6 +518,7 @@ class Plan:
         iterations: solver iterations.
         solve_ms: wall time of the solve (estimator and controller step), ms.
         seq: number of the solve since the last reset (1, 2, ...).
+        ood: the controller's OOD score of the state it solved from (NaN when it has none).
     """
 
     t: float
@@ -230,6 +530,7 @@ class Plan:
     iterations: int
     solve_ms: float
     seq: int
+    ood: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -257,6 +558,8 @@ class TickReport:
         solve_overruns: solves that took longer than a control period.
         late_ticks: ticks that came more than half a period late (more than 1.5 periods after
             the previous tick), or whose own work took longer than a period.
+        ood: OOD score of the latest plan's state against the model's training coverage
+            (NaN without one or before the first plan).
     """
 
     status: str
@@ -275,6 +578,7 @@ class TickReport:
     solves: int = 0
     solve_overruns: int = 0
     late_ticks: int = 0
+    ood: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -298,7 +602,7 @@ class ControlLoop:
         config: watchdog and estimator settings.
         clock: time source in s (default ``time.monotonic``) of the default ``now`` of
             :meth:`tick` and :meth:`solve`; the times given to ``on_*`` must be on the same
-            clock (the node uses the wall clock and the messages' header stamps).
+            clock (the node uses its ROS clock and the messages' header stamps).
     """
 
     def __init__(
@@ -459,6 +763,7 @@ class ControlLoop:
                 iterations=int(rec.iterations),
                 solve_ms=ms,
                 seq=self.solves,
+                ood=float(getattr(rec, "ood", math.nan)),
             )
             self._plan = plan
             return plan
@@ -504,6 +809,7 @@ class ControlLoop:
             solves=self.solves,
             solve_overruns=self.solve_overruns,
             late_ticks=self.late_ticks,
+            ood=math.nan if plan is None else plan.ood,
         )
 
     def tick(self, now: float | None = None) -> tuple[NDArray[np.float64], TickReport]:

@@ -1,10 +1,16 @@
-"""The ``sim`` node: the calibrated plant at the vehicle's rate, driven by a wall-clock timer.
+"""The ``sim`` node: the calibrated plant at the vehicle's rate, driven by a timer.
 
 ``python -m nnilqr.ros2.sim --vehicle V [--plant PLANT.toml] [--reference NAME|FILE | --start X
 Y HEADING] [--ros-args -p name:=value ...]``
 
-Simulated time is wall time: every period ``dt`` the timer applies the latest command to the
-plant for one step and publishes what the vehicle's sensors see, stamped with the wall clock:
+Time: by default simulated time is the node's clock (wall time; ``/clock`` from elsewhere with
+``use_sim_time:=true``): every period ``dt`` the timer applies the latest command to the plant
+for one step and publishes what the vehicle's sensors see, stamped with that clock. With
+``publish_clock:=true`` the node is the clock: it publishes ``/clock``
+(``rosgraph_msgs/Clock``, ``k dt`` after ``k`` steps) before each step's messages and stamps
+them with it, paced by the steady clock at ``real_time_factor`` (1.0; 0.5 runs simulated time
+at half speed, giving the other nodes twice the wall time per step); run the other nodes with
+``use_sim_time:=true``. Published:
 
 - ``odom_topic`` (``/odom``, ``nav_msgs/Odometry``, frame ``map``, child ``base_link``): the
   GNSS/INS solution (:class:`nnilqr.sensors.Gps`: Gauss-Markov offset, held fixes, heading and
@@ -15,13 +21,14 @@ plant for one step and publishes what the vehicle's sensors see, stamped with th
   (:data:`~nnilqr.ros2.core.DEFAULT_ORIGIN`);
 - ``truth_topic`` (``/ground_truth/odom``, ``nav_msgs/Odometry``): the true state, for
   evaluation only (what the honest metrics use);
-- GEM: ``steer_topic`` / ``steer_rate_topic`` (``std_msgs/Float64``, measured road-wheel angle
-  and rate).
+- pedals and steering: ``steer_topic`` / ``steer_rate_topic`` (``std_msgs/Float64``, measured
+  road-wheel angle and rate).
 
-Commands: Warthog ``cmd_topic`` (``/cmd_vel``, ``geometry_msgs/Twist``); GEM the three
+Commands: a vehicle that takes a twist ``cmd_topic`` (``/cmd_vel``, ``geometry_msgs/Twist``,
+or ``TwistStamped`` with ``twist_stamped:=true``); pedals and steering the three
 ``std_msgs/Float64`` topics of :mod:`nnilqr.ros2.control`. The plant's own watchdog: without a
-command for ``cmd_timeout`` s (0.5) it applies the vehicle's safe command (a real base does the
-same). Non-finite or out-of-bound commands are clipped by the plant and counted.
+command for ``cmd_timeout`` s (0.5, simulated time) it applies the vehicle's safe command (a
+real base does the same). Non-finite or out-of-bound commands are clipped by the plant and counted.
 """
 
 from __future__ import annotations
@@ -29,14 +36,13 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from nnilqr.ros2.core import DEFAULT_ORIGIN, VEHICLES, vehicle_spec, yaw_to_quaternion
+from nnilqr.ros2.core import DEFAULT_ORIGIN, vehicle_def, yaw_to_quaternion
 
 
 def parser() -> argparse.ArgumentParser:
@@ -46,9 +52,13 @@ def parser() -> argparse.ArgumentParser:
         description="nnilqr plant as a ROS 2 node: commands in, /odom, /fix, "
         "/ground_truth/odom out at the vehicle's rate (simulated time = wall time).",
     )
-    p.add_argument("--vehicle", required=True, choices=VEHICLES)
-    p.add_argument("--plant", type=Path, default=None, help="plant parameters (TOML)")
-    p.add_argument("--terrain", default="asphalt", help="Warthog terrain")
+    p.add_argument(
+        "--vehicle", required=True, help="a built-in vehicle (gem, warthog) or a PATH.toml"
+    )
+    p.add_argument(
+        "--plant", type=Path, default=None, help="plant parameters (TOML) or a model (.npz)"
+    )
+    p.add_argument("--terrain", default=None, help="ground, for plants with terrains")
     p.add_argument("--reference", default=None, help="start at this reference's start")
     p.add_argument("--start", type=float, nargs=3, default=None, metavar=("X", "Y", "HEADING"))
     p.add_argument("--seed", type=int, default=0, help="seeds plant and sensor noise")
@@ -56,16 +66,10 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def make_plant(vehicle: str, plant_toml: Path | None, terrain: str = "asphalt") -> Any:
-    """The vehicle's plant with default or TOML parameters."""
-    if vehicle == "warthog":
-        from nnilqr.vehicles.warthog import WarthogParams, WarthogPlant
-
-        params = WarthogParams.from_toml(plant_toml) if plant_toml else WarthogParams()
-        return WarthogPlant(params, terrain=terrain)
-    from nnilqr.vehicles.gem import GemParams, GemPlant
-
-    return GemPlant(GemParams.from_toml(plant_toml) if plant_toml else GemParams())
+def make_plant(vehicle: str, plant_file: Path | None, terrain: str | None = None) -> Any:
+    """The vehicle's plant with default or file parameters (``VehicleDef.plant``)."""
+    vdef = vehicle_def(vehicle)
+    return vdef.plant(plant_file, vdef.check_terrain(terrain))[0]
 
 
 def start_pose(args: argparse.Namespace) -> tuple[float, float, float]:
@@ -81,14 +85,30 @@ def start_pose(args: argparse.Namespace) -> tuple[float, float, float]:
     return 0.0, 0.0, 0.0
 
 
+def check_time_source(publish_clock: bool, real_time_factor: float, use_sim_time: bool) -> None:
+    """Check the sim node's time parameters together (ValueError naming the parameter): a
+    ``real_time_factor`` other than 1 needs ``publish_clock`` (simulated time then runs at
+    that factor of wall time), and a node that publishes ``/clock`` cannot also follow it."""
+    if not (math.isfinite(real_time_factor) and real_time_factor > 0):
+        raise ValueError(f"parameter real_time_factor must be positive, got {real_time_factor}")
+    if real_time_factor != 1.0 and not publish_clock:
+        raise ValueError("parameter real_time_factor other than 1 needs publish_clock:=true")
+    if publish_clock and use_sim_time:
+        raise ValueError("publish_clock:=true: this node is the clock; leave use_sim_time false")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the node until interrupted. Returns the exit code."""
     import rclpy
-    from geometry_msgs.msg import Twist
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import Twist, TwistStamped
     from nav_msgs.msg import Odometry
+    from rclpy.clock import Clock as SteadyClock
+    from rclpy.clock import ClockType
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import NavSatFix, NavSatStatus
     from std_msgs.msg import Float64
 
@@ -103,7 +123,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     node = Node("nnilqr_sim")
     try:
         qos = declare_qos(node)
-        spec = vehicle_spec(args.vehicle)
+        vdef = vehicle_def(args.vehicle)
+        spec = vdef.spec
         plant = make_plant(args.vehicle, args.plant, args.terrain)
         names = tuple(plant.state_names)
         ix = {n: i for i, n in enumerate(names)}
@@ -132,7 +153,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         fix_pub = node.create_publisher(NavSatFix, param(node, "fix_topic", "/fix"), qos)
         safe = np.asarray(spec.safe_command, float)
         cmd = {"u": safe.copy(), "t": -math.inf}
-        clock = time.monotonic
+        publish_clock = bool(param(node, "publish_clock", False))
+        factor = float(param(node, "real_time_factor", 1.0))
+        twist_stamped = bool(param(node, "twist_stamped", False))
+        check_time_source(publish_clock, factor, bool(node.get_parameter("use_sim_time").value))
+        sim = {"k": 0, "t_fix": -math.inf, "clipped": 0}
+        step_ns = round(spec.dt * 1e9)
+        ros_clock = node.get_clock()
+        clock_pub = node.create_publisher(Clock, "/clock", 10) if publish_clock else None
+
+        def clock() -> float:
+            """Now, s: the simulated time when this node is the clock, else the node's."""
+            if publish_clock:
+                return sim["k"] * spec.dt
+            return ros_clock.now().nanoseconds * 1e-9
+
+        def now_msg() -> Any:
+            if publish_clock:
+                ns = sim["k"] * step_ns
+                return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+            return ros_clock.now().to_msg()
 
         def set_cmd(i: int | None, val: Any) -> None:
             if i is None:
@@ -142,7 +182,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 cmd["u"][i] = float(val)
             cmd["t"] = clock()
 
-        if args.vehicle == "warthog":
+        if vdef.command_interface == "twist" and twist_stamped:
+            node.create_subscription(
+                TwistStamped,
+                param(node, "cmd_topic", "/cmd_vel"),
+                lambda m: set_cmd(None, (m.twist.linear.x, m.twist.angular.z)),
+                qos,
+            )
+            steer_pubs = None
+        elif vdef.command_interface == "twist":
             node.create_subscription(
                 Twist,
                 param(node, "cmd_topic", "/cmd_vel"),
@@ -182,8 +230,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             msg.twist.twist.linear.x, msg.twist.twist.angular.z = float(v), float(w)
             return msg
 
-        sim = {"k": 0, "t_fix": -math.inf, "clipped": 0}
-
         def noisy(name: str) -> float:
             return float(state[ix[name]]) + sigma.get(name, 0.0) * float(rng.standard_normal())
 
@@ -214,7 +260,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         def on_tick() -> None:
             nonlocal state
-            stamp = node.get_clock().now().to_msg()
+            stamp = now_msg()
+            if clock_pub is not None:
+                clock_pub.publish(Clock(clock=stamp))
             publish(stamp)
             u = cmd["u"] if clock() - cmd["t"] <= cmd_timeout else safe
             state = np.asarray(plant.step(u), float)
@@ -223,10 +271,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 node.get_logger().error("plant state turned non-finite; stopping")
                 raise SystemExit(1)
 
-        node.create_timer(spec.dt, on_tick)
+        # with publish_clock the simulation is the clock: paced by the steady clock (scaled);
+        # otherwise its timer runs on the node's clock (wall time, or /clock with use_sim_time)
+        pace = SteadyClock(clock_type=ClockType.STEADY_TIME) if publish_clock else None
+        node.create_timer(spec.dt / factor, on_tick, clock=pace)
         node.get_logger().info(
-            f"ready: {args.vehicle} plant at {1 / spec.dt:.0f} Hz from "
+            f"ready: {vdef.name} plant at {1 / spec.dt:.0f} Hz from "
             f"({x0:.2f}, {y0:.2f}, {h0:.3f})"
+            + (f", publishing /clock at {factor:g} x real time" if publish_clock else "")
         )
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -171,14 +171,14 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
 
     Returns:
         ``(model_step, model_params)`` with ``model_step(xm [n], u [m], model_params) ->
-        xm_next [n]`` a pure function and ``model_params = (weights, normalizer)`` (the
-        weights travel in the solver's params, so a retrained model of the same shape does
-        not recompile).
+        xm_next [n]`` a pure function (a :class:`~nnilqr.dynamics.MLPStep`) and
+        ``model_params = (weights, normalizer)`` (the weights travel in the solver's params,
+        so a retrained model of the same shape does not recompile).
 
     Raises:
         ValueError: the model's states or commands are not the vehicle's.
     """
-    from nnilqr.dynamics import mlp_step
+    from nnilqr.dynamics import MLPStep
 
     if tuple(model.state_names) != spec.state_names or tuple(model.control_names) != (
         spec.control_names
@@ -188,10 +188,4 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
             f"{tuple(model.control_names)}; the vehicle needs {spec.state_names} x "
             f"{spec.control_names}"
         )
-    activation = model.activation
-
-    def model_step(xm: Any, u: Any, model_params: Any) -> Any:
-        weights, normalizer = model_params
-        return mlp_step(weights, normalizer, xm, u, activation)
-
-    return model_step, (model.weights, model.normalizer)
+    return MLPStep(model.activation), (model.weights, model.normalizer)

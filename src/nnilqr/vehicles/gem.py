@@ -62,10 +62,13 @@ from scipy.optimize import least_squares
 from vehiclemodels.init_std import init_std
 from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
 from vehiclemodels.utils.steering_constraints import steering_constraints
+from vehiclemodels.utils.tire_model import formula_lateral
 from vehiclemodels.vehicle_dynamics_std import vehicle_dynamics_std
 
-from nnilqr.vehicles.base import VehicleSpec, learned_model_step, sanitize_command
-from nnilqr.vehicles.tracking import TrackingProblem, TrackingWeights, gem_problem
+from nnilqr.vehicles.base import Plant, VehicleSpec, sanitize_command
+from nnilqr.vehicles.calibration import CalibrationReport, replay_windows
+from nnilqr.vehicles.definition import CalibrationResult, VehicleDef
+from nnilqr.vehicles.tracking import ModelStep, TrackingProblem, TrackingWeights, bicycle_problem
 
 _DEG = math.pi / 180.0
 
@@ -84,8 +87,6 @@ SPEC = VehicleSpec(
 """GEM specification: 30 Hz; a safe stop releases the pedal and zeroes the steering rate at
 once (10 per second) and ramps the brake in at 2 per second (full brake in 0.5 s)."""
 
-#: plant states the learned model reads (its x = (v, φ̇))
-MODEL_STATE_NAMES: tuple[str, ...] = ("v", "steer_rate")
 #: MPC horizon, steps (2 s at 30 Hz)
 DEFAULT_HORIZON = 60
 #: channels of a simulated log (``collect.record_to_log``): log channel <- plant state
@@ -125,6 +126,14 @@ _IDX = {n: i for i, n in enumerate(STATE_NAMES)}
 #: angle's rate is the actuator's, integrated explicitly and clipped at the limit)
 _IMPLICIT = (3, 5, 6, 7, 8)
 _IMPLICIT_LIST = list(_IMPLICIT)
+#: m/s, below this speed the library blends to its kinematic model (its ``v_min``); the
+#: backward-sliding model of ``GemPlant._sliding_rhs`` applies above it
+_V_KINEMATIC = 0.1
+#: m/s, contact-patch speed below which a sliding tyre's friction is linear in its speed
+_V_SLIDE = 0.05
+#: s, time constant with which the ground stops a wheel that the body drags backwards (the
+#: library's own wheel-speed relaxation constant at low speed)
+_WHEEL_STOP_TAU = 0.02
 _EYE = np.eye(len(_IMPLICIT))
 
 #: Where the defaults come from. "estimate" = engineering estimate, not a measured value.
@@ -138,7 +147,7 @@ CALIBRATION = (
     "naive first-order lag fitted on the first 70 % gets 0.65 m/s there (a memoryless "
     "lookup table of mean acceleration over pedal x brake x speed bins gets 0.49). The fit ran "
     "with low_speed=1 m/s and 4 low-speed sub-steps; the figures above are recomputed with the "
-    "final integrator settings. The issue's 0.4 m/s target is not met (unmodelled grade and "
+    "final integrator settings. The 0.4 m/s target is not met (unmodelled grade and "
     "speed-signal noise, std 0.1 m/s, are the suspects)."
 )
 
@@ -434,7 +443,29 @@ class GemPlant:
         self._brake = 0.0
         self._rate = 0.0
         self._accel = 0.0
+        self._built = params
         self.reset()
+
+    def set_scales(self, mass: float = 1.0, friction: float = 1.0) -> None:
+        """Scale the mass (a payload; the yaw inertia with it) and the tyres' peak friction
+        (``tire_p_dx1``, ``tire_p_dy1``) relative to the parameters the plant was built with,
+        mid-run (the state is kept); ``set_scales()`` restores them (``nnilqr.faults``).
+
+        Raises:
+            ValueError: a scale that is not finite and > 0.
+        """
+        for name, val in (("mass", mass), ("friction", friction)):
+            if not (math.isfinite(val) and val > 0):
+                raise ValueError(f"GemPlant.set_scales: {name} must be finite and > 0, got {val}")
+        b = self._built
+        self.params = dataclasses.replace(
+            b,
+            mass=b.mass * mass,
+            yaw_inertia=b.yaw_inertia * mass,
+            tire_p_dx1=b.tire_p_dx1 * friction,
+            tire_p_dy1=b.tire_p_dy1 * friction,
+        )
+        self._cr = commonroad_parameters(self.params)
 
     # ------------------------------------------------------------------ state in and out
     def reset(
@@ -532,10 +563,100 @@ class GemPlant:
             eps = 1e-6 * max(1.0, abs(x[i]))
             xp = list(x)
             xp[i] += eps
-            fp = vehicle_dynamics_std(xp, u, self._cr)
+            fp = self._rhs(xp, u)
             for r in range(9):
                 jac[r, j] = (fp[r] - f0[r]) / eps
         return jac
+
+    def _rhs(self, x: list[float], u: list[float]) -> list[float]:
+        """Right-hand side ``[9]`` of the std state ``x [9]`` under ``u = (steering velocity,
+        acceleration) [2]``: commonroad's std model, or :meth:`_sliding_rhs` while a wheel
+        travels backwards along its own axis (a spinning car) faster than the library's
+        kinematic speed.
+
+        The library's tyre slips assume forward travel of each wheel: its longitudinal slip
+        divides by ``max(0, u_w)`` (``u_w`` the wheel's speed along its axis) and its slip
+        angles are ``atan`` of a ratio, so once a spinning car's wheel moves backwards, its
+        locked-wheel force pushes the car along that motion: the car gains energy (speed rose
+        from 2.4 to 18 m/s at peak friction 0.3, full brake, no throttle).
+        """
+        if x[3] > _V_KINEMATIC:
+            v, steer, yaw_rate, beta = x[3], x[2], x[5], x[6]
+            u_rear = v * math.cos(beta)
+            u_front = u_rear * math.cos(steer) + (
+                v * math.sin(beta) + self._cr.a * yaw_rate
+            ) * math.sin(steer)
+            if min(u_rear, u_front) < 0.0:
+                return self._sliding_rhs(x, u)
+        return vehicle_dynamics_std(x, u, self._cr)
+
+    def _sliding_rhs(self, x: list[float], u: list[float]) -> list[float]:
+        """Right-hand side ``[9]`` of a spinning body, a wheel sliding backwards (states and
+        inputs as :meth:`_rhs`). The wheels cannot turn backwards (the library and this plant
+        keep wheel spin >= 0), so they are held at rest and each axle's tyre slides: Coulomb
+        friction opposite its contact-patch velocity, of the full-slide force of the library's
+        own lateral Pacejka curve at the axle's load (continuous with its lateral force at
+        +-90 deg), made linear below ``_V_SLIDE`` m/s of patch speed. Every tyre force opposes
+        its patch's velocity, so the body's kinetic energy (translation and yaw) can only
+        decrease."""
+        p = self._cr
+        g = 9.81
+        lf, lr, m = p.a, p.b, p.m
+        v, yaw, yaw_rate, beta = x[3], x[4], x[5], x[6]
+        vx, vy = v * math.cos(beta), v * math.sin(beta)
+        fx = fy = mz = 0.0
+        for load, arm in (
+            (m * (-u[1] * p.h_s + g * lr) / (lf + lr), lf),
+            (m * (u[1] * p.h_s + g * lf) / (lf + lr), -lr),
+        ):
+            cy = vy + arm * yaw_rate  # contact patch velocity (vx, cy), body frame
+            slide = abs(formula_lateral(0.5 * math.pi, 0.0, max(load, 0.0), p.tire)[0])
+            k = slide / max(math.hypot(vx, cy), _V_SLIDE)
+            fx -= k * vx
+            fy -= k * cy
+            mz -= arm * k * cy
+        ax, ay = fx / m, fy / m  # body-frame acceleration less the rotation terms
+        return [
+            v * math.cos(beta + yaw),
+            v * math.sin(beta + yaw),
+            steering_constraints(x[2], u[0], p.steering),
+            (vx * ax + vy * ay) / v,
+            yaw_rate,
+            mz / p.I_z,
+            (vx * ay - vy * ax) / (v * v) - yaw_rate,
+            -x[7] / _WHEEL_STOP_TAU,
+            -x[8] / _WHEEL_STOP_TAU,
+        ]
+
+    def _kinetic_energy(self) -> float:
+        """J, kinetic energy of the body (translation and yaw) and the two wheels."""
+        x, p = self._x, self._cr
+        return 0.5 * (p.m * x[3] ** 2 + p.I_z * x[5] ** 2 + p.I_y_w * (x[7] ** 2 + x[8] ** 2))
+
+    def _passive_step(self, u: list[float], h: float, passive: bool, depth: int = 0) -> None:
+        """:meth:`_rosenbrock_euler` over ``h``; when ``passive`` (no motor force pushes: only
+        brakes, resistances and tyres act) a step that raised the kinetic energy is an
+        integration error (a linearly-implicit step across the tyre curves' kinks at +-90 deg
+        of slip): it is redone as two half steps, down to 1/8, and what energy remains gained
+        is removed by scaling the velocities (speed, yaw rate, wheel spins)."""
+        if not passive:
+            self._rosenbrock_euler(u, h)
+            return
+        x = self._x
+        e0 = self._kinetic_energy()
+        saved = list(x)
+        self._rosenbrock_euler(u, h)
+        if self._kinetic_energy() <= e0:
+            return
+        if depth < 3:
+            x[:] = saved
+            self._passive_step(u, 0.5 * h, passive, depth + 1)
+            self._passive_step(u, 0.5 * h, passive, depth + 1)
+        e1 = self._kinetic_energy()
+        if e1 > e0:
+            scale = math.sqrt(e0 / e1)
+            for i in (3, 5, 7, 8):
+                x[i] *= scale
 
     def _rosenbrock_euler(self, u: list[float], h: float) -> None:
         """One linearly-implicit Euler step of commonroad's std model with input ``u`` held:
@@ -544,7 +665,7 @@ class GemPlant:
         # steering angle first, with the library's limit-constrained rate: the tyres of this
         # step see the end-of-step angle (as implicit Euler does)
         x[2] += h * steering_constraints(x[2], u[0], self._cr.steering)
-        f0 = vehicle_dynamics_std(list(x), u, self._cr)
+        f0 = self._rhs(list(x), u)
         jac = self._jacobian(u, f0)
         f0a = np.asarray(f0)
         w = _EYE - h * jac[_IMPLICIT_LIST, :]
@@ -583,7 +704,7 @@ class GemPlant:
                 force = self._drive - resist - 0.5 * q.air_density * q.drag_area * v * v
             else:  # at rest: brake and rolling resistance hold up to their force, never push back
                 force = max(0.0, self._drive - resist)
-            self._rosenbrock_euler([self._rate, force / q.mass], h)
+            self._passive_step([self._rate, force / q.mass], h, self._drive <= 0.0)
             if x[3] <= 0.0:  # came to rest within the sub-step: stop, do not reverse
                 x[3] = 0.0
                 x[5] = 0.0
@@ -627,33 +748,6 @@ _BOUNDS: dict[str, tuple[float, float]] = {
 }
 
 
-@dataclass(frozen=True)
-class CalibrationReport:
-    """What :func:`calibrate` did.
-
-    Attributes:
-        free: the fitted GemParams field names.
-        initial: their starting values, same order.
-        fitted: their fitted values, same order.
-        rmse_initial: speed replay RMSE (m/s) of the start point on the fitting windows.
-        rmse_fitted: same for the fitted parameters.
-        n_windows: number of replay windows used.
-        nfev: function evaluations of the optimizer.
-        success: the optimizer's success flag.
-        message: the optimizer's message.
-    """
-
-    free: tuple[str, ...]
-    initial: tuple[float, ...]
-    fitted: tuple[float, ...]
-    rmse_initial: float
-    rmse_fitted: float
-    n_windows: int
-    nfev: int
-    success: bool
-    message: str
-
-
 def _check_log(
     commands: ArrayLike, speed: ArrayLike, segment: ArrayLike | None, steer: ArrayLike | None
 ) -> tuple[NDArray, NDArray, NDArray, NDArray | None]:
@@ -675,22 +769,6 @@ def _check_log(
             rows = np.flatnonzero(~np.isfinite(arr).reshape(t, -1).all(axis=1))
             raise ValueError(f"{name} has {rows.size} non-finite row(s), first at row {rows[0]}")
     return cmd, v, seg, st
-
-
-def replay_windows(segment: ArrayLike, dt: float, window_s: float = 10.0) -> list[tuple[int, int]]:
-    """Non-overlapping windows ``(start, stop)`` of ``window_s`` seconds that never cross a change
-    of ``segment [T]`` (a partial window at a segment's end is dropped)."""
-    seg = np.asarray(segment)
-    n = round(window_s / dt)
-    if n < 2:
-        raise ValueError(f"window_s={window_s} is shorter than two samples at dt={dt}")
-    out = []
-    edges = np.flatnonzero(np.diff(seg) != 0) + 1
-    starts = np.concatenate([[0], edges])
-    stops = np.concatenate([edges, [seg.size]])
-    for a, b in zip(starts, stops, strict=True):
-        out.extend((s, s + n) for s in range(int(a), int(b) - n + 1, n))
-    return out
 
 
 def replay(
@@ -787,7 +865,7 @@ def calibrate(
     x0: GemParams | None = None,
     window_s: float = 10.0,
     windows: Sequence[tuple[int, int]] | None = None,
-    max_nfev: int = 60,
+    max_evaluations: int = 60,
     diff_step: float = 0.02,
 ) -> tuple[GemParams, CalibrationReport]:
     """Fit the plant's free parameters to a logged drive by open-loop replay.
@@ -802,7 +880,7 @@ def calibrate(
         free: GemParams field names or group names of :data:`FREE_GROUPS`.
         x0: start point and the values of everything not fitted (default: ``GemParams()``).
         windows: explicit ``(start, stop)`` windows (e.g. a training split) instead of all.
-        max_nfev: evaluation budget of the optimizer.
+        max_evaluations: evaluation budget of the optimizer.
         diff_step: relative finite-difference step of the optimizer's Jacobian; large enough
             (2 %) to step over the replay's small non-smooth kinks (clamps at rest, dead bands).
 
@@ -838,7 +916,7 @@ def calibrate(
         bounds=(lo / scale, hi / scale),
         x_scale=1.0,
         diff_step=diff_step,
-        max_nfev=max_nfev,
+        max_nfev=max_evaluations,
         xtol=1e-6,
         ftol=1e-6,
     )
@@ -847,10 +925,11 @@ def calibrate(
         free=names,
         initial=tuple(float(a) for a in start),
         fitted=tuple(float(getattr(fitted, n)) for n in names),
-        rmse_initial=float(np.sqrt(np.mean(r0 * r0))),
-        rmse_fitted=float(np.sqrt(np.mean(sol.fun * sol.fun))),
-        n_windows=len(ws),
-        nfev=int(sol.nfev),
+        channels=RMSE_CHANNELS,
+        rmse_initial=(float(np.sqrt(np.mean(r0 * r0))),),
+        rmse_fitted=(float(np.sqrt(np.mean(sol.fun * sol.fun))),),
+        windows=len(ws),
+        evaluations=int(sol.nfev),
         success=bool(sol.success),
         message=str(sol.message),
     )
@@ -959,39 +1038,228 @@ def joystick_command(
     return np.array([throttle, brake, float(np.clip(rate, lo, hi))])
 
 
-def tracking_problem(
-    model: Any,
+RMSE_CHANNELS: tuple[str, ...] = ("v m/s",)
+"""The channels a calibration compares, with units."""
+
+DEFAULT_FREE: tuple[str, ...] = ("drive gains", "deadband", "coast", "lag", "brake", "rolling")
+"""What :func:`calibrate` fits by default (groups of :data:`FREE_GROUPS`)."""
+
+
+# ---------------------------------------------------------------------------- nominal model
+_P0 = GemParams()
+_G = 9.81
+
+
+def _softplus_hinge(x: Any, width: float) -> Any:
+    """``max(x, 0)`` smoothed over ``width``: ``width * softplus(x / width)`` (so a pedal below
+    its dead band still has a small, nonzero derivative for iLQR to follow)."""
+    import jax
+
+    return width * jax.nn.softplus(x / width)
+
+
+@dataclass(frozen=True)
+class GemNominal:
+    """Nominal GEM model of the learned state ``(v, steer_rate)`` (the ``ilqr-nominal``
+    ablation, no learning).
+
+    ``model_step(xm [2], u [3], None) -> xm_next [2]`` (:func:`nominal_model_step`)::
+
+        a        = a_drive(throttle, v) - a_brake(brake) - resist_accel tanh(v / 0.2) - drag v^2
+        v'       = max(v + a dt, 0)                                   # no reversing
+        rate'    = rate + (1 - exp(-dt / steer_tau)) (steer_rate_cmd - rate)
+
+    with ``a_drive = min(drive_accel h(throttle - pedal_zero) / (1 - pedal_zero), power_accel /
+    max(v, 0.5))`` and ``a_brake = brake_accel h(brake - brake_zero) / (1 - brake_zero)``, ``h``
+    the hinge ``max(x, 0)`` smoothed over ``deadband_width`` (:func:`_softplus_hinge`).
+
+    Lags per channel: steering rate, first order with ``steer_tau`` (exact discretisation);
+    throttle and brake, quasi-static (lag 0): the learned model's state ``(v, steer_rate)``
+    has no place for a lagged force (the tracking problems carry only that state), so the
+    plant's drivetrain lag (0.29 s) and brake lag (0.10 s) are not modelled -- like the
+    learned MLP, which sees the same state. The numbers are the plant's own
+    (:class:`GemParams` defaults: the TAMU calibration and the published motor power): the
+    ablation asks what LEARNING buys over a physics model with the right parameters, not over a
+    wrong one. Tyres, slip, the governor and coasting regeneration are left out.
+
+    Attributes:
+        steer_tau: s, steering actuator lag (GemParams.steer_tau = 0.1, an estimate).
+        drive_accel: m/s^2 at full pedal: drive_force_max / mass = 2851 / 900.
+        power_accel: m^2/s^3, motor power / mass = 6500 / 900 (accel <= power_accel / v).
+        pedal_zero: end of the pedal dead band (GemParams.pedal_zero).
+        brake_accel: m/s^2 at full brake: brake_force_max / mass = 3690 / 900.
+        brake_zero: end of the brake dead band (GemParams.brake_zero).
+        resist_accel: m/s^2, rolling resistance c_rr g = 0.0111 * 9.81.
+        drag: 1/m, 0.5 rho C_d A / mass = 0.5 * 1.2 * 1.9 / 900.
+        deadband_width: smoothing width of the dead-band hinges, in pedal travel. Default 0.1:
+            wide enough that iLQR, starting from released pedals, sees the throttle's effect
+            through the dead band (measured: with 0.02 the derivative there is ~1e-6 m/s^2 per
+            unit of pedal, the MPC never pressed the pedal and the car sat at the start until
+            the time limit). Its price: at the dead band's edge the model predicts 0.3 m/s^2
+            the plant does not give.
+    """
+
+    steer_tau: float = _P0.steer_tau
+    drive_accel: float = _P0.drive_force_max / _P0.mass
+    power_accel: float = _P0.drive_power_max / _P0.mass
+    pedal_zero: float = _P0.pedal_zero
+    brake_accel: float = _P0.brake_force_max / _P0.mass
+    brake_zero: float = _P0.brake_zero
+    resist_accel: float = _P0.rolling_resistance * _G
+    drag: float = 0.5 * _P0.air_density * _P0.drag_area / _P0.mass
+    deadband_width: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("steer_tau", "drive_accel", "power_accel", "brake_accel", "deadband_width"):
+            _check_number(self, name, strict=True)
+        for name in ("resist_accel", "drag"):
+            _check_number(self, name, strict=False)
+        for name in ("pedal_zero", "brake_zero"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and 0.0 <= v < 1.0):
+                raise ValueError(f"GemNominal.{name} must lie in [0, 1), got {v!r}")
+
+
+def _check_number(obj: Any, name: str, strict: bool) -> None:
+    v = getattr(obj, name)
+    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if not ok or (v <= 0 if strict else v < 0):
+        rel = "> 0" if strict else ">= 0"
+        raise ValueError(f"{type(obj).__name__}.{name} must be finite and {rel}, got {v!r}")
+
+
+def nominal_model_step(nominal: GemNominal | None = None) -> ModelStep:
+    """The nominal model as a tracking problem's ``model_step(xm [2], u [3], None) -> [2]``
+    (a pure JAX function; see :class:`GemNominal`)."""
+    import jax.numpy as jnp
+
+    g = GemNominal() if nominal is None else nominal
+    if not isinstance(g, GemNominal):
+        raise ValueError(f"gem nominal model: need a GemNominal, got {g!r}")
+    dt = SPEC.dt
+    keep_s = math.exp(-dt / g.steer_tau)
+
+    def step(xm: Any, u: Any, model_params: Any) -> Any:
+        v, rate = xm[0], xm[1]
+        w = g.deadband_width
+        drive = g.drive_accel * _softplus_hinge(u[0] - g.pedal_zero, w) / (1 - g.pedal_zero)
+        drive = jnp.minimum(drive, g.power_accel / jnp.maximum(v, 0.5))
+        brake = g.brake_accel * _softplus_hinge(u[1] - g.brake_zero, w) / (1 - g.brake_zero)
+        a = drive - brake - g.resist_accel * jnp.tanh(v / 0.2) - g.drag * v * v
+        v_next = jnp.maximum(v + a * dt, 0.0)
+        rate_next = keep_s * rate + (1.0 - keep_s) * u[2]
+        return jnp.stack([v_next, rate_next])
+
+    return step
+
+
+# ---------------------------------------------------------------------------- definition
+DEFAULT_WEIGHTS = TrackingWeights(control=(0.01, 0.01, 0.1))
+"""Cost weights: ``B`` = 0.01 on pedal and brake, 0.1 (s/rad)^2 on the steering-rate command."""
+
+
+def _problem(
+    model_step: ModelStep,
     horizon_points: int,
     formulation: str = "frenet",
     weights: TrackingWeights | None = None,
-    params: GemParams | None = None,
-) -> tuple[TrackingProblem, Any]:
-    """The GEM tracking problem on a learned model (see ``vehicles/tracking.py``).
+) -> TrackingProblem:
+    return bicycle_problem(
+        model_step,
+        vehicle=SPEC.name,
+        control_names=SPEC.control_names,
+        bounds=(SPEC.lower, SPEC.upper),
+        weights=DEFAULT_WEIGHTS if weights is None else weights,
+        wheelbase=_P0.wheelbase,
+        max_steer=_P0.max_steer,
+        dt=SPEC.dt,
+        horizon_points=horizon_points,
+        formulation=formulation,
+    )
+
+
+def make_plant(file: Path | None = None, terrain: str | None = None) -> tuple[Plant, dict]:
+    """The plant with default parameters or those of a TOML ``file`` (from calibrate); the GEM
+    has no terrain option. Returns ``(plant, parameters as a dict)``."""
+    params = GemParams.from_toml(file) if file is not None else GemParams()
+    return GemPlant(params), dataclasses.asdict(params)
+
+
+def _joystick(plant: Plant) -> Any:
+    """The joystick bound to the plant's own parameters (pedal idle, steering limit)."""
+    params = getattr(plant, "params", None)
+    return lambda stick, state: joystick_command(stick, state, params=params)
+
+
+def calibrate_log(
+    log: Any,
+    fit: NDArray[np.bool_],
+    held: NDArray[np.bool_],
+    segment: NDArray[np.int64],
+    *,
+    terrain: str | None,
+    free: tuple[str, ...] | None,
+    start: Path | None,
+    window_s: float,
+    budget: int,
+    progress: Any = None,
+) -> CalibrationResult:
+    """The vehicle's calibration (``VehicleDef.calibration``): fit on the ``fit`` rows of a
+    uniform log (v, throttle, brake, steer_rate_cmd, and steer when logged), compare the
+    plant, the start parameters and a first-order lag on the ``held`` rows (speed RMSE).
 
     Args:
-        model: the learned :class:`nnilqr.dynamics.MLPModel` with state (v, steer_rate) and
-            commands (throttle, brake, steer_rate_cmd).
-        horizon_points: rows of the reference window (``MPCConfig.window_points``).
-        formulation: ``"frenet"`` (default) or ``"paper"``.
-        weights: cost weights; default ``tracking.GEM_WEIGHTS``.
-        params: the car's geometry (wheelbase, steering limit); default :class:`GemParams`.
-
-    Returns:
-        ``(problem, model_params)`` for :class:`nnilqr.mpc.MPC`.
-
-    Raises:
-        ValueError: the model's states or commands are not the GEM's.
+        log: a uniform :class:`nnilqr.logs.Log` at 30 Hz.
+        fit, held: row masks ``[T]`` of whole replay windows.
+        segment: ``[T]`` ids of the runs no window crosses.
+        terrain: must be None (the GEM plant has none).
+        free: parameters or groups to fit (None: :data:`DEFAULT_FREE`).
+        start: a TOML of starting parameters (None: the defaults).
+        window_s: replay window, s.
+        budget: objective evaluations.
+        progress: unused (scipy's least_squares reports no evaluations).
     """
-    p = GemParams() if params is None else params
-    step, model_params = learned_model_step(model, SPEC)
-    problem = gem_problem(
-        step,
-        p.wheelbase,
-        SPEC.dt,
-        horizon_points,
-        formulation=formulation,
-        weights=weights,
-        bounds=(SPEC.lower, SPEC.upper),
-        max_steer=p.max_steer,
+    del progress
+    cmd = np.column_stack([log[c] for c in SPEC.control_names])
+    v = log["v"]
+    steer = log["steer"] if "steer" in log else None
+    x0 = GemParams.from_toml(start) if start else GemParams()
+    st_fit = None if steer is None else steer[fit]
+    st_held = None if steer is None else steer[held]
+    params, rep = calibrate(
+        cmd[fit], v[fit], segment[fit], SPEC.dt, steer=st_fit, free=free or DEFAULT_FREE,
+        x0=x0, window_s=window_s, max_evaluations=budget,
+    )  # fmt: skip
+    lag = fit_first_order_lag(cmd[fit], v[fit], segment[fit], SPEC.dt)
+    h = (cmd[held], v[held], segment[held], SPEC.dt)
+    rows = (
+        ("plant, calibrated", (replay_rmse(params, *h, steer=st_held, window_s=window_s),)),
+        ("plant, start parameters", (replay_rmse(x0, *h, steer=st_held, window_s=window_s),)),
+        ("first-order lag", (lag_replay_rmse(lag, *h, window_s=window_s),)),
     )
-    return problem, model_params
+    return CalibrationResult(params, rep, ("v RMSE m/s",), rows, params.to_toml)
+
+
+DEFINITION = VehicleDef(
+    spec=SPEC,
+    kinematics="kinematic-bicycle",
+    command_interface="pedals-steer-rate",
+    description="Polaris GEM e6 car (commonroad drift model + drivetrain), 30 Hz, "
+    "x = (v, steer_rate)",
+    problem=_problem,
+    nominal_model=nominal_model_step,
+    make_plant=make_plant,
+    joystick=_joystick,
+    log_channels=LOG_CHANNELS,
+    default_horizon=DEFAULT_HORIZON,
+    default_weights=DEFAULT_WEIGHTS,
+    top_speed=_P0.top_speed,
+    geometry={
+        "wheelbase": _P0.wheelbase,
+        "max_steer": _P0.max_steer,
+        "cog_to_front": _P0.cog_to_front,
+    },
+    calibration=calibrate_log,
+    calibration_channels=("v", *SPEC.control_names, "steer"),
+)
+"""The GEM as the rest of nnilqr sees it."""

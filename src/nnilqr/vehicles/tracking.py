@@ -1,7 +1,7 @@
 r"""Error-state tracking problems for iLQR, built on a learned model of the velocity states.
 
 A tracking problem turns "follow this reference path at this speed" into the solver's contract
-(DESIGN.md, "Contracts"): ``dynamics(x, u, t, params) -> x_next``, ``cost(x, u, t, params) ->
+(docs/design.md, "Contracts"): ``dynamics(x, u, t, params) -> x_next``, ``cost(x, u, t, params) ->
 scalar`` and ``terminal_cost(x, params) -> scalar``, pure JAX float64 functions of arrays. It is
 generic over the learned model: it only calls
 
@@ -28,6 +28,9 @@ State vectors (``psi``, the solver's ``x``)
 - GEM ``"frenet"``, n = 10: the same, then ``s``
 - Warthog ``"paper"``, n = 8: ``(d_e, theta_e, v_e, d_e_dot, theta_e_dot, v_e_dot, v, w)``
 - Warthog ``"frenet"``, n = 9: the same, then ``s``
+- single track (:func:`single_track_problem`) ``"paper"``, n = 9: ``(d_e, theta_e, v_e,
+  d_e_dot, theta_e_dot, v_e_dot, v, vy, w)``; ``"frenet"``, n = 10: then ``s``. Its lateral
+  velocity ``vy`` adds to the lever term: ``b yaw`` below reads ``vy + b yaw``.
 
 ``s`` is the arc length of the vehicle's projection on the path, in the same (unwrapped,
 increasing) coordinate as the reference window's ``s`` column. With a control-rate penalty
@@ -66,7 +69,7 @@ formulation reads nothing from the window)::
     theta_e_dot_{t+1} = yaw(x_{t+1})                 # the vehicle's yaw rate ONLY
 
 so on a curve ``theta_e`` drifts by ``kappa v dt`` per step even when the vehicle follows the
-path exactly (the known weakness DESIGN.md asks to fix, kept here as a selectable baseline).
+path exactly (the known weakness docs/design.md asks to fix, kept here as a selectable baseline).
 
 ``"frenet"`` (default): exact Frenet-frame kinematics along the curved reference, with the
 reference curvature ``kappa(s)`` and speed ``v_ref(s)`` read from the window by linear
@@ -98,10 +101,10 @@ The paper is Nagariya & Saripalli, "An Iterative LQR Controller for Off-Road and
 Vehicles using a Neural Network Dynamics Model", IEEE IV 2020 (arXiv 2007.14492; ar5iv page
 ``ar5iv.labs.arxiv.org/html/2007.14492``). The stored copies reachable from this project hold only
 its abstract and introduction, not the tracking section, so the equation labelled ``gamma`` could
-not be read. What is implemented is reconstructed from what is known of it (DESIGN.md's summary):
-the 9-tuple ``psi``, the GEM state ``(x, y, theta, phi, v, phi_dot)`` with the bicycle model, the
-learned ``f`` for ``(v, phi_dot)``, ``theta_e`` propagated with the vehicle's yaw rate only, and
-``v_p`` constant over the horizon; the discretisation above (explicit Euler of the error
+not be read. What is implemented is reconstructed from what is known of it (docs/design.md's
+summary): the 9-tuple ``psi``, the GEM state ``(x, y, theta, phi, v, phi_dot)`` with the bicycle
+model, the learned ``f`` for ``(v, phi_dot)``, ``theta_e`` propagated with the vehicle's yaw rate
+only, and ``v_p`` constant over the horizon; the discretisation above (explicit Euler of the error
 kinematics, rates re-evaluated at the new state) is this module's choice. Should the paper's
 exact text become available, compare it with ``_propagate`` below (the only place to change).
 
@@ -111,14 +114,15 @@ Cost
 (``theta_e`` wrapped again), i.e. ``psi^T A psi`` with ``A`` diagonal and zero on the vehicle
 states ``(v, phi_dot, phi)`` / ``(v, w)`` (the paper's "last three entries zero"), on ``s`` and
 on ``u_prev``; terminal ``terminal_scale * e^T A e``. The weights are in ``params`` (a sweep
-changes them without recompiling). Defaults (:data:`GEM_WEIGHTS`, :data:`WARTHOG_WEIGHTS`):
+changes them without recompiling). Defaults (each vehicle definition's ``default_weights``):
 the paper's numeric ``A`` and ``B`` were not available (see above), so these are sensible,
 untuned starting values, documented on :class:`TrackingWeights`. Note the paper's ``u^T B u``
 pulls the commands towards zero, hence a small steady-state speed bias (throttle or ``v_cmd``
 is needed to hold speed); keep ``B`` small, and prefer ``control_rate`` for smoothness.
 
-This module imports nothing of ``nnilqr``; ``vehicles/gem.py`` and ``vehicles/warthog.py``
-call :func:`gem_problem` / :func:`warthog_problem` with their specification's bounds.
+This module imports nothing of ``nnilqr``; the vehicle definitions call :func:`bicycle_problem`
+(steered cars) or :func:`unicycle_problem` (skid-steer robots, anything driven by a twist) with
+their specification's names, bounds and geometry.
 """
 
 from __future__ import annotations
@@ -137,19 +141,13 @@ __all__ = [
     "ERROR_NAMES",
     "FORMULATIONS",
     "FRENET_MIN_DENOMINATOR",
-    "GEM_BOUNDS",
-    "GEM_CONTROL_NAMES",
-    "GEM_MAX_STEER",
-    "GEM_WEIGHTS",
-    "WARTHOG_BOUNDS",
-    "WARTHOG_CONTROL_NAMES",
-    "WARTHOG_WEIGHTS",
     "PathPoint",
     "TrackingProblem",
     "TrackingWeights",
-    "gem_problem",
+    "bicycle_problem",
     "rollout",
-    "warthog_problem",
+    "single_track_problem",
+    "unicycle_problem",
     "wrap_angle",
 ]
 
@@ -164,18 +162,6 @@ ERROR_NAMES = ("d_e", "theta_e", "v_e", "d_e_dot", "theta_e_dot", "v_e_dot")
 
 FRENET_MIN_DENOMINATOR = 0.1
 """Floor on ``1 - kappa d_e`` in the Frenet ``s_dot`` (vehicle near the centre of curvature)."""
-
-GEM_CONTROL_NAMES = ("throttle", "brake", "steer_rate_cmd")
-WARTHOG_CONTROL_NAMES = ("v_cmd", "w_cmd")
-
-GEM_BOUNDS = ((0.0, 0.0, -math.radians(60.0)), (1.0, 1.0, math.radians(60.0)))
-"""GEM command bounds (lower, upper): pedal [0, 1], brake [0, 1], steering rate +-60 deg/s."""
-
-WARTHOG_BOUNDS = ((-4.5, -math.pi), (4.5, math.pi))
-"""Warthog command bounds (lower, upper): v_cmd +-4.5 m/s, w_cmd +-pi rad/s."""
-
-GEM_MAX_STEER = 0.61
-"""Default GEM road-wheel angle limit, rad (about 35 deg; an estimate, pass the real one)."""
 
 
 def wrap_angle(a: ArrayLike) -> jax.Array:
@@ -295,14 +281,6 @@ class TrackingWeights:
         return self.control_rate is not None
 
 
-GEM_WEIGHTS = TrackingWeights(control=(0.01, 0.01, 0.1))
-"""GEM defaults: ``B`` = 0.01 on pedal and brake, 0.1 (s/rad)^2 on the steering-rate command."""
-
-WARTHOG_WEIGHTS = TrackingWeights(control=(0.001, 0.01))
-"""Warthog defaults: ``B`` = 0.001 (s/m)^2 on v_cmd (holding 4 m/s biases the speed by about
-0.2 %), 0.01 (s/rad)^2 on w_cmd."""
-
-
 # --------------------------------------------------------------------------------------------
 # Reference points and windows
 # --------------------------------------------------------------------------------------------
@@ -417,10 +395,23 @@ class _Kinematics:
     model_step: ModelStep
     yaw_rate: Callable[[jax.Array], jax.Array]  # vs -> omega
     needs_steer: bool
+    # what a compiled backend (ilqr_numba) keys on: the family and its geometry numbers
+    family: str = "custom"  # "bicycle", "unicycle", or a family only JAX knows
+    wheelbase: float = math.nan  # bicycle: L, m
+    max_steer: float = math.nan  # bicycle: steering-angle limit, rad
+    # index in vs of the body's lateral velocity v_y (single-track: it moves the tracked
+    # point sideways like the lever term b * yaw); None: no lateral velocity state
+    lateral_index: int | None = None
+    dt: float = math.nan  # bicycle: period of the steering-angle integration, s
 
 
-def _gem_kinematics(
-    model_step: ModelStep, wheelbase: float, dt: float, max_steer: float
+def _bicycle_kinematics(
+    vehicle: str,
+    model_step: ModelStep,
+    control_names: tuple[str, ...],
+    wheelbase: float,
+    dt: float,
+    max_steer: float,
 ) -> _Kinematics:
     def step(vs: jax.Array, u: jax.Array, model_params: Any) -> jax.Array:
         xm_next = jnp.asarray(model_step(vs[:2], u, model_params))
@@ -431,18 +422,24 @@ def _gem_kinematics(
         return vs[0] * jnp.tan(vs[2]) / wheelbase
 
     return _Kinematics(
-        "gem",
+        vehicle,
         ("v", "phi_dot", "phi"),
         2,
-        GEM_CONTROL_NAMES,
+        control_names,
         step,
         model_step,
         yaw_rate,
         needs_steer=True,
+        family="bicycle",
+        wheelbase=wheelbase,
+        max_steer=max_steer,
+        dt=dt,
     )
 
 
-def _warthog_kinematics(model_step: ModelStep) -> _Kinematics:
+def _unicycle_kinematics(
+    vehicle: str, model_step: ModelStep, control_names: tuple[str, ...]
+) -> _Kinematics:
     def step(vs: jax.Array, u: jax.Array, model_params: Any) -> jax.Array:
         return jnp.asarray(model_step(vs, u, model_params))
 
@@ -450,14 +447,38 @@ def _warthog_kinematics(model_step: ModelStep) -> _Kinematics:
         return vs[1]
 
     return _Kinematics(
-        "warthog",
+        vehicle,
         ("v", "w"),
         2,
-        WARTHOG_CONTROL_NAMES,
+        control_names,
         step,
         model_step,
         yaw_rate,
         needs_steer=False,
+        family="unicycle",
+    )
+
+
+def _single_track_kinematics(
+    vehicle: str, model_step: ModelStep, control_names: tuple[str, ...]
+) -> _Kinematics:
+    def step(vs: jax.Array, u: jax.Array, model_params: Any) -> jax.Array:
+        return jnp.asarray(model_step(vs, u, model_params))
+
+    def yaw_rate(vs: jax.Array) -> jax.Array:
+        return vs[2]
+
+    return _Kinematics(
+        vehicle,
+        ("v", "vy", "w"),
+        3,
+        control_names,
+        step,
+        model_step,
+        yaw_rate,
+        needs_steer=False,
+        family="single-track",
+        lateral_index=1,
     )
 
 
@@ -475,6 +496,14 @@ def _interp(x: jax.Array, xp: jax.Array, *fps: jax.Array) -> tuple[jax.Array, ..
     x0, x1 = xp[i], xp[i + 1]
     w = jnp.clip((x - x0) / (x1 - x0), 0.0, 1.0)
     return tuple(fp[i] + w * (fp[i + 1] - fp[i]) for fp in fps)
+
+
+def _side_velocity(kin: _Kinematics, vs: jax.Array, b: Any, yaw: jax.Array) -> jax.Array:
+    """Lateral velocity of the tracked point in the body frame: ``b yaw`` (the lever) plus the
+    body's own ``v_y`` where the kinematics carry it (single-track)."""
+    if kin.lateral_index is None:
+        return b * yaw
+    return vs[kin.lateral_index] + b * yaw
 
 
 def _frenet_denominator(z: jax.Array) -> jax.Array:
@@ -499,15 +528,16 @@ def _propagate(
         accel = (v_next - v) / dt
         b = params["lever"]
         yaw, yaw_next = kin.yaw_rate(vs), kin.yaw_rate(vs_next)
+        side, side_next = _side_velocity(kin, vs, b, yaw), _side_velocity(kin, vs_next, b, yaw_next)
         d_next = d + dd * dt
         th_next = wrap_angle(th + dth * dt)
-        dd_next = v_next * jnp.sin(th_next) + b * yaw_next * jnp.cos(th_next)
+        dd_next = v_next * jnp.sin(th_next) + side_next * jnp.cos(th_next)
         tail = []
         if frenet:
             s = x[i_s]
             ref_s = params["ref_s"]
             kappa, vr = _interp(s, ref_s, params["ref_curvature"], params["ref_speed"])
-            along = v * jnp.cos(th) - b * yaw * jnp.sin(th)
+            along = v * jnp.cos(th) - side * jnp.sin(th)
             s_next = s + along / _frenet_denominator(1.0 - kappa * d) * dt
             kappa_next, vr_next = _interp(
                 s_next, ref_s, params["ref_curvature"], params["ref_speed"]
@@ -515,7 +545,7 @@ def _propagate(
             dvr = vr_next - vr
             ve_next = ve + (v_next - v) - dvr
             dve_next = accel - dvr / dt
-            along_next = v_next * jnp.cos(th_next) - b * yaw_next * jnp.sin(th_next)
+            along_next = v_next * jnp.cos(th_next) - side_next * jnp.sin(th_next)
             s_dot_next = along_next / _frenet_denominator(1.0 - kappa_next * d_next)
             dth_next = yaw_next - kappa_next * s_dot_next
             tail.append(s_next[None])
@@ -572,7 +602,7 @@ class TrackingProblem:
     problem.lower, problem.upper)``.
 
     Attributes:
-        vehicle: ``"gem"`` or ``"warthog"``.
+        vehicle: the vehicle's name.
         formulation: ``"paper"`` or ``"frenet"``.
         dynamics: ``gamma(x [n], u [m], t, params) -> x_next [n]``.
         cost: ``(x [n], u [m], t, params) -> scalar``.
@@ -764,13 +794,14 @@ class TrackingProblem:
         v = vs[0]
         b = jnp.asarray(lever, dtype=jnp.float64)
         yaw = kin.yaw_rate(vs)
+        side = _side_velocity(kin, vs, b, yaw)
         if self.formulation == "frenet":
-            along = v * jnp.cos(th) - b * yaw * jnp.sin(th)
+            along = v * jnp.cos(th) - side * jnp.sin(th)
             s_dot = along / _frenet_denominator(1.0 - kappa * d)
             dth = yaw - kappa * s_dot
         else:
             dth = yaw
-        dd = v * jnp.sin(th) + b * yaw * jnp.cos(th)
+        dd = v * jnp.sin(th) + side * jnp.cos(th)
         errors = jnp.stack([d, th, v - vr, dd, dth, jnp.asarray(accel, dtype=jnp.float64)])
         parts = [errors, vs]
         if self.formulation == "frenet":
@@ -899,84 +930,138 @@ def _build(
     )
 
 
-def gem_problem(
+def _check_common(
+    model_step: Any, vehicle: str, dt: Any, control_names: Sequence[str]
+) -> tuple[float, tuple[str, ...]]:
+    """What every problem builder checks first: a callable model, ``dt > 0``, distinct
+    command names; returns ``(dt, control_names)``."""
+    if not callable(model_step):
+        raise ValueError(f"{vehicle}: model_step must be callable, got {model_step!r}")
+    names = tuple(str(n) for n in control_names)
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"{vehicle}: control_names must be distinct names, got {names}")
+    return _check_positive("dt", dt, vehicle), names
+
+
+def bicycle_problem(
     model_step: ModelStep,
+    *,
+    vehicle: str,
+    control_names: Sequence[str],
+    bounds: tuple[Sequence[float], Sequence[float]],
+    weights: TrackingWeights,
     wheelbase: float,
+    max_steer: float,
     dt: float,
     horizon_points: int,
     formulation: str = "frenet",
-    weights: TrackingWeights | None = None,
-    bounds: tuple[Sequence[float], Sequence[float]] = GEM_BOUNDS,
-    max_steer: float = GEM_MAX_STEER,
 ) -> TrackingProblem:
-    """The GEM (car, bicycle geometry) error-state tracking problem.
+    """The error-state tracking problem of a steered car (kinematic bicycle geometry) whose
+    learned model gives ``(v, phi_dot)``, speed and steering-angle rate (the GEM's).
 
     Args:
-        model_step: learned ``(v, phi_dot)`` step, ``(xm [2], u [3], model_params) -> [2]``.
+        model_step: learned ``(v, phi_dot)`` step, ``(xm [2], u [m], model_params) -> [2]``.
+        vehicle: the vehicle's name (in messages and ``TrackingProblem.vehicle``).
+        control_names: the commands ``[m]``.
+        bounds: ``(lower [m], upper [m])`` of the commands.
+        weights: cost weights (``control`` has ``m`` entries).
         wheelbase: ``L``, m (> 0).
-        dt: control period, s (> 0; the paper's GEM runs at 30 Hz).
+        max_steer: road-wheel angle limit for ``phi``, rad (> 0).
+        dt: control period, s (> 0).
         horizon_points: ``K``, rows of the reference window passed to ``make_params``.
         formulation: ``"frenet"`` (default) or ``"paper"``.
-        weights: cost weights; default :data:`GEM_WEIGHTS`.
-        bounds: ``(lower [3], upper [3])`` for (throttle, brake, steer_rate_cmd rad/s);
-            default :data:`GEM_BOUNDS`.
-        max_steer: road-wheel angle limit for ``phi``, rad (> 0).
 
     Returns:
-        the :class:`TrackingProblem` (``n`` = 9 paper, 10 frenet, plus 3 with a rate penalty).
+        the :class:`TrackingProblem` (``n`` = 9 paper, 10 frenet, plus ``m`` with a rate
+        penalty).
 
     Raises:
         ValueError: naming the bad parameter.
     """
-    if not callable(model_step):
-        raise ValueError(f"gem: model_step must be callable, got {model_step!r}")
-    L = _check_positive("wheelbase", wheelbase, "gem")
-    dt = _check_positive("dt", dt, "gem")
-    max_steer = _check_positive("max_steer", max_steer, "gem")
-    kin = _gem_kinematics(model_step, L, dt, max_steer)
-    return _build(
-        kin, dt, horizon_points, formulation, GEM_WEIGHTS if weights is None else weights, bounds
-    )
+    dt, names = _check_common(model_step, vehicle, dt, control_names)
+    L = _check_positive("wheelbase", wheelbase, vehicle)
+    max_steer = _check_positive("max_steer", max_steer, vehicle)
+    kin = _bicycle_kinematics(vehicle, model_step, names, L, dt, max_steer)
+    return _build(kin, dt, horizon_points, formulation, weights, bounds)
 
 
-def warthog_problem(
+def unicycle_problem(
     model_step: ModelStep,
+    *,
+    vehicle: str,
+    control_names: Sequence[str],
+    bounds: tuple[Sequence[float], Sequence[float]],
+    weights: TrackingWeights,
     dt: float,
     horizon_points: int,
     formulation: str = "frenet",
-    weights: TrackingWeights | None = None,
-    bounds: tuple[Sequence[float], Sequence[float]] = WARTHOG_BOUNDS,
 ) -> TrackingProblem:
-    """The Warthog (skid-steer, unicycle geometry) error-state tracking problem.
+    """The error-state tracking problem of a vehicle whose learned model gives ``(v, w)``,
+    speed and yaw rate directly (unicycle geometry: a skid-steer robot, or any vehicle behind a
+    velocity controller).
 
-    The paper gives no formulation for the Warthog; this one is the GEM's with the unicycle
-    in place of the bicycle: the learned model gives ``(v, w)`` directly and the yaw rate is
-    ``w`` (module docstring).
+    The paper gives no formulation for the Warthog; this one is the bicycle's with the unicycle
+    in place of the bicycle: the yaw rate is ``w`` (module docstring).
 
     Args:
-        model_step: learned ``(v, w)`` step, ``(xm [2], u [2], model_params) -> [2]``.
-        dt: control period, s (> 0; the paper's Warthog runs at 20 Hz).
+        model_step: learned ``(v, w)`` step, ``(xm [2], u [m], model_params) -> [2]``.
+        vehicle: the vehicle's name (in messages and ``TrackingProblem.vehicle``).
+        control_names: the commands ``[m]``.
+        bounds: ``(lower [m], upper [m])`` of the commands.
+        weights: cost weights (``control`` has ``m`` entries).
+        dt: control period, s (> 0).
         horizon_points: ``K``, rows of the reference window passed to ``make_params``.
         formulation: ``"frenet"`` (default) or ``"paper"``.
-        weights: cost weights; default :data:`WARTHOG_WEIGHTS`.
-        bounds: ``(lower [2], upper [2])`` for (v_cmd m/s, w_cmd rad/s); default
-            :data:`WARTHOG_BOUNDS`.
 
     Returns:
-        the :class:`TrackingProblem` (``n`` = 8 paper, 9 frenet, plus 2 with a rate penalty).
+        the :class:`TrackingProblem` (``n`` = 8 paper, 9 frenet, plus ``m`` with a rate
+        penalty).
 
     Raises:
         ValueError: naming the bad parameter.
     """
-    if not callable(model_step):
-        raise ValueError(f"warthog: model_step must be callable, got {model_step!r}")
-    dt = _check_positive("dt", dt, "warthog")
-    kin = _warthog_kinematics(model_step)
-    return _build(
-        kin,
-        dt,
-        horizon_points,
-        formulation,
-        WARTHOG_WEIGHTS if weights is None else weights,
-        bounds,
-    )
+    dt, names = _check_common(model_step, vehicle, dt, control_names)
+    kin = _unicycle_kinematics(vehicle, model_step, names)
+    return _build(kin, dt, horizon_points, formulation, weights, bounds)
+
+
+def single_track_problem(
+    model_step: ModelStep,
+    *,
+    vehicle: str,
+    control_names: Sequence[str],
+    bounds: tuple[Sequence[float], Sequence[float]],
+    weights: TrackingWeights,
+    dt: float,
+    horizon_points: int,
+    formulation: str = "frenet",
+) -> TrackingProblem:
+    """The error-state tracking problem of a car with lateral slip (dynamic single track)
+    whose learned model gives ``(v, vy, w)``: body-frame longitudinal and lateral velocity of
+    the tracked point (m/s, ``vy`` positive to the left) and yaw rate (rad/s).
+
+    The same propagation as the unicycle's with ``v = v_x`` and the lateral velocity entering
+    the path kinematics as the lever term does (module docstring): ``d_e_dot = v sin(theta_e)
+    + (vy + b w) cos(theta_e)``, ``s_dot = (v cos(theta_e) - (vy + b w) sin(theta_e)) / D(1 -
+    kappa d_e)``; ``theta_e`` is the heading error of the body axis (not of the velocity).
+
+    Args:
+        model_step: learned ``(v, vy, w)`` step, ``(xm [3], u [m], model_params) -> [3]``.
+        vehicle: the vehicle's name (in messages and ``TrackingProblem.vehicle``).
+        control_names: the commands ``[m]`` (e.g. throttle, brake, steering angle).
+        bounds: ``(lower [m], upper [m])`` of the commands.
+        weights: cost weights (``control`` has ``m`` entries).
+        dt: control period, s (> 0).
+        horizon_points: ``K``, rows of the reference window passed to ``make_params``.
+        formulation: ``"frenet"`` (default) or ``"paper"``.
+
+    Returns:
+        the :class:`TrackingProblem` (``n`` = 9 paper, 10 frenet, plus ``m`` with a rate
+        penalty).
+
+    Raises:
+        ValueError: naming the bad parameter.
+    """
+    dt, names = _check_common(model_step, vehicle, dt, control_names)
+    kin = _single_track_kinematics(vehicle, model_step, names)
+    return _build(kin, dt, horizon_points, formulation, weights, bounds)

@@ -45,8 +45,15 @@ import numpy as np
 import tomli_w
 from numpy.typing import ArrayLike, NDArray
 
-from nnilqr.vehicles.base import VehicleSpec, learned_model_step, sanitize_command
-from nnilqr.vehicles.tracking import TrackingProblem, TrackingWeights, warthog_problem
+from nnilqr.vehicles.base import Plant, VehicleSpec, sanitize_command
+from nnilqr.vehicles.calibration import CalibrationReport, replay_windows
+from nnilqr.vehicles.definition import CalibrationResult, VehicleDef
+from nnilqr.vehicles.tracking import (
+    ModelStep,
+    TrackingProblem,
+    TrackingWeights,
+    unicycle_problem,
+)
 
 SPEC = VehicleSpec(
     name="warthog",
@@ -60,12 +67,10 @@ SPEC = VehicleSpec(
     safe_command=(0.0, 0.0),
     stop_rates=(2.0, 5.0),
 )
-"""Warthog specification: 20 Hz, |v_cmd| ≤ 4.5 m/s (issue 4), |ω_cmd| ≤ 180 deg/s (joystick).
+"""Warthog specification: 20 Hz, |v_cmd| ≤ 4.5 m/s, |ω_cmd| ≤ 180 deg/s (joystick).
 A safe stop eases v_cmd down at 2 m/s² and ω_cmd at 5 rad/s², the low-level controller's
 acceleration limits."""
 
-#: plant states the learned model reads (its x = (v, ω))
-MODEL_STATE_NAMES: tuple[str, ...] = ("v", "w")
 #: MPC horizon, steps (2 s at 20 Hz)
 DEFAULT_HORIZON = 40
 #: channels of a simulated log (``collect.record_to_log``): log channel <- plant state
@@ -433,7 +438,56 @@ class WarthogPlant:
         self._yaw_inertia = self._total_yaw_inertia()
         self.clipped_commands = 0
         self._rng = np.random.default_rng(0)
+        self._built_terrain = terrain
+        self._body_mass = self.model.body_mass.copy()
+        self._body_inertia = self.model.body_inertia.copy()
+        self._mass_scale = 1.0
+        self._friction_scale = 1.0
         self.reset()
+
+    @property
+    def terrains(self) -> tuple[str, ...]:
+        """Names of the terrains this plant can drive on (:meth:`set_terrain`)."""
+        return tuple(t.name for t in self.params.terrains)
+
+    def _apply_friction(self) -> None:
+        fr = self.params.friction(self.terrain)
+        base = np.array([fr.sliding, fr.torsional, fr.rolling])
+        self.model.geom_friction[:, :] = base * self._friction_scale
+
+    def set_terrain(self, terrain: str) -> None:
+        """Drive onto ``terrain`` (one of :attr:`terrains`) mid-run, the state kept
+        (``nnilqr.faults``); a friction scale from :meth:`set_scales` stays."""
+        self.params.friction(terrain)  # validates the name
+        self.terrain = terrain
+        self._apply_friction()
+
+    def set_scales(self, mass: float = 1.0, friction: float = 1.0) -> None:
+        """Scale the chassis mass and inertia (a payload) and the contact friction relative to
+        the plant as built, mid-run (the state is kept); ``set_scales()`` restores them
+        (``nnilqr.faults``).
+
+        Raises:
+            ValueError: a scale that is not finite and > 0.
+        """
+        for name, val in (("mass", mass), ("friction", friction)):
+            if not (np.isfinite(val) and val > 0):
+                raise ValueError(
+                    f"WarthogPlant.set_scales: {name} must be finite and > 0, got {val}"
+                )
+        m, c = self.model, self._chassis
+        m.body_mass[:] = self._body_mass
+        m.body_inertia[:] = self._body_inertia
+        m.body_mass[c] = self._body_mass[c] * mass
+        m.body_inertia[c] = self._body_inertia[c] * mass
+        self._mass_scale, self._friction_scale = float(mass), float(friction)
+        d = self.data
+        saved = (d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.ctrl.copy(), float(d.time))
+        mujoco.mj_setConst(m, d)  # derived masses (body_subtreemass); may move the data
+        d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = saved[:4]
+        d.time = saved[4]
+        self._yaw_inertia = self._total_yaw_inertia()
+        self._apply_friction()
 
     def _total_yaw_inertia(self) -> float:
         mujoco.mj_forward(self.model, self.data)
@@ -592,35 +646,6 @@ class WarthogPlant:
 # ====================================================================== calibration
 
 
-@dataclass(frozen=True)
-class CalibrationReport:
-    """What :func:`calibrate` did and how well the result replays the log.
-
-    Attributes:
-        free: names of the fitted parameters.
-        x0: their starting values ``[k]``.
-        x: fitted values ``[k]``.
-        rmse_v, rmse_w: replay RMSE of v (m/s) and ω (rad/s) on the fitting windows, fitted.
-        rmse_v0, rmse_w0: the same with the starting parameters.
-        n_windows: number of windows used.
-        n_evaluations: objective evaluations.
-        message: the optimizer's message.
-        success: the optimizer's success flag.
-    """
-
-    free: tuple[str, ...]
-    x0: tuple[float, ...]
-    x: tuple[float, ...]
-    rmse_v: float
-    rmse_w: float
-    rmse_v0: float
-    rmse_w0: float
-    n_windows: int
-    n_evaluations: int
-    message: str
-    success: bool
-
-
 def _check_log(
     commands: ArrayLike, measured: ArrayLike, segment: ArrayLike, dt: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
@@ -643,36 +668,6 @@ def _check_log(
     if not (np.isfinite(dt) and abs(dt - SPEC.dt) <= 0.01 * SPEC.dt):
         raise ValueError(f"dt must be the Warthog's control period {SPEC.dt} s, got {dt}")
     return U, Y, seg.astype(np.int64)
-
-
-def replay_windows(
-    segment: ArrayLike, window_s: float = 10.0, dt: float = SPEC.dt, min_s: float = 1.0
-) -> list[tuple[int, int]]:
-    """Cut a log into replay windows that never cross a segment boundary.
-
-    Args:
-        segment: segment id per row ``[T]`` (rows of one id are contiguous and evenly spaced).
-        window_s: window length, s.
-        dt: row spacing, s.
-        min_s: shortest tail window kept, s.
-
-    Returns:
-        ``[(start, stop), ...]`` row ranges; a window replays commands ``start .. stop-2`` and
-        compares rows ``start+1 .. stop-1``.
-    """
-    seg = np.asarray(segment)
-    n = round(window_s / dt) + 1
-    n_min = round(min_s / dt) + 1
-    out = []
-    breaks = np.flatnonzero(np.diff(seg) != 0) + 1
-    starts = np.concatenate([[0], breaks])
-    stops = np.concatenate([breaks, [seg.size]])
-    for a, b in zip(starts.tolist(), stops.tolist(), strict=True):
-        k = a
-        while b - k >= n_min:
-            out.append((k, min(k + n, b)))
-            k += n - 1 if b - k >= n else b - k
-    return out
 
 
 def simulate_windows(
@@ -731,7 +726,7 @@ def replay_rmse(
         ``(rmse_v, rmse_w)``.
     """
     U, Y, seg = _check_log(commands, measured, segment, dt)
-    wins = replay_windows(seg, window_s, dt)
+    wins = replay_windows(seg, dt, window_s, min_s=1.0)
     if not wins:
         raise ValueError(f"log has no segment of at least 1 s ({seg.size} rows)")
     return _rmse(simulate_windows(params, U, Y, wins, terrain), Y)
@@ -808,7 +803,7 @@ def calibrate(
             raise ValueError(
                 f"calibrate: cannot fit {name!r}; choose from {sorted(CALIBRATION_BOUNDS)}"
             )
-    wins = replay_windows(seg, window_s, dt)
+    wins = replay_windows(seg, dt, window_s, min_s=1.0)
     if not wins:
         raise ValueError(f"calibrate: log has no segment of at least 1 s ({seg.size} rows)")
     lo = np.array([CALIBRATION_BOUNDS[n.removeprefix("terrain.")][0] for n in free])
@@ -870,14 +865,16 @@ def calibrate(
     fitted = params_of(sol.x)
     report = CalibrationReport(
         free=free,
-        x0=tuple(start.tolist()),
-        x=tuple(fitted.value(terrain, nm) for nm in free),
-        rmse_v=float(np.sqrt(np.mean(rf[:n] ** 2))),
-        rmse_w=float(np.sqrt(np.mean(rf[n:] ** 2))),
-        rmse_v0=rmse0[0],
-        rmse_w0=rmse0[1],
-        n_windows=len(wins),
-        n_evaluations=count[0],
+        initial=tuple(start.tolist()),
+        fitted=tuple(fitted.value(terrain, nm) for nm in free),
+        channels=RMSE_CHANNELS,
+        rmse_initial=rmse0,
+        rmse_fitted=(
+            float(np.sqrt(np.mean(rf[:n] ** 2))),
+            float(np.sqrt(np.mean(rf[n:] ** 2))),
+        ),
+        windows=len(wins),
+        evaluations=count[0],
         message=str(sol.message),
         success=bool(sol.success),
     )
@@ -932,7 +929,7 @@ class FirstOrderLag:
     ) -> tuple[float, float]:
         """Replay RMSE (v, ω) over windows, as :func:`replay_rmse` does for the plant."""
         U, Y, seg = _check_log(commands, measured, segment, dt)
-        wins = replay_windows(seg, window_s, dt)
+        wins = replay_windows(seg, dt, window_s, min_s=1.0)
         if not wins:
             raise ValueError(f"log has no segment of at least 1 s ({seg.size} rows)")
         g, b = np.asarray(self.gain), dt / np.asarray(self.tau)
@@ -955,34 +952,174 @@ def joystick_command(stick: ArrayLike, state: ArrayLike) -> NDArray[np.float64]:
     return s * SPEC.upper_array
 
 
-def tracking_problem(
-    model: Any,
+RMSE_CHANNELS: tuple[str, ...] = ("v m/s", "w rad/s")
+"""The channels a calibration compares, with units."""
+
+
+@dataclass(frozen=True)
+class WarthogNominal:
+    """Nominal Warthog model of the learned state ``(v, w)`` (the ``ilqr-nominal`` ablation).
+
+    ``model_step(xm [2], u [2], None) -> xm_next [2]``: one first-order lag per channel, exact
+    discretisation at ``dt`` (:func:`nominal_model_step`)::
+
+        v' = v + (1 - exp(-dt / v_tau)) (v_gain v_cmd - v)
+        w' = w + (1 - exp(-dt / w_tau)) (w_gain w_cmd - w)
+
+    Nominal means the unicycle kinematics a skid-steer's datasheet promises: the robot does
+    what it is told, after a lag (gains 1). The real robot turns far less than commanded
+    (w / w_cmd about 0.3-0.5, reproduced by the plant): that is the skid the learned model has
+    to discover, and what this ablation leaves out on purpose.
+
+    Attributes:
+        v_tau: s, speed lag. Estimate, 0.3 s: the low-level controller's 2 m/s^2 limit
+            (WarthogParams.max_accel) takes about that long for the 0.5 m/s steps of tracking.
+        w_tau: s, yaw-rate lag. Estimate, 0.2 s (5 rad/s^2 limit, 1 rad/s steps).
+        v_gain: steady-state v / v_cmd (nominal 1).
+        w_gain: steady-state w / w_cmd (nominal 1: no skid knowledge).
+    """
+
+    v_tau: float = 0.3
+    w_tau: float = 0.2
+    v_gain: float = 1.0
+    w_gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("v_tau", "w_tau", "v_gain", "w_gain"):
+            v = getattr(self, name)
+            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            if not ok or v <= 0:
+                raise ValueError(f"WarthogNominal.{name} must be finite and > 0, got {v!r}")
+
+
+def nominal_model_step(nominal: WarthogNominal | None = None) -> ModelStep:
+    """The nominal model as a tracking problem's ``model_step(xm [2], u [2], None) -> [2]``
+    (a pure JAX function; see :class:`WarthogNominal`)."""
+    import jax.numpy as jnp
+
+    h = WarthogNominal() if nominal is None else nominal
+    if not isinstance(h, WarthogNominal):
+        raise ValueError(f"warthog nominal model: need a WarthogNominal, got {h!r}")
+    kv = 1.0 - math.exp(-SPEC.dt / h.v_tau)
+    kw = 1.0 - math.exp(-SPEC.dt / h.w_tau)
+
+    def step(xm: Any, u: Any, model_params: Any) -> Any:
+        return jnp.stack(
+            [xm[0] + kv * (h.v_gain * u[0] - xm[0]), xm[1] + kw * (h.w_gain * u[1] - xm[1])]
+        )
+
+    return step
+
+
+DEFAULT_WEIGHTS = TrackingWeights(control=(0.001, 0.01))
+"""Cost weights: ``B`` = 0.001 (s/m)^2 on v_cmd (holding 4 m/s biases the speed by about
+0.2 %), 0.01 (s/rad)^2 on w_cmd."""
+
+
+def _problem(
+    model_step: ModelStep,
     horizon_points: int,
     formulation: str = "frenet",
     weights: TrackingWeights | None = None,
-) -> tuple[TrackingProblem, Any]:
-    """The Warthog tracking problem on a learned model (see ``vehicles/tracking.py``).
+) -> TrackingProblem:
+    return unicycle_problem(
+        model_step,
+        vehicle=SPEC.name,
+        control_names=SPEC.control_names,
+        bounds=(SPEC.lower, SPEC.upper),
+        weights=DEFAULT_WEIGHTS if weights is None else weights,
+        dt=SPEC.dt,
+        horizon_points=horizon_points,
+        formulation=formulation,
+    )
+
+
+def make_plant(file: Path | None = None, terrain: str | None = None) -> tuple[Plant, dict]:
+    """The plant with default parameters or those of a TOML ``file`` (from calibrate), on
+    ``terrain`` (default asphalt); returns ``(plant, parameters as a dict)``."""
+    params = WarthogParams.from_toml(file) if file is not None else WarthogParams()
+    plant = WarthogPlant(params, terrain=terrain or TERRAINS[0])
+    return plant, params.to_dict()
+
+
+def _joystick(plant: Plant) -> Any:
+    return joystick_command
+
+
+def calibrate_log(
+    log: Any,
+    fit: NDArray[np.bool_],
+    held: NDArray[np.bool_],
+    segment: NDArray[np.int64],
+    *,
+    terrain: str | None,
+    free: tuple[str, ...] | None,
+    start: Path | None,
+    window_s: float,
+    budget: int,
+    progress: Callable[[int, float], None] | None,
+) -> CalibrationResult:
+    """The vehicle's calibration (``VehicleDef.calibration``): fit on the ``fit`` rows of a
+    uniform log, compare plant, start parameters and a first-order lag on the ``held`` rows.
 
     Args:
-        model: the learned :class:`nnilqr.dynamics.MLPModel` with state (v, w) and commands
-            (v_cmd, w_cmd).
-        horizon_points: rows of the reference window (``MPCConfig.window_points``).
-        formulation: ``"frenet"`` (default) or ``"paper"``.
-        weights: cost weights; default ``tracking.WARTHOG_WEIGHTS``.
-
-    Returns:
-        ``(problem, model_params)`` for :class:`nnilqr.mpc.MPC`.
-
-    Raises:
-        ValueError: the model's states or commands are not the Warthog's.
+        log: a uniform :class:`nnilqr.logs.Log` at 20 Hz with v, w, v_cmd, w_cmd.
+        fit, held: row masks ``[T]`` of whole replay windows.
+        segment: ``[T]`` ids of the runs no window crosses.
+        terrain: the ground the log was driven on (its friction can be fitted).
+        free: parameters to fit (None: :data:`DEFAULT_FREE`).
+        start: a TOML of starting parameters (None: the defaults).
+        window_s: replay window, s.
+        budget: objective evaluations.
+        progress: called with (evaluations, cost).
     """
-    step, params = learned_model_step(model, SPEC)
-    problem = warthog_problem(
-        step,
-        SPEC.dt,
-        horizon_points,
-        formulation=formulation,
-        weights=weights,
-        bounds=(SPEC.lower, SPEC.upper),
+    terrain = terrain or TERRAINS[0]
+    U = np.column_stack([log["v_cmd"], log["w_cmd"]])
+    Y = np.column_stack([log["v"], log["w"]])
+    x0 = WarthogParams.from_toml(start) if start else WarthogParams()
+    params, rep = calibrate(
+        U[fit], Y[fit], segment[fit], SPEC.dt, terrain=terrain, free=free or DEFAULT_FREE,
+        x0=x0, window_s=window_s, max_evaluations=budget, progress=progress,
+    )  # fmt: skip
+    lag = FirstOrderLag.fit(U[fit], Y[fit], segment[fit], SPEC.dt)
+    h = (U[held], Y[held], segment[held], SPEC.dt)
+    rows = (
+        ("plant, calibrated", replay_rmse(params, *h, terrain=terrain, window_s=window_s)),
+        ("plant, start parameters", replay_rmse(x0, *h, terrain=terrain, window_s=window_s)),
+        ("first-order lag", lag.replay_rmse(*h, window_s=window_s)),
     )
-    return problem, params
+    return CalibrationResult(
+        params, rep, tuple(f"{c.split()[0]} RMSE {c.split()[1]}" for c in RMSE_CHANNELS),
+        rows, params.to_toml,
+    )  # fmt: skip
+
+
+DEFINITION = VehicleDef(
+    spec=SPEC,
+    kinematics="unicycle",
+    command_interface="twist",
+    description="Clearpath Warthog skid-steer robot (MuJoCo plant), 20 Hz, x = (v, w)",
+    problem=_problem,
+    nominal_model=nominal_model_step,
+    make_plant=make_plant,
+    joystick=_joystick,
+    log_channels=LOG_CHANNELS,
+    default_horizon=DEFAULT_HORIZON,
+    default_weights=DEFAULT_WEIGHTS,
+    top_speed=4.5,
+    terrains=TERRAINS,
+    calibration=calibrate_log,
+    calibration_channels=("v", "w", "v_cmd", "w_cmd"),
+    driver={
+        "pursuit_offset": 0.0,
+        "lookahead_time": 1.0,
+        "lookahead_min": 2.0,
+        "lookahead_max": 5.0,
+        "speed_kp": 1.0,
+        "speed_ki": 0.5,
+        "wobble_steer": 0.002,
+        "wobble_speed": 0.03,
+    },
+    real_log="warthog_tamu/warthog_dynamics_data__*.csv",
+)
+"""The Warthog as the rest of nnilqr sees it."""

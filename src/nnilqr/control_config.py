@@ -1,0 +1,201 @@
+"""The controller's knobs in one TOML file (``mpc.toml``): horizon, iterations, bounds mode,
+formulation, cost weights and rate penalties.
+
+Layout (every key optional; what is left out keeps the vehicle's default)::
+
+    formulation = "frenet"          # or "paper"
+
+    [mpc]                           # any field of nnilqr.mpc.MPCConfig
+    horizon = 60                    # steps
+    iterations = 3
+    bounds = "box"                  # or "clamp" (the paper's)
+
+    [weights]                       # any field of nnilqr.vehicles.tracking.TrackingWeights
+                                    # (also accepted as [mpc.weights], as in a vehicle file)
+    cross_track = 1.0               # 1/m^2
+    heading = 2.0                   # 1/rad^2
+    control = [0.01, 0.01, 0.1]     # one per command, in the vehicle's command order
+    control_rate = [0.0, 0.0, 0.05] # per command; leave out for no rate penalty
+
+The same values are the ROS 2 control node's parameters (``mpc.horizon``, ``weights.heading``,
+...), so one file configures a simulation and the vehicle. :func:`effective` merges a file with a
+vehicle's defaults; ``nnilqr config show`` prints the result with units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from nnilqr.mpc import MPCConfig
+from nnilqr.vehicles.definition import VehicleDef
+from nnilqr.vehicles.tracking import FORMULATIONS, TrackingWeights
+
+#: units of the documented knobs, for ``nnilqr config show``
+UNITS: Mapping[str, str] = {
+    "mpc.horizon": "steps",
+    "mpc.iterations": "per step",
+    "mpc.cold_start_solves": "solves",
+    "mpc.max_failures": "steps",
+    "mpc.max_cross_track": "m",
+    "mpc.max_heading_error": "rad",
+    "mpc.window_points": "rows",
+    "mpc.min_window_ds": "m",
+    "mpc.projection_window": "m",
+    "mpc.startup_timeout": "s",
+    "weights.cross_track": "1/m^2",
+    "weights.heading": "1/rad^2",
+    "weights.speed": "(s/m)^2",
+    "weights.cross_track_rate": "(s/m)^2",
+    "weights.heading_rate": "(s/rad)^2",
+    "weights.speed_rate": "(s^2/m)^2",
+}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything the iLQR-MPC takes from a configuration file.
+
+    Attributes:
+        mpc: the receding-horizon settings.
+        weights: the tracking cost weights.
+        formulation: the error-state formulation (``"frenet"`` or ``"paper"``).
+        source: the file read, or ``"defaults"``.
+    """
+
+    mpc: MPCConfig
+    weights: TrackingWeights
+    formulation: str = "frenet"
+    source: str = "defaults"
+
+    def __post_init__(self) -> None:
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(
+                f"{self.source}: formulation must be one of {FORMULATIONS}, got "
+                f"{self.formulation!r}"
+            )
+
+    def rows(self) -> list[tuple[str, str, str]]:
+        """``(key, value, unit)`` of every setting, for printing."""
+        out = [("formulation", self.formulation, "")]
+        for prefix, obj in (("mpc", self.mpc), ("weights", self.weights)):
+            for f in dataclasses.fields(obj):
+                key = f"{prefix}.{f.name}"
+                value = getattr(obj, f.name)
+                unit = UNITS.get(key, "")
+                if key == "weights.control" or key == "weights.control_rate":
+                    unit = "per command"
+                out.append((key, _show(value), unit))
+        return out
+
+    def ros_parameters(self) -> dict[str, Any]:
+        """The settings as flat ROS 2 parameter names (``mpc.horizon``, ``weights.heading``)."""
+        params: dict[str, Any] = {"formulation": self.formulation}
+        for prefix, obj in (("mpc", self.mpc), ("weights", self.weights)):
+            for f in dataclasses.fields(obj):
+                value = getattr(obj, f.name)
+                if value is None:
+                    continue
+                params[f"{prefix}.{f.name}"] = list(value) if isinstance(value, tuple) else value
+        return params
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_show(v) for v in value) + "]"
+    return str(value)
+
+
+def _fields(cls: type, table: Mapping[str, Any], where: str) -> dict[str, Any]:
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+    out = {}
+    for k, v in table.items():
+        if isinstance(v, list):
+            v = tuple(v)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ValueError(f"{where}.{k}: must be finite, got {v}")
+        out[k] = v
+    return out
+
+
+def defaults(vehicle: VehicleDef) -> ControllerConfig:
+    """The vehicle's own defaults (its horizon and cost weights)."""
+    return ControllerConfig(
+        mpc=MPCConfig(horizon=vehicle.default_horizon), weights=vehicle.default_weights
+    )
+
+
+def effective(
+    vehicle: VehicleDef,
+    path: str | Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> ControllerConfig:
+    """The vehicle's defaults, updated by the file ``path`` (TOML, module docstring) and then
+    by ``overrides`` (flat keys as in :meth:`ControllerConfig.ros_parameters`, e.g. from the
+    command line or ROS parameters).
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: a TOML syntax error, an unknown key, or a bad value -- naming the file and
+            the key.
+    """
+    base = defaults(vehicle)
+    where = "defaults"
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        where = str(p)
+        if not p.exists():
+            raise FileNotFoundError(f"controller config not found: {p}")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{p}: not valid TOML ({err})") from None
+    for key, value in (overrides or {}).items():
+        section, _, name = key.partition(".")
+        if name:
+            data.setdefault(section, {})[name] = value
+        else:
+            data[section] = value
+    nested = data.get("mpc", {}).get("weights") if isinstance(data.get("mpc"), dict) else None
+    if nested is not None:  # [mpc.weights], as in a vehicle file, is [weights]
+        data["mpc"] = {k: v for k, v in data["mpc"].items() if k != "weights"}
+        data.setdefault("weights", {}).update(nested)
+    unknown = sorted(set(data) - {"formulation", "mpc", "weights"})
+    if unknown:
+        raise ValueError(f"{where}: unknown table(s) or key(s) {unknown}; use formulation, "
+                         "[mpc] and [weights]")  # fmt: skip
+    try:
+        mpc = dataclasses.replace(
+            base.mpc, **_fields(MPCConfig, data.get("mpc", {}), f"{where} [mpc]")
+        )
+        weights = dataclasses.replace(
+            base.weights, **_fields(TrackingWeights, data.get("weights", {}), f"{where} [weights]")
+        )
+    except (TypeError, ValueError) as err:
+        msg = str(err)
+        raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+    m = len(vehicle.spec.control_names)
+    for name in ("control", "control_rate"):
+        value = getattr(weights, name)
+        if value is not None and len(value) != m:
+            raise ValueError(
+                f"{where} [weights] {name}: {len(value)} entries, the {vehicle.name} has {m} "
+                f"commands {vehicle.spec.control_names}"
+            )
+    return ControllerConfig(
+        mpc=mpc,
+        weights=weights,
+        formulation=str(data.get("formulation", base.formulation)),
+        source=where,
+    )

@@ -1,0 +1,62 @@
+"""The controller's settings file: defaults per vehicle, the file, flat overrides, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from nnilqr import vehicles
+from nnilqr.control_config import defaults, effective
+
+
+@pytest.mark.parametrize("name", ["gem", "warthog"])
+def test_defaults_are_the_vehicles_own(name: str) -> None:
+    vdef = vehicles.get(name)
+    cfg = defaults(vdef)
+    assert cfg.mpc.horizon == vdef.default_horizon and cfg.weights == vdef.default_weights
+    assert cfg.formulation == "frenet"
+
+
+@pytest.mark.parametrize("name", ["gem", "warthog"])
+def test_ros_parameters_round_trip(name: str, tmp_path: Path) -> None:
+    vdef = vehicles.get(name)
+    toml = tmp_path / "mpc.toml"
+    toml.write_text('formulation = "paper"\n[mpc]\nhorizon = 25\n[weights]\nspeed = 0.7\n')
+    cfg = effective(vdef, toml)
+    again = effective(vdef, None, cfg.ros_parameters())
+    assert again.mpc == cfg.mpc and again.weights == cfg.weights
+    assert again.formulation == "paper" and again.mpc.horizon == 25
+
+
+def test_overrides_win_over_the_file_and_mpc_weights_is_an_alias(tmp_path: Path) -> None:
+    gem = vehicles.get("gem")
+    toml = tmp_path / "mpc.toml"
+    toml.write_text("[mpc]\nhorizon = 40\n[mpc.weights]\nheading = 4.0\n")
+    cfg = effective(gem, toml, {"mpc.horizon": 20, "weights.cross_track": 2.0})
+    assert cfg.mpc.horizon == 20 and cfg.weights.heading == 4.0
+    assert cfg.weights.cross_track == 2.0 and cfg.source == str(toml)
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("[mpc]\nhorizon = 0\n", r"mpc.toml.*horizon"),
+        ("[mpc]\nhorizn = 30\n", r"mpc.toml \[mpc\]: unknown key\(s\) \['horizn'\]"),
+        ("[weightz]\nspeed = 1.0\n", r"mpc.toml: unknown table\(s\) or key\(s\) \['weightz'\]"),
+        ("[weights]\nspeed = -1.0\n", r"mpc.toml.*speed"),
+        ('formulation = "curvy"\n', r"mpc.toml: formulation"),
+        ("[weights]\ncontrol_rate = [0.1]\n", r"control_rate"),
+        ("[mpc\nhorizon = 3\n", r"mpc.toml: not valid TOML"),
+    ],
+)
+def test_bad_files_name_the_file_and_key(tmp_path: Path, text: str, match: str) -> None:
+    toml = tmp_path / "mpc.toml"
+    toml.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        effective(vehicles.get("warthog"), toml)
+
+
+def test_missing_file_is_named(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"nope\.toml"):
+        effective(vehicles.get("gem"), tmp_path / "nope.toml")
