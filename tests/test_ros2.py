@@ -781,7 +781,11 @@ def test_live_on_sim_time_with_a_path_topic_and_a_params_file(
     cmds = [(t, m) for t, m in msgs["/cmd_vel"]]
     stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in cmds])
     recv = np.array([t for t, _ in cmds])
-    assert np.all(np.abs(stamps - recv) < 0.5) and np.all(np.diff(stamps) >= 0)
+    # the recorder's own clock reads 0 until its first /clock message: compare from then on
+    clocked = recv > 0.0
+    assert clocked.mean() > 0.9, f"{int((~clocked).sum())} commands before the bag's clock"
+    assert np.all(np.abs(stamps[clocked] - recv[clocked]) < 0.5)
+    assert np.all(np.diff(stamps) >= 0)
     u = np.array([(m.twist.linear.x, m.twist.angular.z) for _, m in cmds])
     assert (
         np.all(np.isfinite(u)) and np.all(u >= spec.lower_array) and np.all(u <= spec.upper_array)

@@ -15,6 +15,7 @@ import pytest
 
 from nnilqr import vehicles
 from nnilqr.vehicles.base import Plant
+from nnilqr.vehicles.calibration import CalibrationJob
 from nnilqr.vehicles.files import load_vehicle, read_vehicle_file
 from nnilqr.vehicles.tracking import TrackingWeights, single_track_problem
 
@@ -349,8 +350,8 @@ def test_calibration_recovers_plant_parameters_and_writes_a_plant_toml(tmp_path:
     fit, block = _blocks(log, 5.0)
     free = ("accel_max", "throttle_tau", "steer_tau")
     assert defn.calibration is not None
-    res = defn.calibration(log, fit, ~fit, block, terrain=None, free=free, start=None,
-                           window_s=5.0, budget=30, progress=None)  # fmt: skip
+    res = defn.calibration(CalibrationJob(log, fit, ~fit, block, free=free, window_s=5.0,
+                                          budget=30))  # fmt: skip
     for name in free:
         assert getattr(res.params, name) == pytest.approx(getattr(true, name), rel=0.05), name
     assert res.report.evaluations <= 30 and res.report.free == free
@@ -374,15 +375,14 @@ def test_calibration_runs_for_every_family(kind: str, tmp_path: Path) -> None:
     assert defn.calibration_channels[: len(defn.spec.state_names)] == defn.spec.state_names
     log = _plant_log(defn, read_vehicle_file(defn.source).vehicle.params, 0.1, seed=1)
     fit, block = _blocks(log, 2.0)
-    res = defn.calibration(log, fit, ~fit, block, terrain=None, free=None, start=None,
-                           window_s=2.0, budget=2, progress=None)  # fmt: skip
+    res = defn.calibration(CalibrationJob(log, fit, ~fit, block, window_s=2.0, budget=2))
     assert res.report.evaluations <= 2 and len(res.report.free) >= 4
     n = len(defn.spec.state_names)
     assert len(res.columns) == n and all(len(v) == n for _, v in res.rows)
     assert all(np.isfinite(v).all() for _, v in res.rows)
     with pytest.raises(ValueError, match=r"not a parameter of the .* plant; known"):
-        defn.calibration(log, fit, ~fit, block, terrain=None, free=("warp",), start=None,
-                         window_s=2.0, budget=2, progress=None)  # fmt: skip
+        defn.calibration(CalibrationJob(log, fit, ~fit, block, free=("warp",), window_s=2.0,
+                                        budget=2))  # fmt: skip
 
 
 def test_calibrate_command_takes_a_vehicle_file(tmp_path: Path) -> None:

@@ -1048,6 +1048,7 @@ def calibrate(
     console = _console(quiet)
     with _user_errors():
         from nnilqr.logs import read_log, resample
+        from nnilqr.vehicles.calibration import CalibrationJob
 
         vdef = _vehicle(vehicle)
         if vdef.calibration is None:
@@ -1075,8 +1076,11 @@ def calibrate(
                 bar.update(task, completed=k, description=f"calibrating (cost {cost:.4f})")
 
             result = vdef.calibration(
-                u, sp.train, sp.val, seg, terrain=terrain, free=tuple(free) if free else None,
-                start=start, window_s=window_s, budget=max_evals, progress=tick,
+                CalibrationJob(
+                    u, sp.train, sp.val, seg, terrain=terrain,
+                    free=tuple(free) if free else None, start=start, window_s=window_s,
+                    budget=max_evals, progress=tick,
+                )
             )  # fmt: skip
         console.print(result.report.summary())
         result.write(out)

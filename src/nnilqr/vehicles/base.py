@@ -10,6 +10,7 @@ Shapes: a control ``u`` is ``[m]`` with ``m = len(spec.control_names)``; a plant
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -90,6 +91,16 @@ class VehicleSpec:
     def upper_array(self) -> NDArray[np.float64]:
         """Upper bounds as an array ``[m]``."""
         return np.asarray(self.upper, dtype=np.float64)
+
+
+def check_field(obj: Any, name: str, strict: bool = True) -> None:
+    """Raise a ValueError naming ``type(obj).name`` unless ``obj.name`` is a finite number,
+    ``> 0`` (``strict``) or ``>= 0``: the check of the vehicles' parameter dataclasses."""
+    v = getattr(obj, name)
+    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if not ok or (v <= 0 if strict else v < 0):
+        rel = "> 0" if strict else ">= 0"
+        raise ValueError(f"{type(obj).__name__}.{name} must be finite and {rel}, got {v!r}")
 
 
 def safe_stop_command(u_last: ArrayLike, spec: VehicleSpec) -> NDArray[np.float64]:

@@ -10,10 +10,13 @@ Shapes: ``segment [T]`` ids of contiguous, evenly spaced runs of rows.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,61 @@ class CalibrationReport:
             f"fitted {fitted} from {start}: fit-window RMSE {rmse} ({self.evaluations} "
             f"evaluations, {self.windows} windows; {self.message})"
         )
+
+
+@dataclass(frozen=True)
+class CalibrationJob:
+    """What a vehicle's calibration (``VehicleDef.calibration``) is asked to do.
+
+    Attributes:
+        log: a uniform :class:`nnilqr.logs.Log` at the vehicle's ``dt`` holding its
+            ``calibration_channels``.
+        fit: ``[T]`` bool, the rows of the whole replay windows to fit on.
+        held: ``[T]`` bool, the held-out rows the result table compares on.
+        segment: ``[T]`` ids of the runs no replay window may cross.
+        terrain: the ground the log was driven on (plants with terrains), or None.
+        free: names of the parameters to fit, or None for the vehicle's default set.
+        start: a plant parameter TOML to start from, or None for the defaults.
+        window_s: replay window length, s.
+        budget: objective evaluations the optimizer may use.
+        progress: called with (evaluations, cost) as the fit goes, or None.
+    """
+
+    log: Any
+    fit: NDArray[np.bool_]
+    held: NDArray[np.bool_]
+    segment: NDArray[np.int64]
+    terrain: str | None = None
+    free: tuple[str, ...] | None = None
+    start: Path | None = None
+    window_s: float = 10.0
+    budget: int = 60
+    progress: Callable[[int, float], None] | None = None
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """What a vehicle's calibration returns to the command line.
+
+    Attributes:
+        params: the fitted plant parameters (the vehicle's own parameter object).
+        report: the fit (:class:`CalibrationReport`).
+        columns: names of the held-out RMSE columns, with units (``"v RMSE m/s"``).
+        rows: ``(label, values)`` per model compared on the held-out windows (the fitted plant,
+            the start parameters, a first-order lag); ``values`` in ``columns`` order.
+        write: ``write(path)`` saves ``params`` as the TOML that the plant factory reads.
+    """
+
+    params: Any
+    report: CalibrationReport
+    columns: tuple[str, ...]
+    rows: tuple[tuple[str, tuple[float, ...]], ...]
+    write: Callable[[Path], None]
+
+
+Calibrate = Callable[[CalibrationJob], CalibrationResult]
+"""``calibrate(job) -> CalibrationResult``: fit a plant's free parameters to a real log by
+open-loop replay of its commands (each vehicle's own replay, this module's windows)."""
 
 
 def replay_windows(

@@ -29,9 +29,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Protocol
+from typing import Any
 
 from nnilqr.vehicles.base import Plant, VehicleSpec, learned_model_step
+from nnilqr.vehicles.calibration import Calibrate
 from nnilqr.vehicles.tracking import FORMULATIONS, ModelStep, TrackingProblem, TrackingWeights
 
 #: kinematics families: how the learned states move the vehicle
@@ -50,52 +51,6 @@ PlantFactory = Callable[[Path | None, str | None], tuple[Plant, dict[str, Any]]]
 
 Joystick = Callable[[Any, Any], Any]
 """``joystick(stick [2] in [-1, 1], plant state [p]) -> command [m]``."""
-
-
-@dataclass(frozen=True)
-class CalibrationResult:
-    """What a vehicle's calibration returns to the command line.
-
-    Attributes:
-        params: the fitted plant parameters (the vehicle's own parameter object).
-        report: the fit (:class:`~nnilqr.vehicles.calibration.CalibrationReport`).
-        columns: names of the held-out RMSE columns, with units (``"v RMSE m/s"``).
-        rows: ``(label, values)`` per model compared on the held-out windows (the fitted plant,
-            the start parameters, a first-order lag); ``values`` in ``columns`` order.
-        write: ``write(path)`` saves ``params`` as the TOML that ``make_plant`` reads.
-    """
-
-    params: Any
-    report: Any
-    columns: tuple[str, ...]
-    rows: tuple[tuple[str, tuple[float, ...]], ...]
-    write: Callable[[Path], None]
-
-
-class Calibrate(Protocol):
-    """``calibrate(log, fit, held, segment, *, terrain, free, start, window_s, budget,
-    progress) -> CalibrationResult``: fit the plant's free parameters to a real log by open-loop
-    replay of its commands.
-
-    ``log`` is uniform at ``spec.dt`` (``logs.resample``) and holds ``calibration_channels``;
-    ``fit`` and ``held`` are row masks ``[T]`` of whole replay windows; ``segment [T]`` ids of
-    the runs no window may cross; ``budget`` the optimizer's objective evaluations.
-    """
-
-    def __call__(
-        self,
-        log: Any,
-        fit: Any,
-        held: Any,
-        segment: Any,
-        *,
-        terrain: str | None,
-        free: tuple[str, ...] | None,
-        start: Path | None,
-        window_s: float,
-        budget: int,
-        progress: Callable[[int, float], None] | None,
-    ) -> CalibrationResult: ...
 
 
 def _frozen(mapping: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -124,7 +79,8 @@ class VehicleDef:
         geometry: named lengths and limits (m, rad) for the baselines and estimators:
             ``wheelbase``, ``max_steer``, ``cog_to_rear`` where they apply.
         terrains: grounds the plant knows (empty: none; the first is the default).
-        calibration: fits the plant to a real log (:class:`Calibrate`), or None.
+        calibration: fits the plant to a real log (``calibration.Calibrate``: a
+            ``CalibrationJob`` in, a ``CalibrationResult`` out), or None.
         calibration_channels: log channels the calibration reads.
         driver: overrides of ``tracks.DriverConfig`` for the simulated human who records
             references on this vehicle.

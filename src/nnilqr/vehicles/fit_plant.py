@@ -42,8 +42,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from nnilqr.vehicles.calibration import CalibrationReport, replay_windows
-from nnilqr.vehicles.definition import CalibrationResult
+from nnilqr.vehicles.calibration import (
+    Calibrate,
+    CalibrationJob,
+    CalibrationReport,
+    CalibrationResult,
+    replay_windows,
+)
 from nnilqr.vehicles.families import Vehicle, build_plant, override_params
 
 __all__ = [
@@ -494,27 +499,17 @@ def write_plant_toml(
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def calibration(vehicle: Vehicle) -> Callable[..., CalibrationResult]:
-    """``VehicleDef.calibration`` of a vehicle file (the ``Calibrate`` protocol): fit on the
-    ``fit`` rows of a uniform log, compare the fitted plant, the start parameters and a
-    first-order lag on the ``held`` rows (RMSE of every learned state)."""
+def calibration(vehicle: Vehicle) -> Calibrate:
+    """``VehicleDef.calibration`` of a vehicle file (``calibration.Calibrate``): fit on the
+    job's ``fit`` rows of a uniform log, compare the fitted plant, the start parameters and a
+    first-order lag on its ``held`` rows (RMSE of every learned state). File plants know one
+    ground, so ``job.terrain`` is not used."""
     spec = vehicle.spec
 
-    def calibrate(
-        log: Any,
-        fit: NDArray[np.bool_],
-        held: NDArray[np.bool_],
-        segment: NDArray[np.int64],
-        *,
-        terrain: str | None,
-        free: tuple[str, ...] | None,
-        start: Path | None,
-        window_s: float,
-        budget: int,
-        progress: Callable[[int, float], None] | None,
-    ) -> CalibrationResult:
-        """Fit on ``log``'s ``fit`` rows, compare on its ``held`` rows (masks ``[T]``)."""
-        del terrain  # file plants know one ground
+    def calibrate(job: CalibrationJob) -> CalibrationResult:
+        """Fit on ``job.log``'s ``fit`` rows, compare on its ``held`` rows (masks ``[T]``)."""
+        log, fit, held, segment = job.log, job.fit, job.held, job.segment
+        start, free, window_s = job.start, job.free, job.window_s
         X = np.column_stack([np.asarray(log[n], dtype=np.float64) for n in spec.state_names])
         U = np.column_stack([np.asarray(log[n], dtype=np.float64) for n in spec.control_names])
         steer = None
@@ -525,7 +520,7 @@ def calibration(vehicle: Vehicle) -> Callable[..., CalibrationResult]:
         st_fit = None if steer is None else steer[fit]
         params, report = fit_plant(
             vehicle, X[fit], U[fit], seg[fit], start=x0, free=free, steer=st_fit,
-            window_s=window_s, budget=budget, progress=progress,
+            window_s=window_s, budget=job.budget, progress=job.progress,
         )  # fmt: skip
         nonneg = tuple(i == 0 and vehicle.family.name != "unicycle" for i in range(X.shape[1]))
         lag = LagBaseline.fit(X[fit], U[fit], seg[fit], spec.dt, nonneg)

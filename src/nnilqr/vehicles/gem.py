@@ -65,9 +65,14 @@ from vehiclemodels.utils.steering_constraints import steering_constraints
 from vehiclemodels.utils.tire_model import formula_lateral
 from vehiclemodels.vehicle_dynamics_std import vehicle_dynamics_std
 
-from nnilqr.vehicles.base import Plant, VehicleSpec, sanitize_command
-from nnilqr.vehicles.calibration import CalibrationReport, replay_windows
-from nnilqr.vehicles.definition import CalibrationResult, VehicleDef
+from nnilqr.vehicles.base import Plant, VehicleSpec, check_field, sanitize_command
+from nnilqr.vehicles.calibration import (
+    CalibrationJob,
+    CalibrationReport,
+    CalibrationResult,
+    replay_windows,
+)
+from nnilqr.vehicles.definition import VehicleDef
 from nnilqr.vehicles.tracking import ModelStep, TrackingProblem, TrackingWeights, bicycle_problem
 
 _DEG = math.pi / 180.0
@@ -1111,21 +1116,13 @@ class GemNominal:
 
     def __post_init__(self) -> None:
         for name in ("steer_tau", "drive_accel", "power_accel", "brake_accel", "deadband_width"):
-            _check_number(self, name, strict=True)
+            check_field(self, name, strict=True)
         for name in ("resist_accel", "drag"):
-            _check_number(self, name, strict=False)
+            check_field(self, name, strict=False)
         for name in ("pedal_zero", "brake_zero"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v < 1.0):
                 raise ValueError(f"GemNominal.{name} must lie in [0, 1), got {v!r}")
-
-
-def _check_number(obj: Any, name: str, strict: bool) -> None:
-    v = getattr(obj, name)
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-    if not ok or (v <= 0 if strict else v < 0):
-        rel = "> 0" if strict else ">= 0"
-        raise ValueError(f"{type(obj).__name__}.{name} must be finite and {rel}, got {v!r}")
 
 
 def nominal_model_step(nominal: GemNominal | None = None) -> ModelStep:
@@ -1191,35 +1188,14 @@ def _joystick(plant: Plant) -> Any:
     return lambda stick, state: joystick_command(stick, state, params=params)
 
 
-def calibrate_log(
-    log: Any,
-    fit: NDArray[np.bool_],
-    held: NDArray[np.bool_],
-    segment: NDArray[np.int64],
-    *,
-    terrain: str | None,
-    free: tuple[str, ...] | None,
-    start: Path | None,
-    window_s: float,
-    budget: int,
-    progress: Any = None,
-) -> CalibrationResult:
-    """The vehicle's calibration (``VehicleDef.calibration``): fit on the ``fit`` rows of a
-    uniform log (v, throttle, brake, steer_rate_cmd, and steer when logged), compare the
-    plant, the start parameters and a first-order lag on the ``held`` rows (speed RMSE).
-
-    Args:
-        log: a uniform :class:`nnilqr.logs.Log` at 30 Hz.
-        fit, held: row masks ``[T]`` of whole replay windows.
-        segment: ``[T]`` ids of the runs no window crosses.
-        terrain: must be None (the GEM plant has none).
-        free: parameters or groups to fit (None: :data:`DEFAULT_FREE`).
-        start: a TOML of starting parameters (None: the defaults).
-        window_s: replay window, s.
-        budget: objective evaluations.
-        progress: unused (scipy's least_squares reports no evaluations).
-    """
-    del progress
+def calibrate_log(job: CalibrationJob) -> CalibrationResult:
+    """The vehicle's calibration (``VehicleDef.calibration``): fit on the job's ``fit`` rows
+    of a uniform 30 Hz log (v, throttle, brake, steer_rate_cmd, and steer when logged), compare
+    the plant, the start parameters and a first-order lag on its ``held`` rows (speed RMSE).
+    The GEM plant has no terrains; scipy's least_squares reports no evaluations, so
+    ``job.progress`` is not called; ``job.free`` defaults to :data:`DEFAULT_FREE`."""
+    log, fit, held, segment = job.log, job.fit, job.held, job.segment
+    window_s, start = job.window_s, job.start
     cmd = np.column_stack([log[c] for c in SPEC.control_names])
     v = log["v"]
     steer = log["steer"] if "steer" in log else None
@@ -1227,8 +1203,8 @@ def calibrate_log(
     st_fit = None if steer is None else steer[fit]
     st_held = None if steer is None else steer[held]
     params, rep = calibrate(
-        cmd[fit], v[fit], segment[fit], SPEC.dt, steer=st_fit, free=free or DEFAULT_FREE,
-        x0=x0, window_s=window_s, max_evaluations=budget,
+        cmd[fit], v[fit], segment[fit], SPEC.dt, steer=st_fit, free=job.free or DEFAULT_FREE,
+        x0=x0, window_s=window_s, max_evaluations=job.budget,
     )  # fmt: skip
     lag = fit_first_order_lag(cmd[fit], v[fit], segment[fit], SPEC.dt)
     h = (cmd[held], v[held], segment[held], SPEC.dt)

@@ -961,15 +961,10 @@ def bicycle_problem(
 
     Args:
         model_step: learned ``(v, phi_dot)`` step, ``(xm [2], u [m], model_params) -> [2]``.
-        vehicle: the vehicle's name (in messages and ``TrackingProblem.vehicle``).
-        control_names: the commands ``[m]``.
-        bounds: ``(lower [m], upper [m])`` of the commands.
-        weights: cost weights (``control`` has ``m`` entries).
+        vehicle, control_names, bounds, weights, dt, horizon_points, formulation: as in
+            :func:`unicycle_problem`.
         wheelbase: ``L``, m (> 0).
         max_steer: road-wheel angle limit for ``phi``, rad (> 0).
-        dt: control period, s (> 0).
-        horizon_points: ``K``, rows of the reference window passed to ``make_params``.
-        formulation: ``"frenet"`` (default) or ``"paper"``.
 
     Returns:
         the :class:`TrackingProblem` (``n`` = 9 paper, 10 frenet, plus ``m`` with a rate
@@ -1047,13 +1042,8 @@ def single_track_problem(
 
     Args:
         model_step: learned ``(v, vy, w)`` step, ``(xm [3], u [m], model_params) -> [3]``.
-        vehicle: the vehicle's name (in messages and ``TrackingProblem.vehicle``).
-        control_names: the commands ``[m]`` (e.g. throttle, brake, steering angle).
-        bounds: ``(lower [m], upper [m])`` of the commands.
-        weights: cost weights (``control`` has ``m`` entries).
-        dt: control period, s (> 0).
-        horizon_points: ``K``, rows of the reference window passed to ``make_params``.
-        formulation: ``"frenet"`` (default) or ``"paper"``.
+        vehicle, control_names, bounds, weights, dt, horizon_points, formulation: as in
+            :func:`unicycle_problem` (the commands e.g. throttle, brake, steering angle).
 
     Returns:
         the :class:`TrackingProblem` (``n`` = 9 paper, 10 frenet, plus ``m`` with a rate

@@ -45,9 +45,14 @@ import numpy as np
 import tomli_w
 from numpy.typing import ArrayLike, NDArray
 
-from nnilqr.vehicles.base import Plant, VehicleSpec, sanitize_command
-from nnilqr.vehicles.calibration import CalibrationReport, replay_windows
-from nnilqr.vehicles.definition import CalibrationResult, VehicleDef
+from nnilqr.vehicles.base import Plant, VehicleSpec, check_field, sanitize_command
+from nnilqr.vehicles.calibration import (
+    CalibrationJob,
+    CalibrationReport,
+    CalibrationResult,
+    replay_windows,
+)
+from nnilqr.vehicles.definition import VehicleDef
 from nnilqr.vehicles.tracking import (
     ModelStep,
     TrackingProblem,
@@ -986,10 +991,7 @@ class WarthogNominal:
 
     def __post_init__(self) -> None:
         for name in ("v_tau", "w_tau", "v_gain", "w_gain"):
-            v = getattr(self, name)
-            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            if not ok or v <= 0:
-                raise ValueError(f"WarthogNominal.{name} must be finite and > 0, got {v!r}")
+            check_field(self, name)
 
 
 def nominal_model_step(nominal: WarthogNominal | None = None) -> ModelStep:
@@ -1046,40 +1048,21 @@ def _joystick(plant: Plant) -> Any:
     return joystick_command
 
 
-def calibrate_log(
-    log: Any,
-    fit: NDArray[np.bool_],
-    held: NDArray[np.bool_],
-    segment: NDArray[np.int64],
-    *,
-    terrain: str | None,
-    free: tuple[str, ...] | None,
-    start: Path | None,
-    window_s: float,
-    budget: int,
-    progress: Callable[[int, float], None] | None,
-) -> CalibrationResult:
-    """The vehicle's calibration (``VehicleDef.calibration``): fit on the ``fit`` rows of a
-    uniform log, compare plant, start parameters and a first-order lag on the ``held`` rows.
-
-    Args:
-        log: a uniform :class:`nnilqr.logs.Log` at 20 Hz with v, w, v_cmd, w_cmd.
-        fit, held: row masks ``[T]`` of whole replay windows.
-        segment: ``[T]`` ids of the runs no window crosses.
-        terrain: the ground the log was driven on (its friction can be fitted).
-        free: parameters to fit (None: :data:`DEFAULT_FREE`).
-        start: a TOML of starting parameters (None: the defaults).
-        window_s: replay window, s.
-        budget: objective evaluations.
-        progress: called with (evaluations, cost).
-    """
-    terrain = terrain or TERRAINS[0]
+def calibrate_log(job: CalibrationJob) -> CalibrationResult:
+    """The vehicle's calibration (``VehicleDef.calibration``): fit on the job's ``fit`` rows of
+    a uniform 20 Hz log with v, w, v_cmd, w_cmd, compare plant, start parameters and a
+    first-order lag on its ``held`` rows (v and w RMSE). ``job.terrain`` is the ground the log
+    was driven on (its friction can be fitted; default asphalt); ``job.free`` defaults to
+    :data:`DEFAULT_FREE`."""
+    log, fit, held, segment = job.log, job.fit, job.held, job.segment
+    window_s, start = job.window_s, job.start
+    terrain = job.terrain or TERRAINS[0]
     U = np.column_stack([log["v_cmd"], log["w_cmd"]])
     Y = np.column_stack([log["v"], log["w"]])
     x0 = WarthogParams.from_toml(start) if start else WarthogParams()
     params, rep = calibrate(
-        U[fit], Y[fit], segment[fit], SPEC.dt, terrain=terrain, free=free or DEFAULT_FREE,
-        x0=x0, window_s=window_s, max_evaluations=budget, progress=progress,
+        U[fit], Y[fit], segment[fit], SPEC.dt, terrain=terrain, free=job.free or DEFAULT_FREE,
+        x0=x0, window_s=window_s, max_evaluations=job.budget, progress=job.progress,
     )  # fmt: skip
     lag = FirstOrderLag.fit(U[fit], Y[fit], segment[fit], SPEC.dt)
     h = (U[held], Y[held], segment[held], SPEC.dt)
