@@ -392,3 +392,15 @@ def test_waits_for_the_first_fix_then_drives(name: str, vehicle: str) -> None:
     assert recs[-1].status == "no_fix_timeout" and recs[-1].safe_stop
     _, rec = ctrl.step(Observation(1.0, np.array([5.0, 0.0, 0.0]), np.zeros(2), steer))
     assert rec.status == "no_fix_timeout", "latched until reset"
+
+
+def test_a_file_car_gets_its_own_geometry_never_the_gems() -> None:
+    """The RC car file gives a wheelbase and the rear-axle CoG only: the car laws use them."""
+    from pathlib import Path
+
+    rc = Path(__file__).resolve().parents[1] / "vehicles" / "rc_car.toml"
+    ref = STRAIGHT["gem"]
+    for name in ("pure-pursuit", "stanley", "lqr"):
+        ctrl = B.make_baseline(name, str(rc), ref)
+        geo = ctrl.params.geometry
+        assert geo.wheelbase == pytest.approx(0.26) and geo.cog_to_front <= geo.wheelbase

@@ -358,3 +358,19 @@ def test_ctrl_c_ends_the_campaign_with_one_line(tmp_path: Path) -> None:
         "interrupted: fault campaign stopped, nothing written"
     ]
     assert not (out / "faults.json").exists()
+
+
+def test_fixes_with_nan_positions_end_with_a_result_not_an_exception() -> None:
+    """A receiver that reports valid fixes with NaN positions from the start: the run ends
+    with its reason and NaN measured figures, it does not raise."""
+    from nnilqr import fault_campaign as fc
+    from nnilqr import sim, vehicles
+
+    vdef = vehicles.get("warthog")
+    cfg = fc.CampaignConfig.quick()
+    ref = fc.reference("warthog", cfg)
+    ctrl = fc.make_controller("pure-pursuit", "warthog", ref)
+    config = sim.SimConfig(faults=(F.make_fault("gnss-nan", 0.0),), time_limit_extra=0.0)
+    result = sim.run(vdef.plant()[0], ctrl, ref, vdef.spec.state_names, seed=0, config=config)
+    assert result.out_of_bounds == 0 and not result.completed
+    assert np.isnan(result.metrics.measured.ace) and np.isfinite(result.metrics.true.ace)

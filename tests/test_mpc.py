@@ -372,3 +372,26 @@ def test_ood_score_per_step_and_the_stop_and_slow_policies() -> None:
         MPCConfig(ood_policy="panic")
     with pytest.raises(ValueError, match="ood_slow_factor"):
         MPCConfig(ood_slow_factor=0.0)
+
+
+def test_a_pose_in_another_frame_is_an_invalid_observation_not_an_exception() -> None:
+    """A pose 1e9 m away (degrees taken for metres, another UTM zone) makes the projection
+    raise; the step answers with a fallback, a finite in-bounds command."""
+    mpc = make_mpc(straight())
+    mpc.step(Observation(0.0, np.array([5.0, 0.0, 0.0]), np.array([3.0, 0.0])))
+    u, rec = mpc.step(Observation(0.05, np.array([1e9, 1e9, 0.0]), np.array([3.0, 0.0])))
+    assert rec.status == "invalid_observation" and rec.fallback
+    assert (
+        np.all(np.isfinite(u)) and np.all(u >= SPEC.lower_array) and np.all(u <= SPEC.upper_array)
+    )
+
+
+def test_a_coverage_of_another_model_is_refused_at_construction() -> None:
+    from nnilqr.coverage import fit_coverage
+
+    rng = np.random.default_rng(1)
+    z = rng.uniform(-1.0, 1.0, size=(500, 3))
+    cov = fit_coverage(z[:, :2], z[:, 2:], names=("v", "w", "a"), method="gmm")  # 3, not 4
+    problem = warthog_problem(lag_model, DT, CONFIG.window_points)
+    with pytest.raises(ValueError, match="coverage has 3 channels"):
+        MPC(problem, jnp.asarray(1.0), straight(), SPEC, CONFIG, coverage=cov)

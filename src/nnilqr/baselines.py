@@ -745,7 +745,7 @@ class _Baseline:
         window = self.safety.projection_window
         if self._t_proj is not None:  # progress bounded by the speed: no jump across a crossing
             v = float(np.asarray(obs.model_state, dtype=np.float64).ravel()[0])
-            window = progress_window(window, v, obs.t - self._t_proj)
+            window = progress_window(window, v, max(obs.t - self._t_proj, self.spec.dt))
         try:
             proj = self.reference.project(
                 pose[0], pose[1], pose[2], s_prev=self.s_prev, window=window
@@ -1097,7 +1097,9 @@ def default_params(name: str, vehicle: str | VehicleDef) -> Any:
     vdef = _check_name(name, vehicle)
     params = _CLASSES[(name, vdef.command_interface)][1]()
     if hasattr(params, "geometry"):
-        g = vdef.geometry
+        g = dict(vdef.geometry)
+        if "cog_to_front" not in g and "wheelbase" in g:  # never another car's CoG position
+            g["cog_to_front"] = g["wheelbase"] - g.get("cog_to_rear", 0.5 * g["wheelbase"])
         geo = GemGeometry(**{k: g[k] for k in ("wheelbase", "cog_to_front", "max_steer") if k in g})
         params = dataclasses.replace(params, geometry=geo)
     return params

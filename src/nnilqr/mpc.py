@@ -45,7 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nnilqr import ilqr, ilqr_numba
 from nnilqr.coverage import Coverage
-from nnilqr.reference import Reference, progress_window
+from nnilqr.reference import PathError, Reference, progress_window
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
 from nnilqr.vehicles.tracking import TrackingProblem
 
@@ -400,6 +400,11 @@ class MPC:
         self.config = config
         self.name = name
         #: the model's training coverage: the OOD score of each step (None: no score)
+        n_cov = problem._kinematics.model_dim + problem.m
+        if coverage is not None and coverage.d != n_cov:
+            raise ValueError(
+                f"MPC: the coverage has {coverage.d} channels, the model's (x, u) {n_cov}"
+            )
         self.coverage = coverage
         self._settings = config.settings
         #: the backend that solves (``config.backend``, or "jax" when the compiled kernel does
@@ -535,6 +540,7 @@ class MPC:
     def step(self, obs: Observation) -> tuple[NDArray[np.float64], StepRecord]:
         """One control period (module docstring). Returns ``(u [m], record)``."""
         t0 = time.perf_counter()
+        self._ood = math.nan  # this step's score, once it has one
         waiting = self._wait_for_fix(obs, t0)
         if waiting is not None:
             return waiting
@@ -543,8 +549,14 @@ class MPC:
         pose = np.asarray(obs.pose, dtype=np.float64)
         window = self.config.projection_window
         if self._t_proj is not None:  # progress bounded by the speed: no jump across a crossing
-            window = progress_window(window, float(obs.model_state[0]), obs.t - self._t_proj)
-        proj = self.reference.project(pose[0], pose[1], pose[2], s_prev=self.s_prev, window=window)
+            elapsed = max(obs.t - self._t_proj, self.spec.dt)  # a period passes between steps
+            window = progress_window(window, float(obs.model_state[0]), elapsed)
+        try:
+            proj = self.reference.project(
+                pose[0], pose[1], pose[2], s_prev=self.s_prev, window=window
+            )
+        except (PathError, IndexError):  # a pose in another frame or unit: not ours to track
+            return self._fallback(None, t0, "invalid_observation")
         self.s_prev = float(proj.s)
         self._t_proj = float(obs.t)
         self._ood = self._ood_score(obs.model_state)

@@ -174,7 +174,8 @@ def _measure_states(
 def _metrics(log: pd.DataFrame) -> RunMetrics:
     """``run_metrics`` of the run log; a run that ended before its first GNSS fix has no
     measured figures (NaN) but keeps the true ones."""
-    if log["gps_valid"].any():
+    measured = log[["cte_meas", "v_meas", "v_ref_meas"]].to_numpy(dtype=np.float64)
+    if np.isfinite(measured).all(axis=1).any():  # a fix with a usable position (not NaN)
         return run_metrics(log)
     fix = log.assign(cte_meas=0.0, v_meas=0.0, v_ref_meas=0.0)  # placeholders, replaced below
     nan = TrackingErrors(ace=math.nan, mce=math.nan, ave=math.nan, mve=math.nan)
@@ -286,7 +287,7 @@ def run(
                 reason = "diverged"
                 detail = (
                     f"t = {t:.2f} s: plant speed {float(state[index['v']]):.3g} m/s exceeds "
-                    f"{v_diverged:.3g} m/s (twice the top speed): the plant diverged"
+                    f"{v_diverged:.3g} m/s (SimConfig.max_speed's rule): the plant diverged"
                 )
                 break
             x, y, th, v = (float(state[index[n]]) for n in ("x", "y", "heading", "v"))
