@@ -256,7 +256,7 @@ def train_on_simulated_driving(
     """
     vdef = vehicles.get(vehicle)
     t0 = time.perf_counter()
-    plant = vdef.make_plant(None, None)[0] if plant is None else plant
+    plant = vdef.plant()[0] if plant is None else plant
     rec = collect.drive(plant, vdef.joystick(plant), minutes, seed, progress=progress)
     log = collect.record_to_log(
         rec,
@@ -461,7 +461,7 @@ def run_track(
 ) -> tuple[sim.RunResult, list[Path]]:
     """One closed-loop run; with ``out_dir`` also its log (Parquet) and figures."""
     vdef = vehicles.get(vehicle)
-    plant = vdef.make_plant(None, None)[0] if plant is None else plant
+    plant = vdef.plant()[0] if plant is None else plant
     result = sim.run(
         plant,
         controller,

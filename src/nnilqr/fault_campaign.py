@@ -287,7 +287,7 @@ def run_one(task: RunTask, config: CampaignConfig) -> dict[str, Any]:
     vdef = vehicles.get(task.vehicle)
     ref = reference(task.vehicle, config)
     row: dict[str, Any] = asdict(task)
-    plant = vdef.make_plant(None, None)[0]
+    plant = vdef.plant()[0]
     ctrl = make_controller(task.controller, task.vehicle, ref)
     fault = _fault(task.kind, plant, config)
     row["fault"] = fault.describe()

@@ -958,8 +958,8 @@ class Recording:
 
 
 def default_plant(vehicle: str) -> Plant:
-    """A fresh plant of ``vehicle`` with its default parameters (``VehicleDef.make_plant``)."""
-    return vehicles.get(vehicle).make_plant(None, None)[0]
+    """A fresh plant of ``vehicle`` with its default parameters (``VehicleDef.plant``)."""
+    return vehicles.get(vehicle).plant()[0]
 
 
 def record_run(
