@@ -665,6 +665,10 @@ def stop_pool(pool: ProcessPoolExecutor) -> None:
             proc.terminate()
     for proc in procs:
         proc.join(timeout=5)
+    # let the executor's management thread see its workers gone and close its wake-up pipe
+    # now: left to the interpreter's exit hook, it writes to that pipe after it was closed and
+    # prints an "Exception ignored" traceback after the one-line Ctrl-C message
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _worker_ready() -> int:
