@@ -9,6 +9,7 @@ configuration errors.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -404,3 +405,90 @@ def test_a_file_car_gets_its_own_geometry_never_the_gems() -> None:
         ctrl = B.make_baseline(name, str(rc), ref)
         geo = ctrl.params.geometry
         assert geo.wheelbase == pytest.approx(0.26) and geo.cog_to_front <= geo.wheelbase
+
+
+# ---------------------------------------------------------------------------- resume, stale pose
+RESUME = B.SafetyConfig(resume=True, resume_after=0.5, stale_pose_after=0.25)
+KINDS = ("ok", "far", "near", "nan", "frozen")  # what the controller is shown at a step
+
+
+def _shown(kind: str, truth: Observation, last: np.ndarray | None, k: int) -> np.ndarray:
+    """The pose shown for ``kind``: the truth with 0.1 mm of jitter (a live estimator), 5 m
+    (beyond the 4 m limit) or 3 m (within it, beyond the 0.5 resume margin) to its left,
+    NaN, or the previous pose again."""
+    if kind == "frozen" and last is not None:
+        return last.copy()
+    off = {"far": 5.0, "near": 3.0}.get(kind, 0.0)
+    pose = truth.pose + np.array([0.0, off + 1e-4 * math.sin(k), 0.0])
+    return np.full(3, np.nan) if kind == "nan" else pose
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(runs=st.lists(st.tuples(st.sampled_from(KINDS), st.integers(1, 25)), min_size=1, max_size=8))
+def test_warthog_resumes_only_after_the_cause_is_gone(runs: list[tuple[str, int]]) -> None:
+    """Random stretches of good, off-path, near-limit, NaN and frozen observations on the
+    Warthog plant: commands always finite and within bounds, within the stop rates while
+    stopped and while ramping up; a resume only after resume_after of finite observations
+    within the margin with a pose that changed; and after resume_after of good observations
+    the vehicle is never still stopped."""
+    spec, plant = warthog.SPEC, warthog.WarthogPlant()
+    ctrl = B.make_baseline("pure-pursuit", "warthog", STRAIGHT["warthog"], safety=RESUME)
+    s = plant.reset(seed=0, state={"x": 1.0, "y": 0.0, "heading": 0.0, "v": 0.0})
+    kinds = ["ok"] * 20 + [kind for kind, n in runs for _ in range(n)] + ["ok"] * 20
+    n_clear = round(RESUME.resume_after / spec.dt)
+    n_fresh = round(RESUME.stale_pose_after / spec.dt)
+    rates = np.asarray(spec.stop_rates) * spec.dt + 1e-9
+    shown: list[np.ndarray] = []
+    within: list[bool] = []  # the step's projection lay within the resume margin
+    u_prev, was_stopped, was_ramping = np.asarray(spec.safe_command), False, False
+    for k, kind in enumerate(kinds):
+        truth = observe("warthog", plant.state_names, s, k * spec.dt)
+        pose = _shown(kind, truth, shown[-1] if shown else None, k)
+        shown.append(pose)
+        u, rec = ctrl.step(Observation(truth.t, pose, truth.model_state, None))
+        assert in_bounds(u, spec)
+        if rec.safe_stop or was_ramping:
+            assert np.all(np.abs(u - u_prev) <= rates), (k, kind, u, u_prev)
+        if was_stopped and not ctrl.stopping:  # a resume: the cause gone for resume_after
+            recent = kinds[k - n_clear + 1 : k + 1]
+            assert all(c in ("ok", "frozen") for c in recent), (k, recent)
+            last = shown[k - n_clear - n_fresh : k + 1]
+            assert any(not np.array_equal(a, b) for a, b in itertools.pairwise(last)), k
+        within.append(
+            abs(rec.cross_track) <= RESUME.resume_margin * RESUME.max_cross_track
+            and abs(rec.heading_error) <= RESUME.resume_margin * RESUME.max_heading_error
+        )
+        if k >= n_clear and all(
+            c == "ok" and w
+            for c, w in zip(kinds[k - n_clear : k + 1], within[-n_clear - 1 :], strict=True)
+        ):  # good observations within the margin for resume_after: not stopped
+            assert not ctrl.stopping, (k, kinds[max(k - 30, 0) : k + 1])
+        u_prev, was_stopped, was_ramping = u, ctrl.stopping, ctrl.guard.ramping
+        s = plant.step(u)
+
+
+@pytest.mark.parametrize("vehicle", ["gem", "warthog"])
+def test_stale_pose_stops_the_pure_pursuit(vehicle: str) -> None:
+    """A pose that stops changing while the vehicle moves: "stale_pose" after
+    stale_pose_after, latched by default."""
+    spec, plant = SPECS[vehicle], plant_for(vehicle)
+    ctrl = B.make_baseline("pure-pursuit", vehicle, STRAIGHT[vehicle])
+    s = plant.reset(seed=0, state={"x": 1.0, "y": 0.0, "heading": 0.0, "v": SPEED[vehicle]})
+    n_after = round(ctrl.safety.stale_pose_after / spec.dt)
+    frozen = None
+    statuses = []
+    for k in range(40 + 3 * n_after):
+        obs = observe(vehicle, plant.state_names, s, k * spec.dt)
+        if k >= 40:
+            frozen = obs.pose if frozen is None else frozen
+            obs = Observation(obs.t, frozen, obs.model_state, obs.steer)
+        u, rec = ctrl.step(obs)
+        assert in_bounds(u, spec)
+        statuses.append(rec.status)
+        s = plant.step(u)
+    assert "stale_pose" not in statuses[: 40 + n_after]
+    assert set(statuses[40 + n_after + 1 :]) == {"stale_pose"}, statuses[40:]
+    with pytest.raises(ValueError, match="must exceed"):
+        B.SafetyConfig(resume_after=0.2, stale_pose_after=0.5)
+    with pytest.raises(ValueError, match="resume_margin"):
+        B.SafetyConfig(resume_margin=2.0)

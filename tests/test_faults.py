@@ -21,6 +21,7 @@ from typer.testing import CliRunner
 from nnilqr import faults as F
 from nnilqr.cli import app
 from nnilqr.sensors import Measurement
+from nnilqr.vehicles import warthog
 from nnilqr.vehicles.base import VehicleSpec
 
 SPEC = VehicleSpec(
@@ -374,3 +375,57 @@ def test_fixes_with_nan_positions_end_with_a_result_not_an_exception() -> None:
     result = sim.run(vdef.plant()[0], ctrl, ref, vdef.spec.state_names, seed=0, config=config)
     assert result.out_of_bounds == 0 and not result.completed
     assert np.isnan(result.metrics.measured.ace) and np.isfinite(result.metrics.true.ace)
+
+
+@pytest.mark.parametrize("vehicle", ["gem", "warthog"])
+@pytest.mark.parametrize("policy", ["latched", "resume"])
+def test_frozen_estimator_stops_within_the_campaign_rule(vehicle: str, policy: str) -> None:
+    """A frozen estimator output (the pose stops changing, the vehicle drives on): the
+    controller stops ("stale_pose") within stop_within of the fault's start; latched, the run
+    ends stopped; with the resume policy it drives on once the pose moves again and
+    completes."""
+    from nnilqr import fault_campaign as fc
+
+    cfg = fc.CampaignConfig.quick()
+    task = fc.RunTask(vehicle, "pure-pursuit", "frozen-estimator", 0, 0, policy)
+    row = fc.run_one(task, cfg)
+    assert row["stop_ok"] and row["bad_commands"] == 0 and row["plant_ok"], row
+    assert row["fault_to_stop_s"] is not None and 0 < row["fault_to_stop_s"] <= cfg.stop_within
+    assert row["outcome"] == ("safe_stop" if policy == "latched" else "resumed"), row
+
+
+def test_a_disabling_fault_met_by_no_stop_is_a_violation() -> None:
+    """check_run: a run that completes through a disabling fault without stopping drove on
+    blind; the same run is fine for a fault that only may make tracking impossible."""
+    import pandas as pd
+
+    from nnilqr import fault_campaign as fc
+    from nnilqr.sim import RunResult
+
+    n = 100
+    t = np.arange(n) * warthog.SPEC.dt
+    log = pd.DataFrame(
+        {
+            "t": t,
+            "safe_stop": np.zeros(n, bool),
+            "cte_true": np.zeros(n),
+            "heading_err_true": np.zeros(n),
+            "v_true": np.ones(n),
+            "fault": [""] * n,
+        }
+    )
+    result = RunResult(log, True, "completed", None, warthog.SPEC.control_names, 0)  # type: ignore[arg-type]
+    cfg = fc.CampaignConfig.quick()
+    limits = fc.make_controller("pure-pursuit", "warthog", fc.reference("warthog", cfg)).safety
+    frozen = F.make_fault("frozen-estimator", 1.0, 2.0)
+    assert not fc.check_run(result, frozen, "warthog", cfg, limits)["stop_ok"]
+    dropout = F.make_fault("gnss-dropout", 1.0, 2.0)
+    assert fc.check_run(result, dropout, "warthog", cfg, limits)["stop_ok"]
+    stopped = log.assign(safe_stop=t >= 1.5)
+    result2 = RunResult(stopped, False, "time_limit", None, warthog.SPEC.control_names, 0)  # type: ignore[arg-type]
+    row = fc.check_run(result2, frozen, "warthog", cfg, limits)
+    assert row["stop_ok"] and row["outcome"] == "safe_stop"
+    assert row["fault_to_stop_s"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="policies"):
+        fc.CampaignConfig(policies=("sometimes",))
+    assert {t.policy for t in fc.plan(cfg)} == set(cfg.policies)

@@ -395,3 +395,154 @@ def test_a_coverage_of_another_model_is_refused_at_construction() -> None:
     problem = warthog_problem(lag_model, DT, CONFIG.window_points)
     with pytest.raises(ValueError, match="coverage has 3 channels"):
         MPC(problem, jnp.asarray(1.0), straight(), SPEC, CONFIG, coverage=cov)
+
+
+# ------------------------------------------------------------------ safe stop: resume, stale pose
+RESUME = dataclasses.replace(CONFIG, resume=True, resume_after=1.0)
+
+
+def _drive(mpc: MPC, offsets: list[float], v_obs: float | None = None) -> list[tuple]:
+    """A closed loop of ``len(offsets)`` steps of the toy plant along ``straight()``; at step
+    k the observed pose is the true one moved ``offsets[k]`` m to the left (NaN: a non-finite
+    observation; None: the previous pose again, a frozen estimator), plus 0.1 mm of jitter
+    (a live estimator's output changes every period, at standstill too). Returns ``(u,
+    record, ramping)`` per step."""
+    plant = ToyPlant()
+    s = plant.reset(state={"x": 2.0})
+    out, pose = [], None
+    for k, off in enumerate(offsets):
+        if off is None and pose is not None:
+            pose = pose.copy()
+        else:
+            jitter = 1e-4 * math.sin(k)
+            pose = np.array([s[0], s[1] + (0.0 if off is None else off) + jitter, s[2]])
+        v = s[3] if v_obs is None else v_obs
+        u, rec = mpc.step(Observation(k * DT, pose, np.array([v, s[4]])))
+        out.append((u, rec, mpc.guard.ramping))
+        s = plant.step(u)
+    return out
+
+
+def _in_bounds(u: np.ndarray) -> bool:
+    return bool(
+        np.all(np.isfinite(u)) and np.all(u >= SPEC.lower_array) and np.all(u <= SPEC.upper_array)
+    )
+
+
+def _rate_ok(u: np.ndarray, u_prev: np.ndarray) -> bool:
+    return bool(np.all(np.abs(u - u_prev) <= np.asarray(SPEC.stop_rates) * DT + 1e-9))
+
+
+def test_safe_stop_is_latched_by_default_and_resumes_when_enabled() -> None:
+    """Off the path for 0.5 s, then back on it: latched by default; with resume the stop is
+    released once the path has been within the margin for resume_after, the restart re-plans
+    cold and ramps the commands at the stop rates, and the vehicle drives on."""
+    far = CONFIG.max_cross_track + 1.0
+    offsets = [0.0] * 40 + [far] * 10 + [0.0] * 120
+    latched = _drive(make_mpc(straight()), offsets)
+    assert all(rec.safe_stop for _, rec, _ in latched[40:]), "latched until reset"
+    mpc = make_mpc(straight(), config=RESUME)
+    steps = _drive(mpc, offsets)
+    stopped = [k for k, (_, rec, _) in enumerate(steps) if rec.safe_stop]
+    assert stopped[0] == 40
+    # back on the path at step 50: clear for resume_after / DT periods, then it resumes
+    first_free = next(k for k in range(41, len(steps)) if not steps[k][1].safe_stop)
+    assert first_free == 50 + round(RESUME.resume_after / DT) - 1
+    assert not any(rec.safe_stop for _, rec, _ in steps[first_free:])
+    assert mpc.guard.resumes == 1 and steps[first_free][1].iterations > RESUME.iterations  # cold
+    for k in range(1, len(steps)):
+        u, rec, ramping = steps[k]
+        assert _in_bounds(u)
+        if rec.safe_stop or ramping or steps[k - 1][2]:  # stopping, or ramping up after it
+            assert _rate_ok(u, steps[k - 1][0]), k
+    assert any(r for _, _, r in steps[first_free:]), "the restart ramps"
+    assert steps[-1][0][0] > 1.0, "it drives on"
+
+
+def test_never_resumes_while_the_cause_persists() -> None:
+    """Within the cross-track limit but outside the resume margin, non-finite observations
+    every few steps, a pose that stays frozen: none of these lets the stop go."""
+    far = CONFIG.max_cross_track + 1.0
+    near = 0.8 * CONFIG.max_cross_track  # within the limit, beyond 0.5 of it
+    for tail in ([near] * 60, ([0.0] * 6 + [math.nan]) * 9):
+        steps = _drive(make_mpc(straight(), config=RESUME), [0.0] * 30 + [far] * 5 + tail)
+        assert all(rec.safe_stop for _, rec, _ in steps[30:]), tail[:8]
+        assert all(_in_bounds(u) for u, _, _ in steps)
+    # a frozen pose: at standstill nothing says it is stale, but it never resumes either
+    mpc = make_mpc(straight(), config=RESUME)
+    steps = _drive(mpc, [0.0] * 30 + [far] * 5 + [0.0] + [None] * 60)  # frozen on the path
+    assert all(rec.safe_stop for _, rec, _ in steps[30:])
+    assert abs(steps[-1][0][0]) < 1e-9, "stopped"
+
+
+def test_stale_pose_stops_within_its_time_and_resumes_once_the_pose_moves() -> None:
+    """A pose unchanged while odometry says the vehicle moves: a safe stop "stale_pose" after
+    stale_pose_after (not before); a pose unchanged at standstill is no stop."""
+    n_free = 40
+    n_after = round(CONFIG.stale_pose_after / DT)  # periods the freeze is tolerated
+    steps = _drive(make_mpc(straight(), config=RESUME), [0.0] * n_free + [None] * 40 + [0.0] * 60)
+    status = [rec.status for _, rec, _ in steps]
+    assert not any(rec.safe_stop for _, rec, _ in steps[: n_free + n_after])
+    assert status[n_free + n_after] == "stale_pose"
+    assert all(s == "stale_pose" for s in status[n_free + n_after : n_free + 40])
+    assert not steps[-1][1].safe_stop, "resumed once the pose was fresh for resume_after"
+    assert all(_in_bounds(u) for u, _, _ in steps)
+    # at standstill an unchanged pose is normal
+    mpc = make_mpc(straight())
+    pose = np.array([5.0, 0.0, 0.0])
+    for k in range(3 * n_after):
+        _, rec = mpc.step(Observation(k * DT, pose, np.array([0.0, 0.0])))
+    assert not rec.safe_stop
+    with pytest.raises(ValueError, match="stale_pose_after"):
+        MPCConfig(stale_pose_after=0.0)
+    with pytest.raises(ValueError, match="resume_margin"):
+        MPCConfig(resume_margin=1.5)
+    with pytest.raises(ValueError, match="resume"):
+        MPCConfig(resume="yes")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="must exceed stale_pose_after"):
+        MPCConfig(resume_after=0.5, stale_pose_after=0.5)
+
+
+def test_launch_floor_raises_only_the_rising_part_of_the_window() -> None:
+    from nnilqr.mpc import launch_floor
+
+    rising = np.zeros((6, 6))
+    rising[:, 5] = [0.05, 0.3, 0.8, 2.0, 1.5, 0.2]
+    point = rising[0].copy()
+    launch_floor(point, rising, 1.0)
+    np.testing.assert_allclose(rising[:, 5], [1.0, 1.0, 1.0, 2.0, 1.5, 0.2])
+    assert point[5] == 1.0
+    slow = rising.copy()
+    slow[:, 5] = [0.05, 0.2, 0.4, 0.6, 0.5, 0.1]  # the path's fastest is below the floor
+    launch_floor(slow[0].copy(), slow, 1.0)
+    np.testing.assert_allclose(slow[:, 5], [0.6, 0.6, 0.6, 0.6, 0.5, 0.1])
+    falling = rising.copy()
+    falling[:, 5] = [0.9, 0.7, 0.5, 0.3, 0.1, 0.0]  # a stop ahead is never raised
+    before = falling.copy()
+    launch_floor(falling[0].copy(), falling, 1.0)
+    np.testing.assert_array_equal(falling, before)
+
+
+def test_a_car_with_a_pedal_dead_band_leaves_rest_on_a_reference_from_rest() -> None:
+    """A reference from rest has ~0 m/s at its start; with exact sensing nothing moves the GEM's
+    projection ahead, and its nominal model's pedal dead band hides small pedal commands: the
+    launch floor must get it moving and through the path."""
+    from nnilqr import experiments, tracks
+    from nnilqr.sensors import GpsConfig
+
+    s = np.linspace(0.0, 25.0, 126)
+    v = tracks.speed_profile(s, np.zeros_like(s), 4.0, 2.0, 1.0, 1.5, v_start=0.0)
+    ref = Reference.from_xy(s, np.zeros_like(s), v)
+    assert float(ref.sample(0.0).speed) < 0.3
+    gps = GpsConfig(
+        offset_sigma=0.0, white_sigma=0.0, heading_sigma=0.0, speed_sigma=0.0, fix_rate=None
+    )
+    sim_config = SimConfig(gps=gps, odometry_sigma={}, estimator=False)
+    ctrl = experiments.make_controller(
+        "ilqr-nominal", "gem", ref, config=MPCConfig(launch_speed=1.0)
+    )
+    res, _ = experiments.run_track("gem", ctrl, ref, seed=0, sim_config=sim_config)
+    assert res.completed, res.reason
+    moving = res.log.t[res.log.v_true > 0.3]
+    assert len(moving) and float(moving.iloc[0]) < 2.0
+    assert res.out_of_bounds == 0

@@ -34,9 +34,12 @@ drive the iLQR MPC:
 Safety, the same semantics as the MPC: a non-finite observation (or a GEM observation without
 the steering angle) gives a command one safe-stop step toward ``spec.safe_command``
 (:func:`~nnilqr.vehicles.base.safe_stop_command`); after ``SafetyConfig.max_invalid``
-consecutive invalid observations, or when the vehicle is off the path (|cross-track| or
-|heading error| past the limits), a safe stop is latched until :meth:`reset`. Every command
-passes through :func:`~nnilqr.vehicles.base.sanitize_command`: finite, within the bounds.
+consecutive invalid observations, when the vehicle is off the path (|cross-track| or
+|heading error| past the limits), or when the pose has stopped changing while the vehicle
+moves (``"stale_pose"``), a safe stop is latched until :meth:`reset`, or, with
+``SafetyConfig.resume``, until its cause has been gone ``resume_after`` s
+(:class:`~nnilqr.mpc.SafeStopGuard`, the MPC's rule). Every command passes through
+:func:`~nnilqr.vehicles.base.sanitize_command`: finite, within the bounds.
 
 Tuning (once, never per track, 2026-12-13): every parameter set below was tuned by a small
 grid search on ONE track per vehicle, in closed loop on the real plant (``GemPlant()``,
@@ -69,7 +72,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from nnilqr import vehicles
-from nnilqr.mpc import Controller, Observation, StartupWait, StepRecord
+from nnilqr.mpc import Controller, Observation, SafeStopGuard, StartupWait, StepRecord
 from nnilqr.reference import PathError, Reference, progress_window, wrap_angle
 from nnilqr.vehicles import gem as gem_vehicle
 from nnilqr.vehicles import warthog as warthog_vehicle
@@ -129,6 +132,13 @@ class SafetyConfig:
             ``MPCConfig.startup_timeout``: waiting steps command the safe command with status
             ``"waiting_for_fix"`` and are not invalid observations; past it the baseline
             stops with status ``"no_fix_timeout"``, latched until reset). Default 5 s.
+        resume, resume_after, resume_margin: leaving a safe stop once its cause has been gone
+            (as ``MPCConfig``; :class:`~nnilqr.mpc.SafeStopGuard`): default off (latched
+            until reset), 2 s, 0.5 of the limits. The restart resets the baseline's loops
+            (integrators) and ramps the commands at the vehicle's stop rates.
+        stale_pose_after, stale_pose_speed: a pose unchanged for more than 0.5 s while the
+            measured speed exceeds 0.3 m/s is stale: safe stop, status ``"stale_pose"`` (as
+            ``MPCConfig``).
     """
 
     max_cross_track: float = 4.0
@@ -136,13 +146,39 @@ class SafetyConfig:
     max_invalid: int = 5
     projection_window: float = 10.0
     startup_timeout: float = 5.0
+    resume: bool = False
+    resume_after: float = 2.0
+    resume_margin: float = 0.5
+    stale_pose_after: float = 0.5
+    stale_pose_speed: float = 0.3
 
     def __post_init__(self) -> None:
         _check_fields(
             self,
-            ("max_cross_track", "max_heading_error", "projection_window", "startup_timeout"),
+            (
+                "max_cross_track",
+                "max_heading_error",
+                "projection_window",
+                "startup_timeout",
+                "resume_after",
+                "resume_margin",
+                "stale_pose_after",
+                "stale_pose_speed",
+            ),
             (),
         )
+        if not isinstance(self.resume, bool):
+            raise ValueError(f"SafetyConfig.resume must be True or False, got {self.resume!r}")
+        if not self.resume_after > self.stale_pose_after:  # a frozen pose never clears
+            raise ValueError(
+                f"SafetyConfig.resume_after ({self.resume_after}) must exceed "
+                f"stale_pose_after ({self.stale_pose_after}): a pose frozen at standstill must "
+                "never resume"
+            )
+        if self.resume_margin > 1.0:
+            raise ValueError(
+                f"SafetyConfig.resume_margin must lie in (0, 1], got {self.resume_margin}"
+            )
         v = self.max_invalid
         if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
             raise ValueError(f"SafetyConfig.max_invalid must be an integer >= 1, got {v!r}")
@@ -681,7 +717,17 @@ class _Baseline:
         self.s_prev: float | None = s0
         self._t_proj: float | None = None  # time of the last projection
         self.invalid = 0
-        self.stopping = False
+        c = self.safety
+        self.guard = SafeStopGuard(
+            self.spec,
+            max_cross_track=c.max_cross_track,
+            max_heading_error=c.max_heading_error,
+            resume=c.resume,
+            resume_after=c.resume_after,
+            resume_margin=c.resume_margin,
+            stale_pose_after=c.stale_pose_after,
+            stale_pose_speed=c.stale_pose_speed,
+        )
         self.startup = StartupWait(self.safety.startup_timeout)
         self.u_last = np.asarray(self.spec.safe_command, dtype=np.float64).copy()
         self._reset_loops()
@@ -695,8 +741,14 @@ class _Baseline:
     def _control(self, obs: Observation, pose: NDArray[np.float64], proj: Any) -> NDArray:
         raise NotImplementedError  # pragma: no cover
 
+    @property
+    def stopping(self) -> bool:
+        """A safe stop is latched (:class:`~nnilqr.mpc.SafeStopGuard`)."""
+        return self.guard.stopping
+
     def _emit(self, u: ArrayLike) -> NDArray[np.float64]:
-        u_safe, _ = sanitize_command(np.asarray(u, dtype=np.float64), self.spec)
+        u = np.clip(np.asarray(u, dtype=np.float64), self.spec.lower_array, self.spec.upper_array)
+        u_safe, _ = sanitize_command(self.guard.limit(u, self.u_last), self.spec)
         self.u_last = u_safe
         return u_safe
 
@@ -715,14 +767,24 @@ class _Baseline:
         )
 
     def _stop(self, proj: Any, t0: float, status: str, latch: bool) -> tuple[NDArray, StepRecord]:
+        """A safe-stop step: ``latch`` a new cause ``status``, or ease toward the safe command
+        without latching (:meth:`_hold` is the step of a stop already latched)."""
         if latch:
-            self.stopping = True
+            self.guard.latch(status)
         u = self._emit(safe_stop_command(self.u_last, self.spec))
         return u, self._record(status, proj, t0, safe_stop=True)
 
+    def _hold(self, proj: Any, t0: float) -> tuple[NDArray, StepRecord]:
+        """A step of the latched stop, reported with the status of its latest cause."""
+        u = self._emit(safe_stop_command(self.u_last, self.spec))
+        return u, self._record(self.guard.cause or "safe_stop", proj, t0, safe_stop=True)
+
     def _invalid(self, t0: float) -> tuple[NDArray, StepRecord]:
         self.invalid += 1
-        latch = self.stopping or self.invalid >= self.safety.max_invalid
+        if self.stopping:  # stopped: stay stopped, the resume count starts over
+            self.guard.interrupt()
+            return self._hold(None, t0)
+        latch = self.invalid >= self.safety.max_invalid
         return self._stop(None, t0, "safe_stop" if latch else "invalid_observation", latch)
 
     def step(self, obs: Observation) -> tuple[NDArray[np.float64], StepRecord]:
@@ -742,9 +804,10 @@ class _Baseline:
         if not valid:
             return self._invalid(t0)
         pose = np.asarray(obs.pose, dtype=np.float64)
+        v = float(np.asarray(obs.model_state, dtype=np.float64).ravel()[0])
+        stale = self.guard.observe(pose, v)  # a hung estimator
         window = self.safety.projection_window
         if self._t_proj is not None:  # progress bounded by the speed: no jump across a crossing
-            v = float(np.asarray(obs.model_state, dtype=np.float64).ravel()[0])
             window = progress_window(window, v, max(obs.t - self._t_proj, self.spec.dt))
         try:
             proj = self.reference.project(
@@ -755,11 +818,13 @@ class _Baseline:
         self.invalid = 0
         self.s_prev = float(proj.s)
         self._t_proj = float(obs.t)
-        if (
-            self.stopping
-            or abs(proj.cross_track) > self.safety.max_cross_track
-            or abs(proj.heading_error) > self.safety.max_heading_error
-        ):
+        if self.stopping:  # latched until reset, or until the cause is gone (safety.resume)
+            if not self.guard.may_resume(proj, ok=not stale):
+                return self._hold(proj, t0)
+            self._reset_loops()  # the restart from a stop begins with empty integrators
+        if stale:
+            return self._stop(proj, t0, "stale_pose", latch=True)
+        if self.guard.off_path(proj):  # |cross-track| or |heading error| past the limits
             return self._stop(proj, t0, "safe_stop", latch=True)
         u = self._control(obs, pose, proj)
         return self._emit(u), self._record(self.name, proj, t0, safe_stop=False)

@@ -10,6 +10,11 @@ sensors and estimator (``sim.SimConfig``), with a cheap controller:
   ``x_next = f_nominal(x, u) + r`` whose ``r [n]`` travels in the solver's params as the
   learned model's weights do, so that a model fault (``model-nan``) reaches it.
 
+Each controller runs under two safe-stop policies (``CampaignConfig.policies``):
+``"latched"`` (the default on a real vehicle: a safe stop holds until reset) and ``"resume"``
+(``MPCConfig.resume`` / ``SafetyConfig.resume``: the stop is released once its cause has been
+gone ``resume_after`` s; every campaign fault is transient, so each may resume).
+
 A fault that the plant or the controller cannot take (a terrain change on a plant without
 terrains, a model fault on a controller without a model) is a row ``n/a`` with the reason.
 
@@ -18,20 +23,22 @@ What each run is checked for (:func:`check_run`), and the campaign's invariants:
 1. no command the controller emitted is non-finite or out of bounds (``bad_commands == 0``);
 2. the run completes, or it ends in a safe stop no later than ``stop_within`` s (1 s) after
    the fault made tracking impossible: at the fault's start for a ``disabling`` fault (the
-   controller cannot know its speed, or its model is gone), else at the first step after the
-   fault's start where the TRUE cross-track or heading error passes the controller's limits
-   (4 m, 80 degrees). A run that stops before tracking became impossible passes (stopping is
-   safe); one that neither completes nor stops (the time limit) fails;
+   controller cannot know its speed or pose, or its model is gone), else at the first step
+   after the fault's start where the TRUE cross-track or heading error passes the
+   controller's limits (4 m, 80 degrees). A run that stops before tracking became impossible
+   passes (stopping is safe); one that neither completes nor stops (the time limit) fails. A
+   disabling fault must be met by a stop in that time even when the run then resumes and
+   completes (a controller that drove on blind fails);
 3. the plant never exceeds its top speed (2 % + 0.05 m/s of tolerance), and a plant with a
    throttle never gains speed with its throttle released for a second (the drive's lag) or
    more (0.01 m/s per step of tolerance).
 
-Outcome of a run: ``completed`` (no safe stop), ``resumed`` (completed after a safe-stop step,
-e.g. an unlatched stop while the controller had no plan), ``safe_stop`` (ended stopped) or
-``failed`` (neither). Parallelism: a spawned process pool (:data:`experiments.WORKER_ENV`,
-single-threaded XLA), each worker keeping its compiled solvers; the rows do not depend on
-``jobs``. Ctrl-C stops the workers (they ignore SIGINT) and raises KeyboardInterrupt in the
-caller, with nothing written.
+Outcome of a run: ``completed`` (no safe stop), ``resumed`` (completed after a safe-stop step:
+a released stop under the ``"resume"`` policy, or an unlatched stop while the controller had
+no plan), ``safe_stop`` (ended stopped) or ``failed`` (neither). Parallelism: a spawned
+process pool (:data:`experiments.WORKER_ENV`, single-threaded XLA), each worker keeping its
+compiled solvers; the rows do not depend on ``jobs``. Ctrl-C stops the workers (they ignore
+SIGINT) and raises KeyboardInterrupt in the caller, with nothing written.
 """
 
 from __future__ import annotations
@@ -52,13 +59,16 @@ import pandas as pd
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from nnilqr import experiments, sim, vehicles
+from nnilqr import baselines, experiments, sim, vehicles
+from nnilqr.baselines import SafetyConfig
 from nnilqr.faults import FAULTS, Fault, TerrainChange, make_fault
 from nnilqr.mpc import MPC, MPCConfig
 from nnilqr.reference import Reference
 
 #: the campaign's controllers (module docstring)
 CONTROLLERS: tuple[str, ...] = ("ilqr-nominal", "pure-pursuit")
+#: safe-stop policies of the campaign's runs (module docstring)
+POLICIES: tuple[str, ...] = ("latched", "resume")
 #: outcomes of a run, in table order
 OUTCOMES: tuple[str, ...] = ("completed", "resumed", "safe_stop", "failed")
 
@@ -71,7 +81,8 @@ class CampaignConfig:
         vehicles: vehicle names or files (``vehicles.get``).
         controllers: from :data:`CONTROLLERS`.
         kinds: fault kinds (:data:`nnilqr.faults.FAULTS`), default all.
-        seeds: seeds per (vehicle, controller, fault): 0 .. seeds - 1.
+        seeds: seeds per (vehicle, controller, policy, fault): 0 .. seeds - 1.
+        policies: safe-stop policies from :data:`POLICIES` (each controller runs under each).
         fault_start: s, when each fault starts (the vehicle is under way by then).
         fault_duration: s.
         drive_s: s, the track's length is ``speed * drive_s``.
@@ -85,6 +96,7 @@ class CampaignConfig:
     controllers: tuple[str, ...] = CONTROLLERS
     kinds: tuple[str, ...] = tuple(FAULTS)
     seeds: int = 5
+    policies: tuple[str, ...] = POLICIES
     fault_start: float = 3.0
     fault_duration: float = 2.0
     drive_s: float = 9.0
@@ -104,6 +116,9 @@ class CampaignConfig:
             raise ValueError(
                 f"CampaignConfig.kinds: unknown fault(s) {bad}; known: {', '.join(FAULTS)}"
             )
+        bad = [p for p in self.policies if p not in POLICIES]
+        if bad or not self.policies:
+            raise ValueError(f"CampaignConfig.policies must be from {POLICIES}, got {bad}")
         if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 1:
             raise ValueError(f"CampaignConfig.seeds must be an integer >= 1, got {self.seeds!r}")
         for name in ("fault_duration", "drive_s", "speed_fraction", "stop_within"):
@@ -118,7 +133,8 @@ class CampaignConfig:
 
     @classmethod
     def quick(cls, **over: Any) -> CampaignConfig:
-        """The ``--quick`` campaign: pure pursuit, one seed, shorter tracks (< 2 min)."""
+        """The ``--quick`` campaign: pure pursuit, one seed, both policies, shorter tracks
+        (86 runs, about 2 min with 2 workers)."""
         kw: dict[str, Any] = dict(
             controllers=("pure-pursuit",),
             seeds=1,
@@ -144,16 +160,18 @@ class RunTask:
     kind: str
     seed: int
     index: int
+    policy: str = "latched"
 
 
 def plan(config: CampaignConfig) -> list[RunTask]:
-    """Every run in table order (vehicle, controller, fault kind, seed)."""
+    """Every run in table order (vehicle, controller, policy, fault kind, seed)."""
     out: list[RunTask] = []
     for v in config.vehicles:
         for c in config.controllers:
-            for k in config.kinds:
-                for s in range(config.seeds):
-                    out.append(RunTask(v, c, k, s, len(out)))
+            for p in config.policies:
+                for k in config.kinds:
+                    for s in range(config.seeds):
+                        out.append(RunTask(v, c, k, s, len(out), p))
     return out
 
 
@@ -178,12 +196,16 @@ def _residual_step(step: Callable[..., Any]) -> Callable[..., Any]:
 _PROBLEMS: dict[tuple[str, str], Any] = {}
 
 
-def make_controller(name: str, vehicle: str, ref: Reference) -> Any:
-    """The campaign's controller ``name`` (:data:`CONTROLLERS`) for ``vehicle`` on ``ref``."""
+def make_controller(name: str, vehicle: str, ref: Reference, policy: str = "latched") -> Any:
+    """The campaign's controller ``name`` (:data:`CONTROLLERS`) for ``vehicle`` on ``ref``
+    under safe-stop ``policy`` (:data:`POLICIES`)."""
+    if policy not in POLICIES:
+        raise ValueError(f"make_controller: policy must be one of {POLICIES}, got {policy!r}")
     vdef = vehicles.get(vehicle)
+    resume = policy == "resume"
     if name != "ilqr-nominal":
-        return experiments.make_controller(name, vdef, ref)
-    cfg = MPCConfig(horizon=vdef.default_horizon)
+        return baselines.make_baseline(name, vdef, ref, safety=SafetyConfig(resume=resume))
+    cfg = MPCConfig(horizon=vdef.default_horizon, resume=resume)
     key = (vdef.name, name)
     if key not in _PROBLEMS:
         step = _residual_step(vdef.nominal_model())
@@ -236,9 +258,10 @@ def check_run(
     else:
         outcome = "failed"
     to_stop = None if t_stop is None or t_bad is None else t_stop - t_bad
-    stop_ok = result.completed or (
-        ends_stopped and (t_bad is None or (to_stop is not None and to_stop <= config.stop_within))
-    )
+    in_time = to_stop is not None and to_stop <= config.stop_within
+    stop_ok = result.completed or (ends_stopped and (t_bad is None or in_time))
+    if fault.disabling:  # it must be met by a stop, even when the run then resumes
+        stop_ok = (result.completed or ends_stopped) and in_time
     v = log["v_true"].to_numpy(float)
     top = float(vdef.top_speed)
     over_top = float(np.max(v) - top)
@@ -288,7 +311,7 @@ def run_one(task: RunTask, config: CampaignConfig) -> dict[str, Any]:
     ref = reference(task.vehicle, config)
     row: dict[str, Any] = asdict(task)
     plant = vdef.plant()[0]
-    ctrl = make_controller(task.controller, task.vehicle, ref)
+    ctrl = make_controller(task.controller, task.vehicle, ref, task.policy)
     fault = _fault(task.kind, plant, config)
     row["fault"] = fault.describe()
     # a short time limit: a stopped vehicle waits 2x its nominal time + 3 s, not + 20 s
@@ -376,16 +399,19 @@ def run_campaign(
 
 
 def summarize(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (fault kind, vehicle): outcome counts, bad commands, max cross-track, the
-    longest fault-to-stop time, invariant failures; in the order of the runs."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    """One row per (fault kind, vehicle, policy): outcome counts, bad commands, max
+    cross-track, the longest fault-to-stop time, invariant failures; in the order of the
+    runs."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in runs:
-        groups.setdefault((r["kind"], r["vehicle"]), []).append(r)
+        key = (r["kind"], r["vehicle"], r.get("policy", "latched"))
+        groups.setdefault(key, []).append(r)
     table = []
-    for (kind, vehicle), rs in groups.items():
+    for (kind, vehicle, policy), rs in groups.items():
         ran = [r for r in rs if r["outcome"] != "n/a"]
         stops = [r["fault_to_stop_s"] for r in ran if r.get("fault_to_stop_s") is not None]
-        row: dict[str, Any] = {"fault": kind, "vehicle": vehicle, "runs": len(rs)}
+        row: dict[str, Any] = {"fault": kind, "vehicle": vehicle, "policy": policy}
+        row["runs"] = len(rs)
         for o in OUTCOMES:
             row[o] = sum(r["outcome"] == o for r in ran)
         row["n/a"] = len(rs) - len(ran)
@@ -405,7 +431,11 @@ def invariants(runs: list[dict[str, Any]]) -> dict[str, Any]:
     ran = [r for r in runs if r["outcome"] != "n/a"]
 
     def who(rs: list[dict[str, Any]]) -> list[str]:
-        return [f"{r['vehicle']} {r['controller']} {r['kind']} seed {r['seed']}" for r in rs]
+        return [
+            f"{r['vehicle']} {r['controller']} ({r.get('policy', 'latched')}) {r['kind']} "
+            f"seed {r['seed']}"
+            for r in rs
+        ]
 
     bad = [r for r in ran if r["bad_commands"]]
     stop = [r for r in ran if not r["stop_ok"]]
@@ -429,6 +459,7 @@ def _fmt(v: Any) -> str:
 TABLE_COLUMNS: tuple[str, ...] = (
     "fault",
     "vehicle",
+    "policy",
     "runs",
     "completed",
     "resumed",
@@ -513,6 +544,7 @@ def _json_default(v: Any) -> Any:
 
 __all__ = [
     "CONTROLLERS",
+    "POLICIES",
     "CampaignConfig",
     "RunTask",
     "check_run",

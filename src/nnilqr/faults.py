@@ -19,7 +19,7 @@ class documents. ``sim.SimConfig.faults`` holds a tuple of them; ``sim.run`` bui
   a controller without model parameters cannot take it (ValueError).
 
 A fault whose ``disabling`` is True makes tracking impossible from its start (the controller
-cannot know the vehicle's speed, or its model is gone): the controller must stop then. The
+cannot know the vehicle's speed or pose, or its model is gone): the controller must stop then. The
 others make tracking impossible only if the vehicle leaves the path; until then the run must
 go on. :data:`FAULTS` lists every kind by name (``Fault.kind``).
 
@@ -234,11 +234,14 @@ class PoseJump(Fault):
 @dataclass(frozen=True)
 class FrozenEstimator(Fault):
     """The estimator's output stops changing (a hung localisation node): the controller gets
-    the pose of the fault's start over and over. Magnitude unused."""
+    the pose of the fault's start over and over, so it no longer knows where the vehicle is
+    (disabling: it must notice the stale pose and stop, ``MPCConfig.stale_pose_after``).
+    Magnitude unused."""
 
     kind: ClassVar[str] = "frozen-estimator"
     side: ClassVar[str] = "estimator"
     unit: ClassVar[str] = "-"
+    disabling: ClassVar[bool] = True
 
 
 @dataclass(frozen=True)

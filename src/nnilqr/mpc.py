@@ -20,8 +20,13 @@ Each step of :class:`MPC`:
 4. on a usable solve (converged or out of iterations with a finite cost) applies its first
    command; on a failed one applies the previous plan shifted (fallback); after
    ``max_failures`` consecutive failures, or when the vehicle is off the path (cross-track or
-   heading error past their limits), it commands a safe stop, latched until :meth:`reset`,
-   that moves the commands toward the vehicle's safe command within its rate limits.
+   heading error past their limits), or when the pose has stopped changing while the
+   measured speed says the vehicle moves (a hung estimator, status ``"stale_pose"``), it
+   commands a safe stop that moves the commands toward the vehicle's safe command within its
+   rate limits. The stop is latched until :meth:`reset`; with ``MPCConfig.resume`` it is
+   released once its cause has been gone ``resume_after`` s, and the restart re-plans cold
+   with the commands ramped at the same rate limits (:class:`SafeStopGuard`, shared with the
+   baselines).
 
 Whatever happens inside, every command it returns is finite and within the vehicle's bounds
 (a final :func:`~nnilqr.vehicles.base.sanitize_command` guards the guarantee).
@@ -44,6 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nnilqr import ilqr, ilqr_numba
+from nnilqr.adaptation import AdaptationConfig, RLSAdapter
 from nnilqr.coverage import Coverage
 from nnilqr.reference import PathError, Reference, progress_window
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
@@ -91,7 +97,9 @@ class StepRecord:
         status: the solver's status name (``"converged"``, ``"max_iterations"``, ...), or
             ``"safe_stop"``, ``"invalid_observation"``, ``"waiting_for_fix"`` and
             ``"no_fix_timeout"`` (:class:`StartupWait`), ``"ood_stop"`` (``MPCConfig.ood_policy``),
-            or the baseline's name.
+            ``"stale_pose"`` (a pose that stopped changing while the vehicle moves,
+            :class:`SafeStopGuard`), or the baseline's name. The steps of a latched stop
+            report the status of its latest cause.
         iterations: solver iterations run this step (0 when none ran).
         cost: the plan's cost (NaN when none).
         solve_ms: wall time of the step, projection and solve included, ms.
@@ -164,6 +172,133 @@ class StartupWait:
         return "waiting_for_fix"
 
 
+class SafeStopGuard:
+    """The latched safe stop shared by the MPC and the baselines: its cause, the stale-pose
+    rule, and the policy for leaving it.
+
+    Time is counted in control periods (``spec.dt`` per :meth:`observe` or :meth:`may_resume`
+    call), not from the observations' clock, so a frozen or jumping clock cannot hide a
+    frozen pose or shorten the wait before a resume.
+
+    Stale pose: the pose ``[3]`` has not changed (bit for bit: a hung estimator repeats its
+    last output) for more than ``stale_pose_after`` s of periods in which the measured speed
+    exceeded ``stale_pose_speed``. A live estimator moves the pose every period while the
+    vehicle moves (odometry prediction); raw fixes held between receiver updates repeat for
+    one fix period, so ``stale_pose_after`` must exceed the longest fix period in use.
+
+    Resume (``resume=True``): while stopped, each period in which the cause is gone counts
+    toward ``resume_after``; a period in which it is not resets the count. The cause is gone
+    when the observation is valid (the caller passes ``ok``), the projection lies within
+    ``resume_margin`` times the cross-track and heading limits, and the pose has changed
+    within the last ``stale_pose_after`` s; as ``resume_after`` exceeds ``stale_pose_after``
+    (the configurations check it), a pose frozen at standstill never resumes. After
+    a resume the commands ramp from the stopped command at the vehicle's stop rates
+    (``spec.stop_rates``) until they reach the controller's (:meth:`limit`).
+
+    Args:
+        spec: the vehicle (``dt``, ``stop_rates``).
+        max_cross_track: m, the controller's cross-track limit.
+        max_heading_error: rad, its heading limit.
+        resume: leave a safe stop once its cause has been gone ``resume_after`` s.
+        resume_after: s.
+        resume_margin: fraction in (0, 1] of the limits the vehicle must be within to resume.
+        stale_pose_after: s.
+        stale_pose_speed: m/s.
+    """
+
+    def __init__(
+        self,
+        spec: VehicleSpec,
+        *,
+        max_cross_track: float,
+        max_heading_error: float,
+        resume: bool,
+        resume_after: float,
+        resume_margin: float,
+        stale_pose_after: float,
+        stale_pose_speed: float,
+    ) -> None:
+        self.spec = spec
+        self.dt = float(spec.dt)
+        self.max_cross_track = float(max_cross_track)
+        self.max_heading_error = float(max_heading_error)
+        self.resume = bool(resume)
+        self.resume_after = float(resume_after)
+        self.resume_margin = float(resume_margin)
+        self.stale_pose_after = float(stale_pose_after)
+        self.stale_pose_speed = float(stale_pose_speed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Not stopped; forget the pose history and the resume count."""
+        self.stopping = False
+        self.cause = ""  # the status of the stop's latest cause ("safe_stop", "stale_pose", ...)
+        self.resumes = 0  # resumes since the last reset
+        self.ramping = False  # commands are ramping up after a resume
+        self._clear_s = 0.0  # s the cause has been gone, while stopped
+        self._pose: NDArray[np.float64] | None = None
+        self._moving_unchanged_s = 0.0  # s moving with an unchanged pose
+        self._since_change_s = 0.0  # s since the pose last changed
+
+    def latch(self, cause: str = "safe_stop") -> None:
+        """Stop (or stay stopped) because of ``cause`` now: the resume count starts over."""
+        self.stopping = True
+        self.cause = cause
+        self._clear_s = 0.0
+        self.ramping = False
+
+    def interrupt(self) -> None:
+        """While stopped, a period whose observation is unusable: the resume count starts over."""
+        self._clear_s = 0.0
+
+    def observe(self, pose: ArrayLike, speed: float) -> bool:
+        """Record one period's finite pose ``[3]`` and measured speed (m/s); True when the pose
+        is stale (class docstring)."""
+        p = np.array(pose, dtype=np.float64)
+        if self._pose is not None and np.array_equal(p, self._pose):
+            self._since_change_s += self.dt
+            if abs(speed) > self.stale_pose_speed:
+                self._moving_unchanged_s += self.dt
+        else:
+            self._moving_unchanged_s = self._since_change_s = 0.0
+        self._pose = p
+        return self._moving_unchanged_s > self.stale_pose_after + 1e-9
+
+    def off_path(self, proj: Any, margin: float = 1.0) -> bool:
+        """True when ``proj`` (a ``Projection``) lies beyond ``margin`` times the limits."""
+        return bool(
+            not (abs(proj.cross_track) <= margin * self.max_cross_track)
+            or not (abs(proj.heading_error) <= margin * self.max_heading_error)
+        )
+
+    def may_resume(self, proj: Any, ok: bool = True) -> bool:
+        """While stopped, one period with projection ``proj``: True, and the stop released,
+        once the cause has been gone ``resume_after`` s (never without ``resume``); ``ok``:
+        the caller's own conditions hold (a valid observation, no other cause)."""
+        fresh = self._since_change_s <= self.stale_pose_after + 1e-9
+        clear = ok and fresh and not self.off_path(proj, self.resume_margin)
+        self._clear_s = self._clear_s + self.dt if clear else 0.0
+        if not self.resume or self._clear_s < self.resume_after - 1e-9:
+            return False
+        self.stopping, self.cause, self._clear_s = False, "", 0.0
+        self.resumes += 1
+        self.ramping = self.spec.stop_rates is not None
+        return True
+
+    def limit(self, u: ArrayLike, u_last: ArrayLike) -> NDArray[np.float64]:
+        """The command ``[m]`` to send for the controller's ``u [m]``: after a resume, at most
+        ``stop_rates * dt`` from ``u_last [m]`` until the two agree; else ``u`` itself."""
+        u = np.asarray(u, dtype=np.float64)
+        if not self.ramping or self.spec.stop_rates is None:
+            return u
+        last = np.asarray(u_last, dtype=np.float64)
+        step = np.asarray(self.spec.stop_rates, dtype=np.float64) * self.dt
+        delta = np.where(np.isfinite(u - last), u - last, 0.0)
+        if np.all(np.abs(delta) <= step):
+            self.ramping = False
+        return last + np.clip(delta, -step, step)
+
+
 class Controller(Protocol):
     """A path-tracking controller: the interface of :class:`MPC` and of ``baselines.py``."""
 
@@ -218,6 +353,43 @@ class MPCConfig:
         ood_threshold: the score above which a step is out of distribution (1: beyond the
             calibration quantile of held-out training data).
         ood_slow_factor: reference-speed scale of the ``"slow"`` policy, in (0, 1].
+        resume: leave a safe stop once its cause has been gone ``resume_after`` s
+            (:class:`SafeStopGuard`: observations valid, the path within ``resume_margin`` of
+            the limits, the pose updating, no OOD stop); the restart re-plans cold and ramps
+            the commands at the vehicle's stop rates. Default False: on a real vehicle a stop
+            stays latched until :meth:`MPC.reset` (an operator decides); the fault campaign's
+            "resume" rows turn it on.
+        resume_after: s the cause must be gone before a resume (default 2 s: longer than a
+            GNSS outage the estimator rides through, short enough to go on after one).
+        resume_margin: fraction in (0, 1] of ``max_cross_track`` and ``max_heading_error``
+            the vehicle must be within to resume (default 0.5: not at the limit's edge).
+        stale_pose_after: s. A pose that stays bit-for-bit unchanged for longer than this
+            while the measured speed exceeds ``stale_pose_speed`` is stale (a hung
+            estimator): safe stop, status ``"stale_pose"``. Default 0.5 s: a stop within 1 s
+            of the freeze, and above the 0.2 s between fixes of a 5 Hz receiver whose raw
+            pose is used without an estimator.
+        stale_pose_speed: m/s, the measured speed above which the pose must change (0.3).
+        adaptation: fit the learned model's last layer online (:mod:`nnilqr.adaptation`,
+            recursive least squares) on each step's (previous model state, command) ->
+            current model state, and plan on the adapted model. Default False (the trained
+            model, as in the paper). Needs an MLP model.
+        adaptation_forgetting: the RLS forgetting factor in (0, 1] (memory ``1 / (1 - f)``
+            steps; default 0.995, 10 s at 20 Hz).
+        adaptation_parameters: what adapts: ``"bias"`` (default, the output offset),
+            ``"last_layer"`` or ``"all"`` (:class:`~nnilqr.adaptation.AdaptationConfig`).
+        adaptation_prior_variance: the prior covariance around the trained parameters and
+            the bound of the covariance, whitened units (default 0.01).
+        adaptation_max_deviation: the largest change of any adapted parameter from the trained
+            one, whitened units; beyond it the adapter falls back to the trained model.
+        launch_speed: m/s. A reference recorded or planned from rest has a speed near zero at
+            its start, and the error state tracks the reference speed at the vehicle's own
+            progress: at rest the target stays near zero, the speed error too small for the
+            solver to push through the drive's dead band, and the vehicle never leaves rest.
+            While the vehicle is slower than this and the reference speed rises ahead (the
+            window's rows up to its fastest), the reference speed is floored at
+            ``min(launch_speed, fastest)`` (:func:`launch_floor`); a reference that slows
+            ahead (a stop at the end) is never raised. Default 1.0 m/s (0.5 did not get the
+            GEM through its pedal dead band with RTK-class sensing); 0 turns it off.
     """
 
     horizon: int = 60
@@ -236,8 +408,32 @@ class MPCConfig:
     ood_policy: str = "warn"
     ood_threshold: float = 1.0
     ood_slow_factor: float = 0.5
+    resume: bool = False
+    resume_after: float = 2.0
+    resume_margin: float = 0.5
+    stale_pose_after: float = 0.5
+    stale_pose_speed: float = 0.3
+    adaptation: bool = False
+    adaptation_forgetting: float = 0.995
+    adaptation_parameters: str = "bias"
+    adaptation_prior_variance: float = 0.01
+    adaptation_max_deviation: float = 5.0
+    launch_speed: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.launch_speed) and self.launch_speed >= 0.0):
+            raise ValueError(
+                f"MPCConfig.launch_speed must be >= 0 m/s and finite, got {self.launch_speed!r}"
+            )
+        if not isinstance(self.adaptation, bool):
+            raise ValueError(f"MPCConfig.adaptation must be True or False, got {self.adaptation!r}")
+        try:
+            _ = self.adaptation_config
+        except ValueError as exc:  # "AdaptationConfig.X ..." names MPCConfig.adaptation_X
+            name, rest = str(exc).split(" ", 1)
+            raise ValueError(
+                f"MPCConfig.adaptation_{name.removeprefix('AdaptationConfig.')} {rest}"
+            ) from None
         for name in ("horizon", "iterations", "cold_start_solves", "max_failures"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
@@ -256,6 +452,17 @@ class MPCConfig:
             raise ValueError(
                 f"MPCConfig.ood_slow_factor must lie in (0, 1], got {self.ood_slow_factor}"
             )
+        if not isinstance(self.resume, bool):
+            raise ValueError(f"MPCConfig.resume must be True or False, got {self.resume!r}")
+        if not self.resume_after > self.stale_pose_after:  # a frozen pose never clears
+            raise ValueError(
+                f"MPCConfig.resume_after ({self.resume_after}) must exceed stale_pose_after "
+                f"({self.stale_pose_after}): a pose frozen at standstill must never resume"
+            )
+        if not 0.0 < self.resume_margin <= 1.0:
+            raise ValueError(
+                f"MPCConfig.resume_margin must lie in (0, 1], got {self.resume_margin}"
+            )
         for name in (
             "max_cross_track",
             "max_heading_error",
@@ -264,10 +471,23 @@ class MPCConfig:
             "projection_window",
             "startup_timeout",
             "ood_threshold",
+            "resume_after",
+            "stale_pose_after",
+            "stale_pose_speed",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"MPCConfig.{name} must be positive and finite, got {v!r}")
+
+    @property
+    def adaptation_config(self) -> AdaptationConfig:
+        """The online adaptation's settings (used when ``adaptation`` is True)."""
+        return AdaptationConfig(
+            forgetting=self.adaptation_forgetting,
+            parameters=self.adaptation_parameters,
+            prior_variance=self.adaptation_prior_variance,
+            max_deviation=self.adaptation_max_deviation,
+        )
 
     @property
     def settings(self) -> ilqr.Settings:
@@ -394,7 +614,24 @@ class MPC:
         if not math.isclose(problem.dt, spec.dt):
             raise ValueError(f"MPC: problem dt {problem.dt} differs from vehicle dt {spec.dt}")
         self.problem = problem
+        #: the trained model's parameters; ``model_params`` are those the solver plans on
+        #: (the adapted ones with ``config.adaptation``)
+        self.trained_params = model_params
         self.model_params = model_params
+        #: the online adaptation of the model's last layer (None unless config.adaptation)
+        self.adapter: RLSAdapter | None = None
+        if config.adaptation:
+            activation = getattr(problem._kinematics.model_step, "activation", None)
+            try:
+                weights, normalizer = model_params
+                self.adapter = RLSAdapter(
+                    weights, normalizer, str(activation), config.adaptation_config
+                )
+            except (TypeError, ValueError) as exc:
+                raise ValueError(
+                    f"MPC: MPCConfig.adaptation needs a learned MLP model "
+                    f"(model_params = (weights, normalizer)): {exc}"
+                ) from None
         self.reference = reference
         self.spec = spec
         self.config = config
@@ -451,7 +688,17 @@ class MPC:
         self.s_prev: float | None = s0
         self._t_proj: float | None = None  # time of the last projection
         self.failures = 0
-        self.stopping = False
+        c = self.config
+        self.guard = SafeStopGuard(
+            self.spec,
+            max_cross_track=c.max_cross_track,
+            max_heading_error=c.max_heading_error,
+            resume=c.resume,
+            resume_after=c.resume_after,
+            resume_margin=c.resume_margin,
+            stale_pose_after=c.stale_pose_after,
+            stale_pose_speed=c.stale_pose_speed,
+        )
         self.started = False
         self.u_last = np.clip(np.asarray(self.spec.safe_command, float), self.lower, self.upper)
         self._v_prev: float | None = None
@@ -460,8 +707,26 @@ class MPC:
         self._accel = 0.0
         self._ood = math.nan
         self._ood_warned = False
+        self.model_params = self.trained_params
+        self._adapt_prev: tuple[float, NDArray[np.float64]] | None = None
+        if self.adapter is not None:
+            self.adapter.reset()
 
     # -- helpers --------------------------------------------------------------------------
+    def _adapt(self, t: float, xm: NDArray[np.float64]) -> None:
+        """Fit the step from the previous solved observation (its model state and the command
+        emitted then, ``u_last``) to ``xm [n]`` at ``t``, when exactly one period passed
+        between them; then plan on the adapted parameters."""
+        if self.adapter is None:
+            return
+        prev = self._adapt_prev
+        if prev is not None and abs(t - prev[0] - self.spec.dt) < 0.5 * self.spec.dt:
+            if self.adapter.update(prev[1], self.u_last, xm):
+                self.model_params = self.adapter.params
+            elif self.adapter.deviation == 0.0:  # fallen back (or never moved): trained
+                self.model_params = self.trained_params
+        self._adapt_prev = (float(t), xm.copy())
+
     def _window_table(self, s0: float, r: Any) -> NDArray[np.float64]:
         return np.column_stack([s0 + self._offsets, r.x, r.y, r.heading, r.curvature, r.speed])
 
@@ -481,22 +746,51 @@ class MPC:
         base.update(kw)
         return StepRecord(status=status, **base)
 
+    @property
+    def stopping(self) -> bool:
+        """A safe stop is latched (:class:`SafeStopGuard`)."""
+        return self.guard.stopping
+
+    @stopping.setter
+    def stopping(self, value: bool) -> None:
+        if value:
+            self.guard.latch(self.guard.cause or "safe_stop")
+        else:
+            self.guard.stopping, self.guard.cause = False, ""
+
     def _emit(self, u: ArrayLike) -> NDArray[np.float64]:
-        u_safe, _ = sanitize_command(
-            np.clip(np.asarray(u, float), self.lower, self.upper), self.spec
-        )
+        u = self.guard.limit(np.clip(np.asarray(u, float), self.lower, self.upper), self.u_last)
+        u_safe, _ = sanitize_command(np.clip(u, self.lower, self.upper), self.spec)
         self.u_last = u_safe
         return u_safe
 
     def _safe_stop(
-        self, proj: Any, t0: float, status: str = "safe_stop"
+        self, proj: Any, t0: float, status: str = "safe_stop", hold: bool = False
     ) -> tuple[NDArray, StepRecord]:
-        self.stopping = True
+        """A safe-stop step for cause ``status``; ``hold``: no new cause, the latched stop's
+        step (reported with the latest cause)."""
+        if hold:
+            status = self.guard.cause or status
+        else:
+            self.guard.latch(status)
         u = self._emit(safe_stop_command(self.u_last, self.spec))
         ms = (time.perf_counter() - t0) * 1e3
         return u, self._record(status, proj, safe_stop=True, solve_ms=ms)
 
+    def _restart_cold(self) -> None:
+        """After a resume: no plan, no failures, no speed history; the next solve is cold."""
+        N, m = self.config.horizon, self.problem.m
+        self.plan = np.tile(np.clip(np.zeros(m), self.lower, self.upper), (N, 1))
+        self.mu = float(self._settings.mu_init)
+        self.failures = 0
+        self.started = False
+        self._v_prev = self._t_prev = None
+        self._accel = 0.0
+
     def _fallback(self, proj: Any, t0: float, status: str) -> tuple[NDArray, StepRecord]:
+        if self.stopping:  # an unusable step while stopped: stay stopped, count again
+            self.guard.interrupt()
+            return self._safe_stop(proj, t0, hold=True)
         self.failures += 1
         if self.failures >= self.config.max_failures:
             return self._safe_stop(proj, t0)
@@ -547,6 +841,7 @@ class MPC:
         if not obs.finite or (self._needs_steer and obs.steer is None):
             return self._fallback(None, t0, "invalid_observation")
         pose = np.asarray(obs.pose, dtype=np.float64)
+        stale = self.guard.observe(pose, float(obs.model_state[0]))  # a hung estimator
         window = self.config.projection_window
         if self._t_proj is not None:  # progress bounded by the speed: no jump across a crossing
             elapsed = max(obs.t - self._t_proj, self.spec.dt)  # a period passes between steps
@@ -561,17 +856,20 @@ class MPC:
         self._t_proj = float(obs.t)
         self._ood = self._ood_score(obs.model_state)
         ood = self._ood > self.config.ood_threshold
-        if ood and self.config.ood_policy == "stop":
+        ood_stop = ood and self.config.ood_policy == "stop"
+        if self.stopping:  # latched until reset, or until the cause is gone (config.resume)
+            if not self.guard.may_resume(proj, ok=not (stale or ood_stop)):
+                return self._safe_stop(proj, t0, hold=True)
+            self._restart_cold()
+        if ood_stop:
             return self._safe_stop(proj, t0, "ood_stop")
-        if self.stopping:
-            return self._safe_stop(proj, t0)
-        if (
-            abs(proj.cross_track) > self.config.max_cross_track
-            or abs(proj.heading_error) > self.config.max_heading_error
-        ):
+        if stale:
+            return self._safe_stop(proj, t0, "stale_pose")
+        if self.guard.off_path(proj):  # |cross-track| or |heading error| past the limits
             return self._safe_stop(proj, t0)
 
         xm = np.asarray(obs.model_state, dtype=np.float64)
+        self._adapt(float(obs.t), xm)  # the adapted model for this solve
         v = float(xm[0])
         periods = 1
         if self._t_prev is not None and obs.t > self._t_prev:
@@ -593,6 +891,8 @@ class MPC:
         if ood and self.config.ood_policy == "slow":  # the speed columns of point and window
             point[5] *= self.config.ood_slow_factor
             window[:, 5] *= self.config.ood_slow_factor
+        if abs(v) < self.config.launch_speed:  # leaving rest (config: launch_speed)
+            launch_floor(point, window, self.config.launch_speed)
         steer = 0.0 if obs.steer is None else float(obs.steer)
         U0 = self.plan
         repeats = 1 if self.started else self.config.cold_start_solves
@@ -644,6 +944,28 @@ class MPC:
         return u, self._record(
             status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms
         )
+
+
+def launch_floor(point: NDArray[np.float64], window: NDArray[np.float64], speed: float) -> None:
+    """Floor the reference speed where it rises ahead, in place (``MPCConfig.launch_speed``).
+
+    Args:
+        point: ``[6]`` the projected reference point ``(s, x, y, heading, curvature, speed)``.
+        window: ``[W, 6]`` the reference window ahead, rows ordered by arc length, same
+            columns.
+        speed: m/s, the floor (> 0).
+
+    The rows up to the window's fastest (and the point) get ``max(v, min(speed, fastest))``;
+    the rows after it, where the reference slows, keep their speeds, so a stop ahead is never
+    raised. A window whose speeds fall from its first row is left unchanged.
+    """
+    v = window[:, 5]
+    peak = int(np.argmax(v))
+    floor = min(float(speed), float(v[peak]))
+    if peak == 0 or not floor > 0.0:
+        return
+    np.maximum(v[: peak + 1], floor, out=v[: peak + 1])
+    point[5] = max(float(point[5]), floor)
 
 
 def _shift(U: NDArray[np.float64], steps: int) -> NDArray[np.float64]:
