@@ -17,6 +17,7 @@ from nnilqr.reference import (
     LocalFrame,
     PathError,
     Reference,
+    cap_speed,
     clean_path,
     progress_window,
     wrap_angle,
@@ -323,7 +324,9 @@ def test_property_points_on_path_project_to_zero(curve, data) -> None:
                 s_prev=s[i],
             )
             assert q.cross_track == pytest.approx(d, abs=1e-6)
-            assert q.s == pytest.approx(s[i], abs=1e-6)
+            # the heading spline agrees with the path's tangent to ~1e-6 rad, so the offset
+            # point's foot lies within |d| * 1e-6 of s[i]
+            assert q.s == pytest.approx(s[i], abs=1e-5)
 
 
 @settings(max_examples=60, deadline=None)
@@ -713,10 +716,12 @@ def test_real_paths_cleaned(real_data) -> None:
     assert rep.n_input == 2135
     # turning on the spot at s ~ 643 m: one stop (plus its tail), then a cusp
     assert rep.stops[0].tolist() == [1084, 1102] and rep.n_jitter_merged == 23
-    assert rep.cusp_rows.tolist() == [1109, 1671, 1842, 1984, 1988]
-    assert rep.cusp_s[0] == pytest.approx(643.0, abs=1.0)
-    assert [g.direction for g in rep.segments] == [1, 1, 1, 1, -1, 1]
-    assert rep.segments[0].length == pytest.approx(643.0, abs=1.0)
+    # and two pivots (a turn back within 2 m while moving: s ~ 242 m and ~ 1232 m)
+    assert rep.cusp_rows.tolist() == [405, 1109, 1671, 1842, 1984, 1988, 2065]
+    assert rep.n_pivots == 2
+    assert rep.cusp_s[1] == pytest.approx(643.0, abs=1.0)
+    assert [g.direction for g in rep.segments] == [1, 1, 1, 1, 1, -1, 1, 1]
+    assert rep.segments[0].length == pytest.approx(241.8, abs=1.0)
     assert rep.n_reverse_rows == 4 and len(rep.crossings) > 100  # overlapping laps
     # the hangar path: its th is ~pi off the travel direction, its speeds positive: forward
     df = pd.read_csv(rellis / "warthog_real__new_hanger_waypoints.csv")
@@ -725,3 +730,165 @@ def test_real_paths_cleaned(real_data) -> None:
     assert rep.stops.tolist() == [[0, 4], [136, 137]]
     k = cleaned.longest()
     assert rep.segments[k].direction == 1 and 72.0 < rep.segments[k].length < 76.0
+
+
+def test_clean_path_splits_at_a_pivot_spread_over_several_chords() -> None:
+    """A turn back of 170 deg along a 0.9 m arc (no chord pair turns more than 20 deg) is a
+    pivot: a cusp, the path split there; without the rule it is one segment."""
+    east = np.arange(0.0, 10.0, 0.25)
+    a = np.linspace(-np.pi / 2, np.pi / 2 - np.radians(10), 10)  # 170 deg around r = 0.3 m
+    back = np.arange(0.25, 8.0, 0.25)
+    hx = 10.0 + 0.3 * np.cos(a[-1]) - back * np.cos(np.radians(10))
+    hy = 0.3 + 0.3 * np.sin(a[-1]) + back * np.sin(np.radians(10))
+    x = np.r_[east, 10.0 + 0.3 * np.cos(a), hx]
+    y = np.r_[np.zeros(east.size), 0.3 + 0.3 * np.sin(a), hy]
+    v = np.ones(x.size)
+    chords = np.arctan2(np.diff(y), np.diff(x))
+    assert np.max(np.abs(np.angle(np.exp(1j * np.diff(chords))))) < np.radians(25)
+    rep = clean_path(x, y, v).report
+    assert rep.n_pivots == 1 and len(rep.segments) == 2
+    assert east.size <= rep.cusp_rows[0] < east.size + a.size
+    assert rep.cusp_s[0] == pytest.approx(10.0 + 0.45, abs=0.5)
+    assert "1 pivots" in rep.summary()
+    assert len(clean_path(x, y, v, options=CleanOptions(pivot_length=0.0)).report.segments) == 1
+    with pytest.raises(PathError, match="pivot_length"):
+        CleanOptions(pivot_length=-1.0)
+
+
+def test_clean_path_low_pass_removes_sub_vehicle_wiggles_and_keeps_turns() -> None:
+    """A 0.3 m wiggle of 1.5 m wavelength on a straight, then a turn of R = 10 m: low-passed
+    at 1 m the wiggle is gone (Gaussian gain exp(-2 pi^2 sigma^2 / lambda^2) ~ 1e-4) and the
+    turn moves inward by about sigma^2 / (2 R) = 5 cm; the report's largest shift is the
+    measured one."""
+    s1 = np.arange(0.0, 30.0, 0.1)
+    wig = np.where((s1 > 10) & (s1 < 20), 0.3 * np.sin(2 * np.pi * s1 / 1.5), 0.0)
+    th = np.arange(0.01, np.pi / 2, 0.01)
+    x = np.r_[s1, 30.0 + 10.0 * np.sin(th)]
+    y = np.r_[wig, 10.0 - 10.0 * np.cos(th)]
+    v = np.ones(x.size)
+    raw = clean_path(x, y, v)
+    smooth = clean_path(x, y, v, options=CleanOptions(smoothing_length=1.0, pivot_length=0.0))
+    assert len(smooth.report.segments) == 1
+    xs, ys, _ = smooth.segment(0)
+    xr, yr, _ = raw.segment(0)
+    np.testing.assert_array_equal(xr, raw.x) and np.testing.assert_array_equal(yr, raw.y)
+    straight = (xs > 12) & (xs < 18)
+    assert np.max(np.abs(ys[straight])) < 0.01  # the wiggle is gone
+    assert np.hypot(xs[[0, -1]] - x[[0, -1]], ys[[0, -1]] - y[[0, -1]]).max() < 1e-9  # ends
+    turn = np.arange(s1.size + 20, x.size - 20)  # away from the turn's ends
+    r = np.hypot(xs[turn] - 30.0, ys[turn] - 10.0)
+    assert np.all(r < 10.0) and np.all(r > 10.0 - 0.1)  # inward, by about 5 cm
+    shift = np.hypot(xs - x, ys - y)
+    assert smooth.report.smoothing_shift == pytest.approx(shift.max())
+    assert smooth.report.smoothing_shift == pytest.approx(0.3, abs=0.02)  # the wiggle's crest
+    assert "low-passed at 1 m" in smooth.report.summary()
+    assert raw.report.smoothing_shift == 0.0 and "low-passed" not in raw.report.summary()
+
+
+# ---------------------------------------------------------------------------------- speed cap
+_LIMITS = {"max_lateral_accel": 1.5, "max_yaw_rate": 1.0, "max_accel": 0.5, "max_decel": 1.0}
+
+
+def _bend(ds: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """50 m straight, 10 m of radius 2.5 m, 50 m straight, driven at 3.2 m/s: s, kappa, v."""
+    s = np.arange(0.0, 110.0 + ds / 2, ds)
+    kappa = np.where((s >= 50.0) & (s <= 60.0), 1.0 / 2.5, 0.0)
+    return s, kappa, np.full_like(s, 3.2)
+
+
+def test_speed_cap_in_a_bend_brakes_before_it_and_keeps_the_straights() -> None:
+    s, kappa, v = _bend()
+    out = cap_speed(s, kappa, v, **_LIMITS)
+    bend = (s >= 50.0) & (s <= 60.0)
+    # in the bend: min(sqrt(1.5 * 2.5), 1.0 * 2.5) = 1.936 m/s (the lateral limit binds)
+    assert np.allclose(out[bend], math.sqrt(1.5 * 2.5))
+    # before it, braking at 1 m/s^2 from 3.2 m/s: v^2 = v_bend^2 + 2 a (50 - s)
+    d_brake = (3.2**2 - 1.5 * 2.5) / (2 * 1.0)
+    ramp = (s < 50.0) & (s > 50.0 - d_brake)
+    assert np.allclose(out[ramp], np.sqrt(1.5 * 2.5 + 2 * 1.0 * (50.0 - s[ramp])), atol=1e-9)
+    # after it, speeding up at 0.5 m/s^2; far from the bend the driven speed is kept
+    assert np.all(out <= v)
+    assert np.all(out[s < 50.0 - d_brake - 0.1] == 3.2)
+    assert np.all(out[s > 60.0 + (3.2**2 - 1.5 * 2.5) / (2 * 0.5) + 0.1] == 3.2)
+    dv2 = np.diff(out**2) / np.diff(s)
+    assert dv2.min() >= -2 * 1.0 - 1e-9 and dv2.max() <= 2 * 0.5 + 1e-9
+    # the yaw limit binds in a tighter bend: radius 1 m, min(sqrt(1.5), 1.0) = 1 m/s
+    out1 = cap_speed(s, np.where(kappa > 0, 1.0, 0.0), v, **_LIMITS)
+    assert np.allclose(out1[bend], 1.0)
+
+
+def test_speed_cap_keeps_a_slow_or_straight_path_and_a_slow_recorded_speed() -> None:
+    s, kappa, v = _bend()
+    assert np.array_equal(cap_speed(s, np.zeros_like(s), v, **_LIMITS), v)
+    slow = np.full_like(s, 1.0)  # under every cap: the driven speed, start and stop kept
+    slow[:5] = 0.0
+    assert np.array_equal(cap_speed(s, kappa, slow, **_LIMITS), slow)
+    none = dict(_LIMITS, max_lateral_accel=math.inf, max_yaw_rate=math.inf)
+    assert np.array_equal(cap_speed(s, kappa, v, **none), v)
+
+
+def test_speed_cap_averages_a_kink_over_the_vehicle_length() -> None:
+    """A kink: 1 rad of heading within 0.2 m (kappa 5 1/m). Averaged over 1 m, the vehicle
+    turns through it at 1 rad/m, and the cap is that of a 1 m radius."""
+    s, _, v = _bend(ds=0.01)
+    kappa = np.where((s >= 50.0) & (s < 50.2), 5.0, 0.0)
+    spike = cap_speed(s, kappa, v, **_LIMITS)
+    averaged = cap_speed(s, kappa, v, **_LIMITS, length=1.0)
+    assert spike.min() == pytest.approx(1.0 / 5.0)  # the yaw limit at kappa 5
+    assert averaged.min() == pytest.approx(1.0, rel=0.02)  # min(sqrt(1.5 / 1), 1 / 1)
+    with pytest.raises(PathError, match="length must be >= 0 m"):
+        cap_speed(s, kappa, v, **_LIMITS, length=-1.0)
+
+
+def test_speed_cap_wraps_round_a_closed_path() -> None:
+    """A bend just after the seam of a loop: the braking ramp lies at the end of the lap."""
+    s = np.arange(0.0, 100.0 + 0.025, 0.05)
+    kappa = np.where((s > 2.0) & (s < 8.0), 0.5, 0.0)
+    v = np.full_like(s, 3.0)
+    closed = cap_speed(s, kappa, v, **_LIMITS, closed=True)
+    opened = cap_speed(s, kappa, v, **_LIMITS)
+    assert closed[-1] == closed[0] < 3.0  # braking already at the seam
+    # braking from 3 m/s to sqrt(1.5 / 0.5) at 1 m/s^2 takes 3 m: from s = 99 m of the lap
+    assert np.all(closed[s > 99.05] < 3.0) and np.all(opened[s > 97.0] == 3.0)
+    assert np.all(closed[(s > 20.0) & (s < 98.95)] == 3.0)
+
+
+def test_reference_with_speed_cap_reports_what_it_cut() -> None:
+    t = np.linspace(0.0, 1.0, 400)
+    x = np.concatenate([np.linspace(-40.0, 0.0, 200), 2.5 * np.sin(np.pi * t), np.zeros(1)])
+    y = np.concatenate([np.zeros(200), 2.5 - 2.5 * np.cos(np.pi * t), np.zeros(1)])
+    x, y = x[:-1], y[:-1]
+    ref = Reference.from_xy(x, y, np.full_like(x, 3.2))
+    capped, cap = ref.with_speed_cap(**_LIMITS)
+    assert np.array_equal(capped.x, ref.x) and np.array_equal(capped.curvature, ref.curvature)
+    cut = ref.speed - capped.speed
+    assert cap.max_cut == pytest.approx(cut.max()) and cap.max_cut > 1.0
+    assert cap.capped_length == pytest.approx(np.count_nonzero(cut > 1e-6) * ref.ds)
+    assert "speed capped on" in cap.summary() and "max cut" in cap.summary()
+    _, none = ref.with_speed_cap(**dict(_LIMITS, max_lateral_accel=1e9, max_yaw_rate=1e9))
+    assert none.capped_length == 0.0 and "within" in none.summary()
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"max_lateral_accel": 0.0}, "max_lateral_accel must be > 0"),
+        ({"max_yaw_rate": -1.0}, "max_yaw_rate must be > 0"),
+        ({"max_decel": math.inf}, "max_decel must be > 0, got inf"),
+        ({"max_accel": math.nan}, "max_accel must be > 0"),
+    ],
+)
+def test_speed_cap_rejects_bad_limits(change: dict, match: str) -> None:
+    s, kappa, v = _bend()
+    with pytest.raises(PathError, match=match):
+        cap_speed(s, kappa, v, **{**_LIMITS, **change})
+
+
+def test_speed_cap_rejects_bad_arrays() -> None:
+    s, kappa, v = _bend()
+    with pytest.raises(PathError, match="s must increase"):
+        cap_speed(s[::-1], kappa, v, **_LIMITS)
+    with pytest.raises(PathError, match=r"speed\[3\] = -1.0 is negative"):
+        cap_speed(s, kappa, np.where(np.arange(len(s)) == 3, -1.0, v), **_LIMITS)
+    with pytest.raises(PathError):
+        cap_speed(s, kappa[:-1], v, **_LIMITS)

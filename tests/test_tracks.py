@@ -11,9 +11,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
+from scipy.ndimage import uniform_filter1d
 
 from nnilqr import tracks as T
-from nnilqr.reference import Reference
+from nnilqr import vehicles
+from nnilqr.reference import Reference, cap_speed
 from nnilqr.sensors import GpsConfig
 from nnilqr.vehicles.gem import GemPlant
 from nnilqr.vehicles.warthog import WarthogPlant
@@ -286,9 +288,15 @@ def test_unknown_names_list_the_known_ones() -> None:
         T.load_reference("rellis-loop", vehicle="gem")
     with pytest.raises(ValueError, match="unknown track"):
         T.ideal_geometry("nope")
-    assert set(T.list_tracks("warthog")) == {"warthog-combination", "rellis-loop", "rellis-hangar"}
+    assert set(T.list_tracks("warthog")) == {
+        "warthog-combination",
+        "rellis-loop",
+        "rellis-hangar",
+        "warthog-tamu-odom-3",
+        "warthog-tamu-odom-4",
+    }
     assert T.list_tracks("iac") == ["lvms-centreline"]
-    assert len(T.list_tracks()) == 10
+    assert len(T.list_tracks()) == 12
 
 
 def test_missing_real_data_names_the_file(tmp_path: Path) -> None:
@@ -324,7 +332,9 @@ def test_plot_track_writes_a_png(runs, tmp_path: Path) -> None:
 def test_real_references(real_data: Path) -> None:
     expected = {  # name: (length m, max speed m/s) measured from the files
         "rellis-hangar": (73.0, 1.75),
-        "rellis-loop": (640.0, 4.4),  # its first segment: the log turns back at s ~ 643 m
+        # its longest segment, between a pivot (a turn back within 2 m) at s ~ 242 m and
+        # the turn back at s ~ 643 m of the log
+        "rellis-loop": (382.0, 4.4),
         "gem-tamu-path": (1861.0, 9.5),
     }
     for name, (length, vmax) in expected.items():
@@ -342,3 +352,71 @@ def test_real_references(real_data: Path) -> None:
     ):
         gem = T.load_reference("gem-tamu-path", vehicle="gem", real_data_dir=real_data)
     assert gem.path_report.n_duplicates > 10_000
+
+
+# ---------------------------------------------------------------------------------- speed cap
+@pytest.mark.parametrize("name", sorted(T.TRACKS))
+def test_paper_track_profiles_lie_within_the_vehicle_limits(name: str) -> None:
+    """The ideal tracks' speed profiles (Table I's references) already respect the vehicle's
+    lateral and yaw limits: the recorded-path cap would change nothing there."""
+    d = vehicles.get(T.TRACKS[name].vehicle)
+    g = T.ideal_geometry(name)
+    v = cap_speed(
+        g.s, g.curvature, g.speed,
+        max_lateral_accel=d.max_lateral_accel, max_yaw_rate=d.max_yaw_rate,
+        max_accel=T.RECORDED_ACCEL, max_decel=T.RECORDED_DECEL,
+    )  # fmt: skip
+    assert np.array_equal(v, g.speed)
+
+
+def test_paper_tracks_are_never_capped() -> None:
+    """The recorded snake's fit has a curvature spike (0.24 1/m at its lead-out) that the cap
+    would slow for; the paper's references are what the simulated human drove, uncapped."""
+    rec = T.recorded("gem-snake").reference
+    d = vehicles.get("gem")
+    _, cap = rec.with_speed_cap(
+        max_lateral_accel=d.max_lateral_accel, max_yaw_rate=d.max_yaw_rate,
+        max_accel=T.RECORDED_ACCEL, max_decel=T.RECORDED_DECEL,
+    )  # fmt: skip
+    assert cap.capped_length > 0  # the cap would bite here ...
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # ... and loading the track reports no cap
+        ref = T.load_reference("snake", vehicle="gem")
+    assert np.array_equal(ref.speed, rec.speed)
+
+
+def test_a_reference_file_is_capped_for_its_vehicle(tmp_path: Path) -> None:
+    """A file path driven at 3.2 m/s round a 2.5 m radius: capped for the Warthog, with the
+    cap in the cleaning warning; without a vehicle the driven speed is kept."""
+    t = np.linspace(0.0, np.pi, 200)
+    straight = np.linspace(-30.0, -0.2, 150)
+    x = np.concatenate([straight, 2.5 * np.sin(t), straight[::-1]])
+    y = np.concatenate([np.zeros(150), 2.5 - 2.5 * np.cos(t), np.full(150, 5.0)])
+    path = tmp_path / "u_turn.csv"
+    import pandas as pd
+
+    pd.DataFrame({"x": x, "y": y, "v": np.full_like(x, 3.2)}).to_csv(path, index=False)
+    with pytest.warns(UserWarning, match=r"speed capped on .* m of path, max cut .* m/s"):
+        ref = T.load_reference(path, vehicle="warthog")
+    d = vehicles.get("warthog")
+    # the curvature as the cap sees it: averaged over the vehicle's length
+    n = round(T.RECORDED_SMOOTHING / ref.ds)
+    k = np.abs(uniform_filter1d(ref.curvature, n, mode="nearest"))
+    with np.errstate(divide="ignore"):
+        cap = np.minimum(np.sqrt(d.max_lateral_accel / k), d.max_yaw_rate / k)
+    assert np.all(ref.speed <= cap * (1 + 1e-9))
+    turn = np.abs(ref.curvature) > 0.3
+    assert turn.any() and ref.speed[turn].min() < 2.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        raw = T.load_reference(path)
+    assert raw.speed.max() == pytest.approx(3.2, abs=0.05) and raw.speed[turn].min() > 3.0
+
+
+def test_dead_reckoning_drives_a_circle() -> None:
+    t = np.linspace(0.0, 4 * np.pi, 4001)  # v = 1 m/s, w = 0.5 rad/s: radius 2 m, one lap
+    x, y = T.dead_reckon(t, np.ones_like(t), np.full_like(t, 0.5))
+    assert np.allclose(x, 2.0 * np.sin(0.5 * t), atol=1e-5)
+    assert np.allclose(y, 2.0 - 2.0 * np.cos(0.5 * t), atol=1e-5)
+    with pytest.raises(ValueError, match=r"run.csv: time must increase, row 2"):
+        T.dead_reckon(np.array([0.0, 0.05, 0.05, 0.1]), np.ones(4), np.zeros(4), "run.csv")

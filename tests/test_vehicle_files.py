@@ -89,6 +89,8 @@ def _write(tmp_path: Path, text: str) -> Path:
         (lambda t: t + "[mpc.weights]\ncontrol = [1.0]\n", "mpc.weights.control"),
         (lambda t: t + "[plant]\nwarp = 9\n", "plant.warp"),
         (lambda t: t + '[plant]\nv_tau = "3 furlong"\n', "plant.v_tau"),
+        (lambda t: "max_lateral_accel = -1.0\n" + t, "max_lateral_accel"),
+        (lambda t: 'max_yaw_rate = "2 m/s"\n' + t, "max_yaw_rate"),
     ],
 )
 def test_bad_input_is_one_line_naming_file_and_key(tmp_path: Path, edit, key: str) -> None:
@@ -122,6 +124,29 @@ def test_units_convert_and_top_speed_parses(tmp_path: Path) -> None:
     assert vf.vehicle.spec.control_units[1] == "rad/s"
     assert vf.vehicle.top_speed == pytest.approx(2.0)
     assert vf.log_scale == {"w_cmd": pytest.approx(math.pi / 180)}
+
+
+def test_turn_limits_from_the_file_or_what_the_family_knows(tmp_path: Path) -> None:
+    """The reference speed cap's limits: the file's keys (units converted), else half the
+    single track's tyre grip, the skid-steer plant's yaw rate at full command, or 0.4 g and no
+    yaw limit for a car."""
+    text = 'max_lateral_accel = 2.5\nmax_yaw_rate = "45 deg/s"\n' + BASE
+    given = load_vehicle(_write(tmp_path, text))
+    assert given.max_lateral_accel == pytest.approx(2.5)
+    assert given.max_yaw_rate == pytest.approx(math.pi / 4)
+    uni = load_vehicle(_write(tmp_path, BASE + "[plant]\nw_gain = 0.4\n"))
+    assert uni.max_yaw_rate == pytest.approx(0.4 * 1.0)  # w_gain x the 1 rad/s w_cmd bound
+    assert uni.max_lateral_accel == pytest.approx(0.4 * 9.80665)
+    iac = load_vehicle(IAC)
+    assert iac.max_lateral_accel == pytest.approx(0.5 * 1.5 * 9.80665)  # friction 1.5
+    assert iac.max_yaw_rate == math.inf
+    rc = load_vehicle(RC)
+    assert rc.max_lateral_accel == pytest.approx(0.4 * 9.80665) and rc.max_yaw_rate == math.inf
+    # the built-in vehicles: the Warthog's measured skid-steer limits, the GEM's 0.4 g
+    assert vehicles.get("warthog").max_yaw_rate < vehicles.get("warthog").spec.upper[1]
+    assert vehicles.get("gem").max_lateral_accel == pytest.approx(0.4 * 9.80665)
+    with pytest.raises(ValueError, match="lateral_accel_limit must be a positive number"):
+        dataclasses.replace(vehicles.get("gem"), lateral_accel_limit=0.0)
 
 
 # ---------------------------------------------------------------------------------- plants

@@ -60,6 +60,12 @@ Pipeline (``Reference.from_xy``; ``from_utm`` and ``from_latlon`` first map to a
 Closed paths wrap ``s`` modulo the length (heading gains the total turning per lap); open paths
 clamp ``s`` to ``[0, length]``: the reference stops at its ends.
 
+Speed cap (:func:`cap_speed`, :meth:`Reference.with_speed_cap`): a recorded speed may be more
+than the vehicle can turn at (a skid-steer robot driven at 3.2 m/s round a 2.5 m radius needs
+1.25 rad/s). The cap ``min(sqrt(a_lat / |kappa|), omega / |kappa|)``, with the curvature
+averaged over the vehicle's length, ramped by a forward (acceleration) and a backward
+(deceleration) pass so that the vehicle brakes before the bend, bounds the recorded speed.
+
 Projection (:meth:`Reference.project`, :meth:`Reference.project_many`): the nearest point of
 the grid's polyline (globally via a KD-tree, or within +-window of ``s_prev``), then the root
 of ``(P(s) - p) . P'(s)`` within one grid cell (``scipy.optimize.brentq`` for a few poses,
@@ -94,6 +100,7 @@ import numpy as np
 import pyproj
 from scipy.integrate import cumulative_trapezoid
 from scipy.interpolate import BSpline, CubicSpline, PchipInterpolator, splprep, splrep
+from scipy.ndimage import gaussian_filter1d, uniform_filter1d
 from scipy.optimize import brentq, elementwise
 from scipy.spatial import cKDTree
 
@@ -111,6 +118,8 @@ __all__ = [
     "Reference",
     "ReferenceTable",
     "SelfCrossing",
+    "SpeedCap",
+    "cap_speed",
     "clean_path",
     "progress_window",
     "wrap_angle",
@@ -415,6 +424,17 @@ class CleanOptions:
             crossing; None: ``4 * crossing_distance``. Default None.
         reversals: ``"split"`` (default): cusps split the path into segments with a
             direction; ``"error"``: a cusp raises :class:`PathError` naming its arc length.
+        pivot_length: a turn of more than ``cusp_angle`` within this arc length [m] is a
+            cusp too (a pivot: the vehicle turned nearly on the spot while creeping, the turn
+            spread over several chords, so no single chord pair shows it). Default 2.0 (a
+            stop's ``jitter_radius``); 0 turns the rule off.
+        smoothing_length: standard deviation [m] over arc length of a Gaussian low-pass of
+            each segment's positions (:meth:`CleanedPath.segment`; ``scipy.ndimage`` on a
+            uniform resampling): wiggles shorter than about this, which a vehicle of that
+            size cannot follow, are removed; a turn of radius R moves inward by about
+            ``smoothing_length**2 / (2 R)``. Default 0 (off): the caller knows the vehicle
+            (``tracks.load_reference`` passes its length scale). The largest shift is in the
+            report.
     """
 
     stationary_speed: float = 0.3
@@ -424,9 +444,17 @@ class CleanOptions:
     crossing_distance: float = 2.0
     crossing_gap: float | None = None
     reversals: str = "split"
+    pivot_length: float = 2.0
+    smoothing_length: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("stationary_speed", "jitter_radius", "duplicate_distance"):
+        for name in (
+            "stationary_speed",
+            "jitter_radius",
+            "duplicate_distance",
+            "pivot_length",
+            "smoothing_length",
+        ):
             val = getattr(self, name)
             if not (math.isfinite(val) and val >= 0):
                 raise PathError(f"CleanOptions.{name} must be finite and >= 0, got {val!r}")
@@ -521,6 +549,11 @@ class PathReport:
         segments: the stretches between cusps, each with its direction.
         crossings: where the path passes within ``crossing_distance`` of itself.
         length: chord length of the cleaned path [m].
+        n_pivots: cusps found by the ``pivot_length`` rule (a turn spread over several
+            chords), included in ``cusp_rows``.
+        smoothing_length: the low-pass of the segments' positions [m] (0: none).
+        smoothing_shift: the largest distance a point moved in it [m]; smoothing_shift_s:
+            its arc length [m] (NaN without smoothing).
     """
 
     n_input: int
@@ -535,6 +568,10 @@ class PathReport:
     segments: tuple[PathSegment, ...]
     crossings: tuple[SelfCrossing, ...]
     length: float
+    n_pivots: int = 0
+    smoothing_length: float = 0.0
+    smoothing_shift: float = 0.0
+    smoothing_shift_s: float = math.nan
 
     @property
     def min_crossing_gap(self) -> float:
@@ -553,6 +590,8 @@ class PathReport:
             parts.append(f"{self.n_duplicates} duplicate points dropped")
         if self.n_reverse_rows:
             parts.append(f"{self.n_reverse_rows} rows driven in reverse")
+        if self.n_pivots:
+            parts.append(f"{self.n_pivots} pivots (a turn back within a few metres)")
         if self.cusp_rows.size:
             at = ", ".join(
                 f"s = {s:.1f} m (row {r})"
@@ -570,6 +609,12 @@ class PathReport:
             parts.append(
                 f"{len(self.crossings)} self-crossings within the crossing distance (closest "
                 f"branches {self.min_crossing_gap:.1f} m apart along the path)"
+            )
+        if self.smoothing_length > 0:
+            parts.append(
+                f"positions low-passed at {self.smoothing_length:g} m (wiggles the vehicle "
+                f"cannot follow; largest shift {self.smoothing_shift:.2f} m at s = "
+                f"{self.smoothing_shift_s:.1f} m)"
             )
         parts.append(f"length {self.length:.1f} m")
         return "; ".join(parts)
@@ -597,10 +642,12 @@ class CleanedPath:
     report: PathReport
 
     def segment(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions x, y [n_k] (m) and speeds v [n_k] (m/s, >= 0) of segment k."""
+        """Positions x, y [n_k] (m; low-passed at ``report.smoothing_length``) and speeds v
+        [n_k] (m/s, >= 0) of segment k."""
         seg = self.report.segments[k]
         sl = slice(seg.start, seg.stop)
-        return self.x[sl], self.y[sl], self.v[sl]
+        x, y = _low_pass(self.x[sl], self.y[sl], self.report.smoothing_length)
+        return x, y, self.v[sl]
 
     def longest(self, direction: int | None = 1) -> int:
         """Index of the longest segment (of the given direction; None: any direction)."""
@@ -609,6 +656,51 @@ class CleanedPath:
         if not cand:
             raise PathError(f"the path has no segment of direction {direction}")
         return max(cand, key=lambda i: segs[i].length)
+
+
+def _low_pass(x: np.ndarray, y: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions x, y [n] low-passed over chord arc length by a Gaussian of standard deviation
+    ``length`` [m] (on a uniform resampling, ``scipy.ndimage.gaussian_filter1d``); each end is
+    continued by the path mirrored through it (odd reflection), so the ends stay put and a
+    straight end stays straight. Unchanged when ``length`` is 0 or there are fewer than 4
+    points."""
+    if not length > 0 or len(x) < 4:
+        return x, y
+    s = np.r_[0.0, np.cumsum(np.hypot(np.diff(x), np.diff(y)))]
+    ds = min(length / 4.0, max(float(np.median(np.diff(s))), 1e-3))
+    n = min(math.ceil(s[-1] / ds) + 1, _MAX_GRID)
+    su = np.linspace(0.0, s[-1], max(n, 2))
+    sigma = length / (su[1] - su[0])
+    pad = min(math.ceil(4.0 * sigma), su.size - 1)
+
+    def filt(c: np.ndarray) -> np.ndarray:
+        ext = np.r_[2.0 * c[0] - c[pad:0:-1], c, 2.0 * c[-1] - c[-2 : -pad - 2 : -1]]
+        return gaussian_filter1d(ext, sigma, mode="nearest")[pad : pad + c.size]
+
+    xs, ys = filt(np.interp(su, s, x)), filt(np.interp(su, s, y))
+    return np.interp(s, su, xs), np.interp(s, su, ys)
+
+
+def _pivots(hd: np.ndarray, s_mid: np.ndarray, angle: float, length: float) -> list[int]:
+    """Point indices where the chord headings hd [n - 1] (rad), at chord midpoints s_mid
+    [n - 1] (m), turn by more than ``angle`` within ``length`` m: the point of the
+    sharpest chord-to-chord turn in each such stretch."""
+    if not length > 0 or hd.size < 3:
+        return []
+    h = hd[0] + np.r_[0.0, np.cumsum(wrap_angle(np.diff(hd)))]  # unwrapped along the path
+    out: list[int] = []
+    i = 0
+    while i < h.size - 1:
+        hi = int(np.searchsorted(s_mid, s_mid[i] + length, side="right"))
+        turn = np.abs(h[i:hi] - h[i])
+        j = int(np.argmax(turn > angle)) if np.any(turn > angle) else -1
+        if j < 0:
+            i += 1
+            continue
+        d = np.abs(np.diff(h[i : i + j + 1]))  # the turns between chords i .. i + j
+        out.append(i + int(np.argmax(d)) + 1)  # the point between the sharpest pair
+        i += j + 1
+    return out
 
 
 def _ranges(stops: np.ndarray) -> str:
@@ -704,6 +796,9 @@ def clean_path(
     4. Self-crossings: stretches within ``crossing_distance`` of each other, at least
        ``crossing_gap`` apart along the path (reported only; a projection must not jump
        between them).
+    5. Pivots: a turn of more than ``cusp_angle`` within ``pivot_length`` of arc is a cusp
+       (split there); with ``smoothing_length`` each segment's positions are low-passed
+       (:meth:`CleanedPath.segment`), the largest shift reported.
 
     Nothing is removed silently: :class:`PathReport` counts and places every merged and
     dropped row.
@@ -755,6 +850,9 @@ def clean_path(
     hd = np.arctan2(np.diff(oy), np.diff(ox))
     turn = np.abs(wrap_angle(np.diff(hd))) if n > 2 else np.zeros(0)
     cusp = set((np.flatnonzero(turn > opts.cusp_angle) + 1).tolist())
+    s_mid = 0.5 * (s[:-1] + s[1:])
+    pivots = set(_pivots(hd, s_mid, opts.cusp_angle, opts.pivot_length)) - cusp
+    cusp |= pivots
     moving = np.flatnonzero(odir != 0)
     for j, k in itertools.pairwise(moving):
         if odir[j] != odir[k]:
@@ -795,7 +893,18 @@ def clean_path(
         segments=tuple(segments),
         crossings=_crossings(ox, oy, s, orows, opts),
         length=float(s[-1]),
+        n_pivots=sum(0 < c < n - 1 for c in pivots),
+        smoothing_length=float(opts.smoothing_length),
     )
+    if opts.smoothing_length > 0:
+        shift, at = 0.0, math.nan
+        for seg in segments:
+            sl = slice(seg.start, seg.stop)
+            fx, fy = _low_pass(ox[sl], oy[sl], opts.smoothing_length)
+            d = np.hypot(fx - ox[sl], fy - oy[sl])
+            if d.size and float(d.max()) > shift:
+                shift, at = float(d.max()), float(s[sl][int(np.argmax(d))])
+        report = dataclasses.replace(report, smoothing_shift=shift, smoothing_shift_s=at)
     for a in (ox, oy, ov, odir, orows, s):
         a.setflags(write=False)
     return CleanedPath(x=ox, y=oy, v=ov, direction=odir, rows=orows, s=s, report=report)
@@ -821,6 +930,116 @@ def progress_window(
     if not (math.isfinite(speed) and math.isfinite(elapsed)):
         return window
     return min(window, factor * abs(speed) * max(elapsed, 0.0) + slack)
+
+
+@dataclass(frozen=True)
+class SpeedCap:
+    """What :func:`cap_speed` lowered.
+
+    Attributes:
+        capped_length: m of path where the speed was lowered (by more than 1e-6 m/s).
+        max_cut: m/s, the largest reduction.
+        max_cut_s: m, where it is.
+    """
+
+    capped_length: float
+    max_cut: float
+    max_cut_s: float
+
+    def summary(self) -> str:
+        """One line: ``speed capped on X m of path, max cut Y m/s at s = Z m``."""
+        if self.capped_length <= 0.0:
+            return "speed within the vehicle's limits"
+        return (
+            f"speed capped on {self.capped_length:.1f} m of path, max cut {self.max_cut:.2f} "
+            f"m/s at s = {self.max_cut_s:.1f} m"
+        )
+
+
+def _limit(name: str, value: float, allow_inf: bool) -> float:
+    ok = value > 0 and (math.isfinite(value) or (allow_inf and value == math.inf))
+    if not ok:
+        more = " (or inf: no limit)" if allow_inf else ""
+        raise PathError(f"cap_speed: {name} must be > 0{more}, got {value!r}")
+    return float(value)
+
+
+def cap_speed(
+    s: np.ndarray,
+    curvature: np.ndarray,
+    speed: np.ndarray,
+    *,
+    max_lateral_accel: float,
+    max_yaw_rate: float,
+    max_accel: float,
+    max_decel: float,
+    closed: bool = False,
+    length: float = 0.0,
+) -> np.ndarray:
+    """Speeds [K] that the vehicle can drive round the path's bends.
+
+    The curvature cap ``c(s) = min(sqrt(max_lateral_accel / |kappa|), max_yaw_rate / |kappa|)``
+    (``kappa`` averaged over ``length`` m of path centred at s: a vehicle of that size turns
+    through a kink by its heading change over its length, not at the kink's spike) is limited
+    along the path by a forward pass (``c_i <= sqrt(c_{i-1}^2 + 2 max_accel ds)``: it speeds
+    up after a bend no faster than ``max_accel``) and a backward pass (``max_decel``: it
+    brakes before a bend), and the result is ``min(speed, c)``: where the given speed is
+    already below the ramped cap (straights, starts and stops) it is kept as it is.
+
+    Args:
+        s: [K] increasing arc length (m).
+        curvature: [K] signed curvature (1/m).
+        speed: [K] speed (m/s, >= 0), e.g. the recorded one.
+        max_lateral_accel: m/s^2, > 0 (inf: no limit).
+        max_yaw_rate: rad/s, > 0 (inf: no limit).
+        max_accel, max_decel: m/s^2, > 0 and finite.
+        closed: the path is a loop whose last point repeats the first: the passes wrap round.
+        length: m, >= 0, the window the curvature is averaged over (0: none).
+
+    Returns:
+        [K] capped speed (m/s), <= ``speed`` everywhere.
+
+    Raises:
+        PathError: arrays of different lengths, non-finite or fewer than 2 points, s not
+            increasing, a negative speed, a limit <= 0.
+    """
+    arrays = {n: _as_1d(n, a) for n, a in (("s", s), ("curvature", curvature), ("speed", speed))}
+    k = _check_inputs(arrays)
+    if k < 2:
+        raise PathError(f"cap_speed: need at least 2 points, got {k}")
+    s, kappa, v = arrays["s"], arrays["curvature"], arrays["speed"]
+    ds = np.diff(s)
+    if np.any(ds <= 0):
+        i = int(np.flatnonzero(ds <= 0)[0])
+        raise PathError(f"cap_speed: s must increase, s[{i + 1}] <= s[{i}]")
+    if np.any(v < 0):
+        i = int(np.flatnonzero(v < 0)[0])
+        raise PathError(f"cap_speed: speed[{i}] = {float(v[i])} is negative")
+    a_lat = _limit("max_lateral_accel", max_lateral_accel, True)
+    w_max = _limit("max_yaw_rate", max_yaw_rate, True)
+    a_acc = _limit("max_accel", max_accel, False)
+    a_dec = _limit("max_decel", max_decel, False)
+    if not (math.isfinite(length) and length >= 0):
+        raise PathError(f"cap_speed: length must be >= 0 m, got {length!r}")
+    n_win = round(length / float(np.mean(ds)))
+    if n_win > 1:
+        body = kappa[:-1] if closed else kappa
+        mean = uniform_filter1d(body, n_win, mode="wrap" if closed else "nearest")
+        kappa = np.append(mean, mean[0]) if closed else mean
+    ak = np.abs(kappa)
+    with np.errstate(divide="ignore"):
+        cap = np.minimum(np.sqrt(a_lat / ak), w_max / ak)  # inf where straight
+    if closed:
+        # three laps, the middle one kept: the ramps wrap across the seam
+        cap = np.concatenate([cap[:-1]] * 3 + [cap[-1:]])
+        ds = np.concatenate([ds] * 3)
+    for i in range(1, len(cap)):
+        cap[i] = min(cap[i], math.sqrt(cap[i - 1] ** 2 + 2.0 * a_acc * ds[i - 1]))
+    for i in range(len(cap) - 2, -1, -1):
+        cap[i] = min(cap[i], math.sqrt(cap[i + 1] ** 2 + 2.0 * a_dec * ds[i]))
+    if closed:
+        cap = cap[k - 1 : 2 * k - 1]
+    return np.minimum(v, cap)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1442,6 +1661,42 @@ class Reference:
             closed=self.closed,
             turning=self.turning,
         )
+
+    def with_speed_cap(
+        self,
+        *,
+        max_lateral_accel: float,
+        max_yaw_rate: float,
+        max_accel: float,
+        max_decel: float,
+        length: float = 0.0,
+    ) -> tuple[Reference, SpeedCap]:
+        """This path with its speed [K] capped by :func:`cap_speed` on its own grid (limits in
+        m/s^2 and rad/s; inf: none; ``length`` m: the curvature's averaging window), and what
+        was cut. The geometry is unchanged."""
+        v = cap_speed(
+            self.s,
+            self.curvature,
+            self.speed,
+            max_lateral_accel=max_lateral_accel,
+            max_yaw_rate=max_yaw_rate,
+            max_accel=max_accel,
+            max_decel=max_decel,
+            closed=self.closed,
+            length=length,
+        )
+        cut = self.speed - v
+        lowered = cut > 1e-6
+        # each grid point stands for one cell of path (the closed path's last point repeats
+        # the first)
+        n = int(lowered[:-1].sum()) if self.closed else int(lowered.sum())
+        i = int(np.argmax(cut))
+        report = SpeedCap(
+            capped_length=min(n * self.ds, self.length),
+            max_cut=float(max(cut[i], 0.0)),
+            max_cut_s=float(self.s[i]),
+        )
+        return dataclasses.replace(self, speed=v), report
 
     def to_latlon(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local x, y [N] (m) -> WGS84 lat, lon [N] (deg); needs a geodetic frame."""

@@ -49,7 +49,14 @@ error, since the skid-steer turns far less than commanded). The paper's eight in
 speed glitch (0.8 m/s reported around 25 s): ``glitch=True`` reproduces it.
 
 Real references (need ../shared/data/real): ``rellis-loop`` (Warthog, RELLIS, UTM 14N),
-``rellis-hangar`` (Warthog, UTM 14N) and ``gem-tamu-path`` (the GEM's own GPS log, lat/lon).
+``rellis-hangar`` (Warthog, UTM 14N), ``warthog-tamu-odom-3`` and ``-4`` (Warthog, TAMU, paths
+dead-reckoned from wheel odometry) and ``gem-tamu-path`` (the GEM's own GPS log, lat/lon).
+Recorded paths (real references and reference files) keep their driven speed, capped where a
+bend is tighter than the vehicle can take at that speed (``VehicleDef.max_lateral_accel``,
+``max_yaw_rate``; :func:`nnilqr.reference.cap_speed` with the curvature averaged over
+:data:`RECORDED_SMOOTHING`, braking before the bend at :data:`RECORDED_DECEL`). The ideal
+tracks' speed profiles above are never capped: Table I's references are what the simulated
+human drove.
 """
 
 from __future__ import annotations
@@ -67,12 +74,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.integrate import cumulative_simpson
+from scipy.integrate import cumulative_simpson, cumulative_trapezoid
 
 from nnilqr import vehicles
 from nnilqr.reference import CleanOptions, LocalFrame, Reference, clean_path
 from nnilqr.sensors import Gps, GpsConfig, wrap_angle
 from nnilqr.vehicles.base import Plant
+from nnilqr.vehicles.definition import VehicleDef
 
 __all__ = [
     "REAL_REFERENCES",
@@ -88,6 +96,7 @@ __all__ = [
     "Sine",
     "Straight",
     "TrackSpec",
+    "dead_reckon",
     "default_driver",
     "default_plant",
     "ideal_geometry",
@@ -285,10 +294,14 @@ class RealReferenceSpec:
         vehicle: the vehicle that drove it.
         description: one line.
         pattern: file glob relative to the real-data folder.
-        coords: ``"utm14"`` (easting/northing, UTM zone 14N) or ``"latlon"`` (degrees).
+        coords: ``"utm14"`` (easting/northing, UTM zone 14N), ``"latlon"`` (degrees), ``"xy"``
+            (local metres) or ``"odom"`` (no positions: the path is dead-reckoned from the
+            speed ``v``, yaw rate ``w`` and time ``t`` columns, starting at the origin heading
+            east).
         header: the file has a header row (else columns are ``columns``).
         columns: column names when there is no header.
         x, y, v: column names of the two coordinates and the speed.
+        w, t: ``"odom"``: column names of the yaw rate (rad/s) and the time (s).
         gps_sigma: m, white position noise assumed by the spline fit.
         min_speed: m/s, rows slower than this are dropped (stand-still, reversing) and counted.
         outer: a track's outer boundary (file glob; ``pattern`` is then the inner one, both
@@ -314,6 +327,8 @@ class RealReferenceSpec:
     outer: str | None = None
     v_cruise: float = 15.0
     a_lat: float = 4.0
+    w: str = ""
+    t: str = ""
 
 
 def _lane_change(offset: float, length: float) -> tuple[Clothoid, ...]:
@@ -476,6 +491,23 @@ REAL_REFERENCES: Mapping[str, RealReferenceSpec] = {
             x="x",
             y="y",
             v="v",
+        ),
+        *(
+            RealReferenceSpec(
+                f"warthog-tamu-odom-{k}",
+                "warthog",
+                f"TAMU Warthog run {k} (2020-01-21), the path dead-reckoned from its 20 Hz wheel "
+                f"odometry: {length}, up to 4 m/s (warthog_odom_2 is the first 85 s of run 3)",
+                f"warthog_tamu/warthog_odom_{k}__*.csv",
+                "odom",
+                header=True,
+                x="",
+                y="",
+                v="v",
+                w="w",
+                t="t",
+            )
+            for k, length in ((3, "~276 m"), (4, "~92 m"))
         ),
         RealReferenceSpec(
             "lvms-centreline",
@@ -1146,17 +1178,52 @@ def _read_real(spec: RealReferenceSpec, folder: Path) -> tuple[Path, NDArray, ND
         df = pd.read_csv(path)
     else:
         df = pd.read_csv(path, header=None, names=list(spec.columns))
-    missing = [c for c in (spec.x, spec.y, spec.v) if c not in df.columns]
+    cols = [spec.t, spec.v, spec.w] if spec.coords == "odom" else [spec.x, spec.y, spec.v]
+    missing = [c for c in cols if c not in df.columns]
     if missing:
         raise ValueError(f"{path}: missing column(s) {missing}; has {list(df.columns)}")
-    a = df[[spec.x, spec.y, spec.v]].to_numpy(float)
+    a = df[cols].to_numpy(float)
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
         raise ValueError(
             f"{path}: {int(bad.sum())} row(s) with non-finite values, first row "
             f"{int(np.flatnonzero(bad)[0])}"
         )
+    if spec.coords == "odom":
+        x, y = dead_reckon(a[:, 0], a[:, 1], a[:, 2], label=str(path))
+        return path, x, y, a[:, 1]
     return path, a[:, 0], a[:, 1], a[:, 2]
+
+
+def dead_reckon(
+    t: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64], label: str = "odom"
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Positions x, y [M] (m) of a unicycle driven at speed v [M] (m/s) and yaw rate w [M]
+    (rad/s) at times t [M] (s, increasing), from the origin heading east: heading and positions
+    integrated with ``scipy.integrate.cumulative_trapezoid``. Raises ValueError (naming
+    ``label`` and the first row) on a time that does not increase."""
+    dt = np.diff(t)
+    bad = np.flatnonzero(~(dt > 0))
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise ValueError(f"{label}: time must increase, row {i}: t = {t[i]!r} after {t[i - 1]!r}")
+    heading = cumulative_trapezoid(w, t, initial=0.0)
+    x = cumulative_trapezoid(v * np.cos(heading), t, initial=0.0)
+    y = cumulative_trapezoid(v * np.sin(heading), t, initial=0.0)
+    return x, y
+
+
+#: m/s^2, the acceleration and deceleration of a recorded path's speed cap
+#: (:func:`nnilqr.reference.cap_speed`) on its way out of and into a bend it slows for: a calm
+#: driver's (estimates; the simulated human's profiles use 0.5-0.6 and 0.8-1.0)
+RECORDED_ACCEL = 0.5
+RECORDED_DECEL = 1.0
+
+
+#: m, the low-pass of recorded paths' positions (``CleanOptions.smoothing_length``): about
+#: the size of the vehicles here (a Warthog is 1.5 m long, the GEM's wheelbase 1.75 m);
+#: wiggles below it, recording noise or manoeuvres tighter than the vehicle, are removed
+RECORDED_SMOOTHING = 1.0
 
 
 def _cleaned_reference(
@@ -1170,12 +1237,15 @@ def _cleaned_reference(
     gps_sigma: float | None,
     min_speed: float,
     segment: int | None,
+    vehicle: VehicleDef | None,
 ) -> Reference:
     """Clean a recorded path x, y [M] (metres: UTM with ``utm_zone``, else local in ``frame``),
     v [M] (m/s) with :func:`~nnilqr.reference.clean_path`, keep one segment between its cusps
     (``segment``; None: the longest driven forward), drop its points slower than
-    ``min_speed`` and fit the reference. Anything merged, dropped or cut is one warning."""
-    cleaned = clean_path(x, y, v, options=CleanOptions())
+    ``min_speed``, fit the reference and cap its speed in bends at the ``vehicle``'s limits
+    (:meth:`~nnilqr.reference.Reference.with_speed_cap`; None: not capped). Anything merged,
+    dropped, cut or capped is one warning."""
+    cleaned = clean_path(x, y, v, options=CleanOptions(smoothing_length=RECORDED_SMOOTHING))
     rep = cleaned.report
     segs = rep.segments
     if segment is None:
@@ -1200,12 +1270,25 @@ def _cleaned_reference(
         )
     if slow.any():
         notes.append(f"dropped {int(slow.sum())} of its points slower than {min_speed} m/s")
-    if rep.n_jitter_merged or rep.n_duplicates or notes:
-        warnings.warn(f"{label}: {rep.summary()}; " + "; ".join(notes), stacklevel=4)
     if utm_zone is not None:
         ref = Reference.from_utm(xs, ys, vs, zone=utm_zone, gps_sigma=gps_sigma)
     else:
         ref = Reference.from_xy(xs, ys, vs, gps_sigma=gps_sigma, frame=frame)
+    if vehicle is not None:
+        ref, cap = ref.with_speed_cap(
+            max_lateral_accel=vehicle.max_lateral_accel,
+            max_yaw_rate=vehicle.max_yaw_rate,
+            max_accel=RECORDED_ACCEL,
+            max_decel=RECORDED_DECEL,
+            length=RECORDED_SMOOTHING,
+        )
+        if cap.capped_length > 0:
+            limits = f"{vehicle.max_lateral_accel:.2f} m/s^2 lateral"
+            if math.isfinite(vehicle.max_yaw_rate):
+                limits += f", {vehicle.max_yaw_rate:.2f} rad/s yaw"
+            notes.append(f"{cap.summary()} (the {vehicle.name}'s {limits})")
+    if rep.n_jitter_merged or rep.n_duplicates or notes:
+        warnings.warn(f"{label}: {rep.summary()}; " + "; ".join(notes), stacklevel=4)
     return dataclasses.replace(ref, path_report=rep)
 
 
@@ -1274,7 +1357,14 @@ def _load_real(spec: RealReferenceSpec, folder: Path, segment: int | None = None
         return _load_centreline(spec, folder)
     path, x, y, v = _read_real(spec, folder)
     label = f"{spec.name} ({path.name})"
-    common = {"gps_sigma": spec.gps_sigma, "min_speed": spec.min_speed, "segment": segment}
+    common = {
+        "gps_sigma": spec.gps_sigma,
+        "min_speed": spec.min_speed,
+        "segment": segment,
+        "vehicle": vehicles.get(spec.vehicle),
+    }
+    if spec.coords in ("xy", "odom"):
+        return _cleaned_reference(label, x, y, v, utm_zone=None, frame=None, **common)
     if spec.coords == "utm14":
         return _cleaned_reference(label, x, y, v, utm_zone=14, frame=None, **common)
     frame = LocalFrame(float(x[0]), float(y[0]))
@@ -1284,7 +1374,7 @@ def _load_real(spec: RealReferenceSpec, folder: Path, segment: int | None = None
 
 def load_reference(
     name_or_path: str | Path,
-    vehicle: str | None = None,
+    vehicle: str | VehicleDef | None = None,
     real_data_dir: str | Path | None = None,
     *,
     seed: int = 0,
@@ -1308,7 +1398,10 @@ def load_reference(
     (:func:`~nnilqr.reference.clean_path`: stops merged, duplicates dropped, cusps and
     self-crossings found) and cut at their cusps into segments driven one way; the reference
     is segment ``segment`` (None: the longest driven forward). What was merged, dropped or
-    cut is one warning and ``Reference.path_report``.
+    cut is one warning and ``Reference.path_report``. Their speed is capped in bends at the
+    vehicle's limits (a real reference's own vehicle; a file's ``vehicle``, a name or a
+    :class:`~nnilqr.vehicles.VehicleDef`; a file without one keeps its speed), reported in
+    the same warning; ideal tracks are never capped.
 
     Raises:
         ValueError: unknown name (listing the known ones), a reference of another vehicle,
@@ -1317,8 +1410,9 @@ def load_reference(
     """
     text = str(name_or_path)
     looks_like_file = isinstance(name_or_path, Path) or text.endswith((".csv", ".CSV"))
+    vdef = vehicles.get(vehicle) if isinstance(vehicle, str) else vehicle
     if not looks_like_file:
-        full = _resolve(text, vehicle)
+        full = _resolve(text, None if vdef is None else vdef.name)
         if full in REAL_REFERENCES:
             folder = Path(real_data_dir) if real_data_dir is not None else _default_real_dir()
             return _load_real(REAL_REFERENCES[full], folder, segment)
@@ -1333,7 +1427,7 @@ def load_reference(
     if "x" not in df.columns or "y" not in df.columns or vcol is None:
         raise ValueError(f"{path}: needs columns x, y and v (or vel/speed); has {list(df.columns)}")
     x, y, v = (df[c].to_numpy(float) for c in ("x", "y", vcol))
-    common = {"gps_sigma": gps_sigma, "min_speed": 0.0, "segment": segment}
+    common = {"gps_sigma": gps_sigma, "min_speed": 0.0, "segment": segment, "vehicle": vdef}
     if coords == "xy":
         return _cleaned_reference(str(path), x, y, v, utm_zone=None, frame=None, **common)
     if coords == "utm":

@@ -25,6 +25,7 @@ What the fields mean to the rest of the package:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,12 @@ PlantFactory = Callable[[Path | None, str | None], tuple[Plant, dict[str, Any]]]
 
 Joystick = Callable[[Any, Any], Any]
 """``joystick(stick [2] in [-1, 1], plant state [p]) -> command [m]``."""
+
+
+#: m/s^2, the friction-limited default lateral acceleration of a reference: 0.4 g, about half
+#: of a road tyre's grip on dry asphalt (mu ~ 0.8), a margin that leaves the controller room to
+#: correct (an estimate; a vehicle file's ``max_lateral_accel`` overrides it)
+DEFAULT_LATERAL_ACCEL: float = 0.4 * 9.80665
 
 
 def _frozen(mapping: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -90,6 +97,10 @@ class VehicleDef:
         log_mapping: channel -> column of a generic CSV/Parquet log.
         log_time: the time column of a generic log, ``"column[:unit]"``, or None.
         source: ``"built-in"`` or the file the definition was read from.
+        lateral_accel_limit: m/s^2, the largest lateral acceleration a reference may ask for,
+            or None: :data:`DEFAULT_LATERAL_ACCEL` (see :attr:`max_lateral_accel`).
+        yaw_rate_limit: rad/s, the largest yaw rate a reference may ask for, or None: derived
+            from the spec (see :attr:`max_yaw_rate`).
     """
 
     spec: VehicleSpec
@@ -114,9 +125,15 @@ class VehicleDef:
     log_mapping: Mapping[str, str] = field(default_factory=dict)
     log_time: str | None = None
     source: str = "built-in"
+    lateral_accel_limit: float | None = None
+    yaw_rate_limit: float | None = None
 
     def __post_init__(self) -> None:
         where = f"vehicle {self.spec.name!r} ({self.source})"
+        for name in ("lateral_accel_limit", "yaw_rate_limit"):
+            val = getattr(self, name)
+            if val is not None and not (isinstance(val, int | float) and 0 < val < math.inf):
+                raise ValueError(f"{where}: {name} must be a positive number or None, got {val!r}")
         if self.kinematics not in KINEMATICS:
             raise ValueError(
                 f"{where}: unknown kinematics {self.kinematics!r}; known: {', '.join(KINEMATICS)}"
@@ -140,6 +157,27 @@ class VehicleDef:
     def name(self) -> str:
         """The vehicle's short name (``spec.name``)."""
         return self.spec.name
+
+    @property
+    def max_lateral_accel(self) -> float:
+        """m/s^2, the lateral acceleration that caps a reference's speed in bends
+        (``v <= sqrt(a / |kappa|)``): ``lateral_accel_limit``, else
+        :data:`DEFAULT_LATERAL_ACCEL`."""
+        if self.lateral_accel_limit is not None:
+            return float(self.lateral_accel_limit)
+        return DEFAULT_LATERAL_ACCEL
+
+    @property
+    def max_yaw_rate(self) -> float:
+        """rad/s, the yaw rate that caps a reference's speed in bends (``v <= w / |kappa|``):
+        ``yaw_rate_limit``, else, for a ``twist`` vehicle, the bound of its yaw-rate command
+        (the second control); else inf (a car's yaw rate in a bend is ``v |kappa|``, bounded
+        through its lateral acceleration)."""
+        if self.yaw_rate_limit is not None:
+            return float(self.yaw_rate_limit)
+        if self.command_interface == "twist" and len(self.spec.control_names) >= 2:
+            return float(max(abs(self.spec.lower[1]), abs(self.spec.upper[1])))
+        return math.inf
 
     @property
     def dataset_spec(self) -> Any:

@@ -11,6 +11,11 @@ example, ``iac.toml`` the Dallara AV-21). Schema (keys not listed are errors)::
     top_speed = 3.0                  # m/s, or "11 km/h" (unicycle: default the v_cmd bound)
     real_log = "glob"                # optional: the vehicle's real log, relative to the
                                      # real-data folder
+    max_lateral_accel = 3.0          # optional, m/s^2: caps recorded references' speed in
+                                     # bends, v <= sqrt(a / |kappa|) (default: half the
+                                     # [plant] friction's grip, else 0.4 g)
+    max_yaw_rate = "60 deg/s"        # optional, rad/s or "<n> deg/s": v <= w / |kappa|
+                                     # (default: unicycle w_gain x the w_cmd bound, else none)
 
     [[state]]                        # the learned model's state, in the family's order
     name = "v"                       # the first state is the speed and is named "v"
@@ -69,7 +74,7 @@ from pathlib import Path
 from typing import Any
 
 from nnilqr.vehicles.base import VehicleSpec
-from nnilqr.vehicles.definition import VehicleDef
+from nnilqr.vehicles.definition import DEFAULT_LATERAL_ACCEL, VehicleDef
 from nnilqr.vehicles.families import (
     FAMILIES,
     SI,
@@ -93,8 +98,10 @@ __all__ = ["VehicleFile", "load_vehicle", "read_vehicle_file"]
 
 _TOP_KEYS = (
     "name", "description", "kinematics", "rate_hz", "dt", "top_speed", "real_log", "state",
-    "control", "geometry", "plant", "mpc", "log", "driver",
+    "control", "geometry", "plant", "mpc", "log", "driver", "max_lateral_accel", "max_yaw_rate",
 )  # fmt: skip
+#: m/s^2, standard gravity
+_G = 9.80665
 _STATE_KEYS = ("name", "unit", "description")
 _CONTROL_KEYS = ("name", "unit", "lower", "upper", "safe", "rate_limit", "description")
 _GEOMETRY_KINDS = {"wheelbase": "length", "max_steer": "angle", "track_width": "length"}
@@ -122,6 +129,8 @@ class VehicleFile:
         file_units: channel -> the unit the file gives (before conversion).
         driver: overrides of ``tracks.DriverConfig``.
         real_log: glob of the vehicle's real log, or None.
+        max_lateral_accel: m/s^2, the reference speed cap's lateral acceleration.
+        max_yaw_rate: rad/s, the reference speed cap's yaw rate (inf: none).
     """
 
     path: Path
@@ -135,6 +144,8 @@ class VehicleFile:
     file_units: Mapping[str, str]
     driver: Mapping[str, Any]
     real_log: str | None
+    max_lateral_accel: float = DEFAULT_LATERAL_ACCEL
+    max_yaw_rate: float = math.inf
 
     def definition(self) -> VehicleDef:
         """The :class:`VehicleDef` of this file."""
@@ -161,6 +172,8 @@ class VehicleFile:
             log_mapping=self.log_mapping,
             log_time=self.log_time,
             source=str(self.path),
+            lateral_accel_limit=self.max_lateral_accel,
+            yaw_rate_limit=None if math.isinf(self.max_yaw_rate) else self.max_yaw_rate,
         )
 
 
@@ -395,6 +408,7 @@ def read_vehicle_file(path: str | Path) -> VehicleFile:
     scale = {n: f for n, _, _, f in (*states, *controls) if f != 1.0}
     driver = _table(data, "driver", w)
     real_log = _string(data, "real_log", w) if "real_log" in data else None
+    a_lat, w_max = _turn_limits(data, kin, spec, params, w)
     vehicle = Vehicle(family, spec, geometry, params, weights, top, str(path))
     return VehicleFile(
         path=path,
@@ -408,7 +422,40 @@ def read_vehicle_file(path: str | Path) -> VehicleFile:
         file_units=file_units,
         driver=driver,
         real_log=real_log,
+        max_lateral_accel=a_lat,
+        max_yaw_rate=w_max,
     )
+
+
+def _turn_limits(
+    data: Mapping[str, Any], kin: str, spec: VehicleSpec, params: Any, w: _Where
+) -> tuple[float, float]:
+    """``(max_lateral_accel m/s^2, max_yaw_rate rad/s)``: the file's values, else what the
+    family knows: half the tyre grip ``friction g / 2`` (dynamic single track) or 0.4 g; the
+    skid-steer plant's steady yaw rate at its full command, ``w_gain * |w_cmd| bound``
+    (unicycle), else no yaw-rate limit (inf)."""
+    out = []
+    for key, kind in (("max_lateral_accel", "acceleration"), ("max_yaw_rate", "angular rate")):
+        if key not in data:
+            out.append(None)
+            continue
+        try:
+            val = parse_quantity(data[key], kind)
+        except ValueError as err:
+            raise w.error(key, str(err)) from None
+        if val <= 0:
+            raise w.error(key, f"must be positive, got {data[key]!r}")
+        out.append(val)
+    a_lat, w_max = out
+    if a_lat is None:
+        friction = getattr(params, "friction", None)
+        a_lat = 0.5 * friction * _G if friction is not None else DEFAULT_LATERAL_ACCEL
+    if w_max is None:
+        if kin == "unicycle":
+            w_max = params.w_gain * max(abs(spec.lower[1]), abs(spec.upper[1]))
+        else:
+            w_max = math.inf
+    return float(a_lat), float(w_max)
 
 
 def _geometry(data: Mapping[str, Any], family: Family, w: _Where) -> dict[str, float]:

@@ -1104,5 +1104,10 @@ DEFINITION = VehicleDef(
         "wobble_speed": 0.03,
     },
     real_log="warthog_tamu/warthog_dynamics_data__*.csv",
+    # the skid turns far less than commanded: held at full w_cmd for 6 s the calibrated plant
+    # turns at 1.1-1.7 rad/s and 1.1-2.6 m/s^2 (v 1-3 m/s); references ask for about 60 % of
+    # that, leaving the controller room to correct (measured on the plant; estimates)
+    lateral_accel_limit=1.5,
+    yaw_rate_limit=1.0,
 )
 """The Warthog as the rest of nnilqr sees it."""
