@@ -60,3 +60,19 @@ def test_bad_files_name_the_file_and_key(tmp_path: Path, text: str, match: str) 
 def test_missing_file_is_named(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=r"nope\.toml"):
         effective(vehicles.get("gem"), tmp_path / "nope.toml")
+
+
+def test_mpc_toml_sets_the_online_adaptation(tmp_path: Path) -> None:
+    toml = tmp_path / "mpc.toml"
+    toml.write_text("[mpc]\nadaptation = true\nadaptation_forgetting = 0.99\n")
+    cfg = effective(vehicles.get("warthog"), toml)
+    assert cfg.mpc.adaptation is True and cfg.mpc.adaptation_forgetting == 0.99
+    assert cfg.mpc.adaptation_config.forgetting == 0.99
+    again = effective(vehicles.get("warthog"), None, cfg.ros_parameters())
+    assert again.mpc == cfg.mpc
+    toml.write_text("[mpc]\nadaptation_forgetting = 1.5\n")
+    with pytest.raises(ValueError, match=r"mpc.toml.*MPCConfig.adaptation_forgetting"):
+        effective(vehicles.get("warthog"), toml)
+    toml.write_text('[mpc]\nadaptation = "yes"\n')
+    with pytest.raises(ValueError, match=r"mpc.toml.*MPCConfig.adaptation must"):
+        effective(vehicles.get("warthog"), toml)

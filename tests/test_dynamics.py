@@ -577,3 +577,88 @@ def test_multistep_training_on_many_short_segments_improves_on_arx():
     rmse = np.sqrt(np.mean((np.asarray(model.predict(xt, ut)) - yt) ** 2, axis=0))
     arx_rmse = np.sqrt(np.mean((np.asarray(model.arx.predict(xt, ut)) - yt) ** 2, axis=0))
     assert np.all(rmse < 0.8 * arx_rmse), (rmse, arx_rmse)
+
+
+# ---------------------------------------------------------------------------- ensembles
+
+
+def _same_model(a: dyn.MLPModel, b: dyn.MLPModel) -> None:
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_ensemble_of_one_is_the_single_model_and_members_differ_by_seed(lag_fit):
+    model, _, (x, u, y, seg) = lag_fit
+    kw = dict(
+        state_names=("v", "w"), control_names=("v_cmd", "w_cmd"), state_units=("m/s", "rad/s"),
+        control_units=("m/s", "rad/s"), dt=DT, config=FAST,
+        provenance={"source": "synthetic lag"}, progress=False,
+    )  # fmt: skip
+    (one,), _ = dyn.fit_ensemble(x, u, y, seg, members=1, **kw)
+    _same_model(one, model)
+    # K = 1: the paper's model, unchanged (metadata equal but for the timings)
+    drop = ("wall_time_s", "compile_time_s", "samples_per_s")
+    strip = lambda m: {**m, "training": {k: v for k, v in m["training"].items() if k not in drop}}  # noqa: E731
+    assert strip(one.metadata) == strip(model.metadata) and "ensemble" not in one.metadata
+    two, sums = dyn.fit_ensemble(x[:1500], u[:1500], y[:1500], seg[:1500], members=2, **kw)
+    assert [m.metadata["ensemble"]["seed"] for m in two] == [FAST.seed, FAST.seed + 1]
+    assert not np.array_equal(two[0].weights[0][0], two[1].weights[0][0])
+    assert len(sums) == 2
+    with pytest.raises(ValueError, match="members"):
+        dyn.fit_ensemble(x, u, y, seg, members=0, **kw)
+
+
+def test_ensemble_file_round_trip_and_old_files_load_as_one_member(tmp_path):
+    members = [random_model(s) for s in (0, 1, 2)]
+    path = dyn.save(members[0], tmp_path / "e.npz", members=members[1:])
+    back = dyn.load_ensemble(path)
+    assert len(back) == 3
+    for a, b in zip(members, back, strict=True):
+        _same_model(a, b)
+    _same_model(dyn.load(path), members[0])  # load: member 0, the model the MPC plans on
+    single = dyn.save(members[0], tmp_path / "one.npz")
+    assert len(dyn.load_ensemble(single)) == 1
+    # a file without the "members" header entry (written before ensembles) is K = 1
+    with np.load(single) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(str(arrays["metadata"][()]))
+    del header["members"]
+    arrays["metadata"] = np.array(json.dumps(header))
+    np.savez(tmp_path / "old.npz", **arrays)
+    (old,) = dyn.load_ensemble(tmp_path / "old.npz")
+    _same_model(old, members[0])
+    # a corrupt member is refused, naming it
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["m2_W1"] = arrays["m2_W1"] * np.nan
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(dyn.ModelFileError, match=r"bad\.npz.*m2_W1.*non-finite"):
+        dyn.load_ensemble(tmp_path / "bad.npz")
+    other = random_model(3, n=3)
+    with pytest.raises(ValueError, match="member 1 differs"):
+        dyn.save(members[0], tmp_path / "x.npz", members=[other])
+
+
+def test_spread_is_zero_for_identical_members_and_positive_otherwise():
+    from nnilqr import validation as val
+
+    rng = np.random.default_rng(0)
+    a, b = random_model(4), random_model(5)
+    x = rng.uniform(-1, 1, size=(400, 2))
+    u = rng.uniform(-1, 1, size=(400, 3))
+    y = np.asarray(a.predict(x, u))
+    seg = np.zeros(400, np.int64)
+    same = val.ensemble_spread([a, a, a], x, u, y, seg, horizons=(0.5,))
+    for key in same.spread:
+        np.testing.assert_allclose(same.spread[key], 0.0, atol=1e-12)
+        assert np.all(np.isnan(same.correlation[key]))  # no spread: no correlation
+    np.testing.assert_allclose(same.rmse["one_step_rmse"], 0.0, atol=1e-12)
+    two = val.ensemble_spread([a, b], x, u, y, seg, horizons=(0.5,))
+    # two members: the spread is half their difference, exactly
+    d = np.asarray(b.predict(x, u)) - np.asarray(a.predict(x, u))
+    np.testing.assert_allclose(
+        two.spread["one_step_rmse"], np.sqrt(np.mean((d / 2) ** 2, axis=0)), rtol=1e-10
+    )
+    assert np.all(two.spread["rollout_0.5s_rmse"] > 0)
+    json.dumps(two.to_json())
+    assert two.rich_table().row_count == 2 * 2

@@ -217,3 +217,55 @@ def test_leave_one_session_out_holds_each_session_out_and_tabulates_it() -> None
             x[:-1], u, x[1:], session, np.zeros(K, int), ("a",),
             state_names=("v",), control_names=("c",), dt=0.1,
         )  # fmt: skip
+
+
+def _lag_csv(path, seconds: float = 40.0, seed: int = 0):
+    """A warthog-paired CSV (20 Hz) of a first-order lag driven by held random commands."""
+    rng = np.random.default_rng(seed)
+    dt, n = 0.05, int(seconds / 0.05)
+    cmd = np.repeat(rng.uniform([-2, -1], [2, 1], size=(n // 20 + 1, 2)), 20, axis=0)[:n]
+    lines, x = ["v_c,w_c,v,w,v_out,w_out,dt"], np.zeros(2)
+    for i in range(n):
+        xn = x + 0.15 * (cmd[i] - x) + rng.normal(0, 0.005, 2)
+        lines.append(
+            f"{cmd[i, 0]:.6f},{cmd[i, 1]:.6f},{x[0]:.9f},{x[1]:.9f},{xn[0]:.9f},{xn[1]:.9f},{dt}"
+        )
+        x = xn
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_cli_train_ensemble_then_validate_adapt_reports_spread_and_adaptation(tmp_path):
+    from typer.testing import CliRunner
+
+    from nnilqr.cli import app
+
+    runner = CliRunner()
+    csv = _lag_csv(tmp_path / "lag.csv")
+    model = tmp_path / "m.npz"
+    res = runner.invoke(
+        app,
+        ["train", "-v", "warthog", "-d", str(csv), "-o", str(model), "--epochs", "2",
+         "--ensemble", "2", "-q"],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert len(dyn.load_ensemble(model)) == 2
+    out = tmp_path / "v.json"
+    res = runner.invoke(
+        app,
+        ["validate", "-m", str(model), "-d", f"{csv}:lag", "--adapt", "--forgetting", "0.99",
+         "--json", str(out)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "online adaptation" in res.output and "ensemble spread" in res.output
+    doc = json.loads(out.read_text())
+    (ad,) = doc["adaptation"]
+    assert ad["label"] == "lag" and ad["config"]["forgetting"] == 0.99
+    for per in ad["outputs"].values():
+        for vals in per.values():
+            assert vals["fixed"] >= 0 and vals["adapted"] >= 0
+    spread = doc["ensemble_spread"]
+    assert spread["members"] == 2
+    assert all(v["spread"] > 0 for per in spread["outputs"].values() for v in per.values())
+    res = runner.invoke(app, ["validate", "-m", str(model), "-d", str(csv), "--forgetting", "0"])
+    assert res.exit_code != 0 and "--forgetting" in res.output

@@ -9,6 +9,8 @@ Layout (every key optional; what is left out keeps the vehicle's default)::
     horizon = 60                    # steps
     iterations = 3
     bounds = "box"                  # or "clamp" (the paper's)
+    adaptation = true               # fit the model's last layer online (default false)
+    adaptation_forgetting = 0.995   # RLS forgetting factor, memory 1 / (1 - f) steps
 
     [weights]                       # any field of nnilqr.vehicles.tracking.TrackingWeights
                                     # (also accepted as [mpc.weights], as in a vehicle file)
@@ -48,6 +50,13 @@ UNITS: Mapping[str, str] = {
     "mpc.min_window_ds": "m",
     "mpc.projection_window": "m",
     "mpc.startup_timeout": "s",
+    "mpc.resume_after": "s",
+    "mpc.resume_margin": "of the limits",
+    "mpc.stale_pose_after": "s",
+    "mpc.stale_pose_speed": "m/s",
+    "mpc.launch_speed": "m/s",
+    "mpc.adaptation_max_deviation": "whitened units",
+    "mpc.adaptation_prior_variance": "whitened units^2",
     "weights.cross_track": "1/m^2",
     "weights.heading": "1/rad^2",
     "weights.speed": "(s/m)^2",

@@ -61,8 +61,10 @@ __all__ = [
     "block_split",
     "fit",
     "fit_arx",
+    "fit_ensemble",
     "init_weights",
     "load",
+    "load_ensemble",
     "mlp_apply",
     "mlp_jacobian",
     "mlp_step",
@@ -1124,6 +1126,47 @@ def fit(
     return model, summary
 
 
+def fit_ensemble(
+    x: ArrayLike,
+    u: ArrayLike,
+    x_next: ArrayLike,
+    segment: ArrayLike,
+    *,
+    members: int,
+    config: FitConfig = FitConfig(),
+    progress: bool = True,
+    **kwargs: Any,
+) -> tuple[tuple[MLPModel, ...], tuple[TrainSummary, ...]]:
+    """Fit ``members`` MLPs that differ only in their seed: member ``k`` is :func:`fit` with
+    ``config.seed + k`` (its own initialization, minibatch order and early-stopping blocks),
+    so member 0 is exactly the single model :func:`fit` gives with ``config`` (``members =
+    1`` is the paper's model). Their disagreement is the ensemble's predictive spread.
+
+    Args:
+        x, u, x_next, segment: the pairs, as for :func:`fit`.
+        members: ``K >= 1``.
+        config: the training settings of member 0.
+        progress: a progress bar per member.
+        **kwargs: passed to :func:`fit` (names, dt, units, t, provenance).
+
+    Returns:
+        ``(models [K], summaries [K])``; every member's metadata records ``ensemble``
+        ``{"members": K, "member": k, "seed": seed}``.
+    """
+    if isinstance(members, bool) or not isinstance(members, int | np.integer) or members < 1:
+        raise ValueError(f"fit_ensemble: members must be an integer >= 1, got {members!r}")
+    models, summaries = [], []
+    for k in range(int(members)):
+        cfg = dataclasses.replace(config, seed=config.seed + k)
+        model, summary = fit(x, u, x_next, segment, config=cfg, progress=progress, **kwargs)
+        if members > 1:
+            ens = {"members": int(members), "member": k, "seed": int(cfg.seed)}
+            model = model.replace_metadata(ensemble=ens)
+        models.append(model)
+        summaries.append(summary)
+    return tuple(models), tuple(summaries)
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.integer):
         return int(o)
@@ -1143,12 +1186,14 @@ class ModelFileError(ValueError):
     """A model file that is missing a part, corrupt, or of another format/version."""
 
 
-def _check_values(path: Path, arrays: dict[str, NDArray[Any]], layers: int) -> None:
+def _check_values(
+    path: Path, arrays: dict[str, NDArray[Any]], layers: int, prefix: str = ""
+) -> None:
     """Refuse weights that cannot give a finite model: a non-numeric or non-finite weight,
     bias or normalizer entry, or a whitening standard deviation that is not positive (the
     inputs are divided by ``in_std``; ``out_std`` zero would make the model constant)."""
-    names = [f"{p}{i}" for i in range(layers) for p in ("W", "b")]
-    names += [f"norm_{k}" for k in _NORM_KEYS]
+    names = [f"{prefix}{p}{i}" for i in range(layers) for p in ("W", "b")]
+    names += [f"{prefix}norm_{k}" for k in _NORM_KEYS]
     for name in names:
         a = arrays[name]
         if a.dtype.kind not in "fiu":
@@ -1159,7 +1204,7 @@ def _check_values(path: Path, arrays: dict[str, NDArray[Any]], layers: int) -> N
                 f"{path}: array {name!r} has {int(bad.sum())} non-finite value(s) of {a.size} "
                 f"(first at index {tuple(int(i) for i in np.argwhere(bad)[0])})"
             )
-    for name in ("norm_in_std", "norm_out_std"):
+    for name in (f"{prefix}norm_in_std", f"{prefix}norm_out_std"):
         a = arrays[name]
         low = ~(a > 0)
         if low.any():
@@ -1172,9 +1217,20 @@ def _check_values(path: Path, arrays: dict[str, NDArray[Any]], layers: int) -> N
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std", "delta_mask", "linear")
 
 
-def save(model: MLPModel, path: str | Path, *, overwrite: bool = True) -> Path:
+def save(
+    model: MLPModel,
+    path: str | Path,
+    *,
+    overwrite: bool = True,
+    members: Sequence[MLPModel] = (),
+) -> Path:
     """Write ``model`` to one ``.npz``: arrays ``W{i}``, ``b{i}``, ``norm_*`` and ``metadata``
     (a JSON string with names, units, dt, activation, the model's metadata). Returns the path.
+
+    An ensemble is ``model`` (member 0, the one :func:`load` returns and the MPC plans on)
+    and ``members`` (members 1..K-1, written as arrays ``m{k}_W{i}``, ``m{k}_b{i}``,
+    ``m{k}_norm_*``; the header's ``members`` is K); :func:`load_ensemble` reads them all.
+    Members must have the model's names, dt, activation and layer shapes.
 
     The file is written atomically: to a temporary file in the same folder, then renamed over
     ``path`` (``os.replace``), so a reader never sees a half-written model and an interrupted
@@ -1186,12 +1242,25 @@ def save(model: MLPModel, path: str | Path, *, overwrite: bool = True) -> Path:
         overwrite: when False, an existing ``path`` raises ``FileExistsError`` (naming it).
 
     Raises:
-        ValueError: ``path`` does not end in ``.npz``.
+        ValueError: ``path`` does not end in ``.npz``, or a member does not match the model.
         FileExistsError: ``path`` exists and ``overwrite`` is False.
     """
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"save: model files end in .npz, got {path}")
+    shapes = [np.shape(a) for L in model.weights for a in L]
+    for k, mem in enumerate(members, start=1):
+        same = (mem.state_names, mem.control_names, mem.dt, mem.activation) == (
+            model.state_names,
+            model.control_names,
+            model.dt,
+            model.activation,
+        )
+        if not same or [np.shape(a) for L in mem.weights for a in L] != shapes:
+            raise ValueError(
+                f"save: ensemble member {k} differs from member 0 in names, dt, activation or "
+                "layer shapes"
+            )
     if not overwrite and path.exists():
         raise FileExistsError(f"{path}: model file exists (pass overwrite=True to replace it)")
     header = {
@@ -1203,14 +1272,17 @@ def save(model: MLPModel, path: str | Path, *, overwrite: bool = True) -> Path:
         "dt": model.dt,
         "activation": model.activation,
         "layers": len(model.weights),
+        "members": 1 + len(members),
         "metadata": model.metadata,
     }
     arrays: dict[str, NDArray[Any]] = {}
-    for i, (W, b) in enumerate(model.weights):
-        arrays[f"W{i}"] = np.asarray(W)
-        arrays[f"b{i}"] = np.asarray(b)
-    for k in _NORM_KEYS:
-        arrays[f"norm_{k}"] = np.asarray(getattr(model.normalizer, k))
+    for j, mem in enumerate((model, *members)):
+        pre = f"m{j}_" if j else ""
+        for i, (W, b) in enumerate(mem.weights):
+            arrays[f"{pre}W{i}"] = np.asarray(W)
+            arrays[f"{pre}b{i}"] = np.asarray(b)
+        for k in _NORM_KEYS:
+            arrays[f"{pre}norm_{k}"] = np.asarray(getattr(mem.normalizer, k))
     arrays["metadata"] = np.array(json.dumps(header, sort_keys=True))
     path.parent.mkdir(parents=True, exist_ok=True)
     # a fresh name in the same folder (same file system, so the rename is atomic); opened
@@ -1231,7 +1303,8 @@ def save(model: MLPModel, path: str | Path, *, overwrite: bool = True) -> Path:
 
 
 def load(path: str | Path) -> MLPModel:
-    """Read a model written by :func:`save` (bit-exact round trip).
+    """Read a model written by :func:`save` (bit-exact round trip); of an ensemble file,
+    member 0 (the model the MPC plans on).
 
     Raises:
         FileNotFoundError: no such file (the message names it).
@@ -1240,7 +1313,30 @@ def load(path: str | Path) -> MLPModel:
             whitening standard deviation (``in_std``, ``out_std``) that is not positive (the
             message names the file and the array).
     """
+    arrays, header = _open(Path(path))
+    return _read_member(Path(path), arrays, header, 0)
+
+
+def load_ensemble(path: str | Path) -> tuple[MLPModel, ...]:
+    """All ``K`` members of a model file (member 0 first, as :func:`load` returns it); a file
+    of one model (every file written before ensembles) is an ensemble of ``K = 1``.
+
+    Raises:
+        FileNotFoundError, ModelFileError: as :func:`load`, for any member.
+    """
     path = Path(path)
+    arrays, header = _open(path)
+    try:
+        K = int(header.get("members", 1))
+    except (TypeError, ValueError) as e:
+        raise ModelFileError(f"{path}: header 'members' is not an integer: {e}") from e
+    if K < 1:
+        raise ModelFileError(f"{path}: header 'members' is {K}, must be >= 1")
+    return tuple(_read_member(path, arrays, header, k) for k in range(K))
+
+
+def _open(path: Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """The arrays and the checked header of a model file (errors as :func:`load`)."""
     if not path.is_file():
         raise FileNotFoundError(f"model file not found: {path}")
     try:
@@ -1257,30 +1353,39 @@ def load(path: str | Path) -> MLPModel:
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         fmt = header.get("format") if isinstance(header, dict) else None
         raise ModelFileError(f"{path}: format {fmt!r} is not {FORMAT!r} (incompatible model file)")
+    return arrays, header
+
+
+def _read_member(
+    path: Path, arrays: dict[str, NDArray[Any]], header: dict[str, Any], member: int
+) -> MLPModel:
+    """Member ``member`` of an opened model file (arrays prefixed ``m{k}_`` for k > 0)."""
+    pre = f"m{member}_" if member else ""
     try:
         layers = int(header["layers"])
-        names = [f"W{i}" for i in range(layers)] + [f"b{i}" for i in range(layers)]
-        names += [f"norm_{k}" for k in _NORM_KEYS]
+        names = [f"{pre}W{i}" for i in range(layers)] + [f"{pre}b{i}" for i in range(layers)]
+        names += [f"{pre}norm_{k}" for k in _NORM_KEYS]
         missing = [k for k in names if k not in arrays]
         if missing:
             raise ModelFileError(f"{path}: missing arrays {missing}")
         weights = tuple(
-            (jnp.asarray(arrays[f"W{i}"]), jnp.asarray(arrays[f"b{i}"])) for i in range(layers)
+            (jnp.asarray(arrays[f"{pre}W{i}"]), jnp.asarray(arrays[f"{pre}b{i}"]))
+            for i in range(layers)
         )
-        norm = Normalizer(*(jnp.asarray(arrays[f"norm_{k}"]) for k in _NORM_KEYS))
+        norm = Normalizer(*(jnp.asarray(arrays[f"{pre}norm_{k}"]) for k in _NORM_KEYS))
         n, m = len(header["state_names"]), len(header["control_names"])
         for i, (W, b) in enumerate(weights):
             if W.ndim != 2 or b.shape != (W.shape[1],):
-                raise ModelFileError(f"{path}: layer {i} has shapes {W.shape}, {b.shape}")
+                raise ModelFileError(f"{path}: {pre}layer {i} has shapes {W.shape}, {b.shape}")
             if i > 0 and W.shape[0] != weights[i - 1][0].shape[1]:
-                raise ModelFileError(f"{path}: layer {i} input {W.shape[0]} does not chain")
+                raise ModelFileError(f"{path}: {pre}layer {i} input {W.shape[0]} does not chain")
         shapes = ((n + m,), (n + m,), (n,), (n,), (n,), (n + m, n))
         for k, shape in zip(_NORM_KEYS, shapes, strict=True):
             if getattr(norm, k).shape != shape:
                 raise ModelFileError(
-                    f"{path}: norm_{k} has shape {getattr(norm, k).shape}, expected {shape}"
+                    f"{path}: {pre}norm_{k} has shape {getattr(norm, k).shape}, expected {shape}"
                 )
-        _check_values(path, arrays, layers)
+        _check_values(path, arrays, layers, pre)
         return MLPModel(
             weights=weights,
             normalizer=norm,

@@ -21,11 +21,16 @@ Metrics, per output (state):
 :func:`leave_one_session_out` trains on all sessions but one and validates on the held-out
 one, for each session (:func:`loso_table` prints the result).
 
-Imports only :mod:`nnilqr.dynamics` of the package.
+:func:`validate_adaptation` compares the rollouts of the trained model with those of the model
+whose last layer is fitted online (:mod:`nnilqr.adaptation`) on the log's past only.
+
+Imports only :mod:`nnilqr.dynamics` and :mod:`nnilqr.adaptation` of the package.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -37,14 +42,28 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nnilqr.dynamics import ArxModel, FitConfig, MLPModel, _check_pairs, fit, fit_arx
+from nnilqr.adaptation import AdaptationConfig, AdaptationStats, RLSAdapter
+from nnilqr.dynamics import (
+    ArxModel,
+    FitConfig,
+    MLPModel,
+    _check_pairs,
+    fit,
+    fit_arx,
+    mlp_apply,
+)
 
 __all__ = [
     "METRICS",
     "MODELS",
+    "AdaptationResult",
     "ArxModel",
     "SessionFold",
+    "SpreadTable",
     "ValidationTable",
+    "adaptation_table",
+    "adapted_parameters",
+    "ensemble_spread",
     "fit_arx",
     "leave_one_session_out",
     "loso_table",
@@ -52,6 +71,7 @@ __all__ = [
     "rollout",
     "rollout_starts",
     "validate",
+    "validate_adaptation",
 ]
 
 MODELS = ("mlp", "arx", "persistence")
@@ -475,3 +495,418 @@ def loso_table(folds: Sequence[SessionFold], title: str = "leave-one-session-out
             t.add_row(f.session, str(f.test_pairs), name + unit, *cells)
     t.caption = "rollout RMSE on each held-out session of a model trained on all the others"
     return t
+
+
+# --------------------------------------------------------------------------------------------
+# Online adaptation, evaluated on past data only
+# --------------------------------------------------------------------------------------------
+
+
+@functools.partial(jax.jit, static_argnames=("activation",))
+def _adapted_rollout(
+    hidden: Any,
+    normalizer: Any,
+    W: jax.Array,
+    b: jax.Array,
+    lin: jax.Array,
+    X0: jax.Array,
+    U: jax.Array,
+    activation: str,
+) -> jax.Array:
+    """Rollouts ``[S, H, n]`` from ``X0 [S, n]`` under ``U [S, H, m]``, start ``s`` with its
+    own last layer ``W [S, h, n]``, ``b [S, n]`` and skip term ``lin [S, n+m, n]``."""
+
+    def one(W1, b1, lin1, x0, us):
+        nm = dataclasses.replace(normalizer, linear=lin1)
+        weights = (*hidden, (W1, b1))
+
+        def step(xx, uu):
+            xn = mlp_apply(weights, nm, xx, uu, activation=activation)
+            return xn, xn
+
+        return jax.lax.scan(step, x0, us)[1]
+
+    return jax.vmap(one)(W, b, lin, X0, U)
+
+
+def adapted_parameters(
+    adapter: RLSAdapter,
+    x: ArrayLike,
+    u: ArrayLike,
+    x_next: ArrayLike,
+    starts: ArrayLike,
+    session: ArrayLike | None = None,
+) -> tuple[NDArray[np.float64], list[AdaptationStats]]:
+    """Walk a log in time and return the adapter's parameters at each start, from the past only.
+
+    Row ``k`` is the step ``(x_k, u_k) -> x_next_k``; it becomes known one period after row
+    ``k``, so the parameters used from start row ``t`` have been fitted on rows ``k < t`` only:
+    at row ``t`` the parameters are first read (when ``t`` is a start) and only then row ``t`` is
+    fitted. Non-finite rows are skipped by the adapter's guard (counted). The adapter is
+    :meth:`~nnilqr.adaptation.RLSAdapter.reset` at the first row and where ``session``
+    changes (a new drive starts from the trained model).
+
+    Args:
+        adapter: the :class:`~nnilqr.adaptation.RLSAdapter` (reset here).
+        x: states ``[K, n]`` (rows in time order); u: ``[K, m]``; x_next: ``[K, n]``.
+        starts: the rows ``[S]`` whose parameters are wanted (sorted or not).
+        session: optional ``[K]`` session id per row.
+
+    Returns:
+        ``(theta [S, p, n], stats)``: the parameters at each start (in the order of
+        ``starts``) and the adapter's counters of each session, in order of appearance.
+    """
+    x = np.asarray(x, np.float64)
+    u = np.asarray(u, np.float64)
+    y = np.asarray(x_next, np.float64)
+    K = x.shape[0]
+    if x.ndim != 2 or u.ndim != 2 or y.shape != x.shape or u.shape[0] != K:
+        raise ValueError(
+            f"adapted_parameters: expected x [K, n], u [K, m], x_next [K, n]; got {x.shape}, "
+            f"{u.shape}, {y.shape}"
+        )
+    st = np.asarray(starts, dtype=np.int64)
+    if st.size and (st.min() < 0 or st.max() >= K):
+        raise ValueError(f"adapted_parameters: starts must lie in [0, {K}), got {st.min()}..")
+    ses = np.zeros(K, np.int64) if session is None else np.asarray(session, np.int64)
+    if ses.shape != (K,):
+        raise ValueError(f"adapted_parameters: session {ses.shape} must be [{K}]")
+    with np.errstate(invalid="ignore", over="ignore"):
+        Phi = adapter.features(x, u)  # [K, p]; the hidden layers are not adapted
+        R = adapter.target(x, u, y)  # [K, n]
+    order = np.argsort(st, kind="stable")
+    out = np.empty((st.size, adapter.p, adapter.n))
+    stats: list[AdaptationStats] = []
+    j = 0
+    adapter.reset()
+    for k in range(K):
+        if k > 0 and ses[k] != ses[k - 1]:
+            stats.append(adapter.stats)
+            adapter.reset()
+        while j < st.size and st[order[j]] == k:  # read before row k is fitted
+            out[order[j]] = adapter.theta
+            j += 1
+        adapter.update_whitened(Phi[k], R[k])
+    stats.append(adapter.stats)
+    return out, stats
+
+
+@dataclass(frozen=True)
+class AdaptationResult:
+    """Rollout RMSE with and without online adaptation on one log (or session).
+
+    Attributes:
+        label: the log or session.
+        output_names: the ``n`` outputs; units: their units (may be empty).
+        horizon_steps: rollout steps per metric key (``rollout_1s_rmse``, ...).
+        n_starts: rollout starts per metric key.
+        fixed: ``{metric: [n] RMSE}`` of the trained model.
+        adapted: ``{metric: [n] RMSE}`` of the model adapted on the past of each start.
+        stats: the adapter's counters (summed over the sessions of the log).
+        config: the adaptation settings used.
+    """
+
+    label: str
+    output_names: tuple[str, ...]
+    units: tuple[str, ...]
+    horizon_steps: dict[str, int]
+    n_starts: dict[str, int]
+    fixed: dict[str, NDArray[np.float64]]
+    adapted: dict[str, NDArray[np.float64]]
+    stats: AdaptationStats
+    config: AdaptationConfig
+
+    def change(self, metric: str) -> NDArray[np.float64]:
+        """Relative RMSE change of adaptation, ``100 (adapted - fixed) / fixed`` % ``[n]``
+        (negative: adaptation helps)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return 100.0 * (self.adapted[metric] - self.fixed[metric]) / self.fixed[metric]
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready: ``{label, outputs: {name: {metric: {fixed, adapted, change_percent}}},
+        n_starts, horizon_steps, adapter, config}`` (``None`` where not computable)."""
+
+        def num(v: float) -> float | None:
+            return None if not math.isfinite(v) else float(v)
+
+        return {
+            "label": self.label,
+            "outputs": {
+                name: {
+                    m: {
+                        "fixed": num(self.fixed[m][i]),
+                        "adapted": num(self.adapted[m][i]),
+                        "change_percent": num(self.change(m)[i]),
+                    }
+                    for m in self.fixed
+                }
+                for i, name in enumerate(self.output_names)
+            },
+            "units": list(self.units),
+            "n_starts": dict(self.n_starts),
+            "horizon_steps": dict(self.horizon_steps),
+            "adapter": self.stats.to_dict(),
+            "config": dict(self.config.__dict__),
+        }
+
+
+def validate_adaptation(
+    model: MLPModel,
+    x: ArrayLike,
+    u: ArrayLike,
+    x_next: ArrayLike,
+    segment: ArrayLike,
+    session: ArrayLike | None = None,
+    *,
+    config: AdaptationConfig = AdaptationConfig(),
+    horizons: Sequence[float] = (1.0, 3.0),
+    max_starts: int | None = 2000,
+    label: str = "",
+) -> AdaptationResult:
+    """Open-loop rollout RMSE of the trained model and of the model adapted online.
+
+    The log is walked in time (:func:`adapted_parameters`): the rollout from row ``t`` uses
+    the last layer fitted by recursive least squares on the rows before ``t`` only, so no
+    figure sees the future. Rollouts and RMSE are those of :func:`validate` (same starts,
+    driven by the logged commands), for the trained and the adapted parameters.
+
+    Args:
+        model: the learned model.
+        x: ``[K, n]`` (rows in time order); u: ``[K, m]``; x_next: ``[K, n]``; segment: ``[K]``
+            as for :func:`validate`.
+        session: optional ``[K]`` session ids: the adaptation starts again from the trained
+            model at each new session.
+        config: the :class:`~nnilqr.adaptation.AdaptationConfig`.
+        horizons: rollout horizons, s.
+        max_starts: at most this many starts per horizon, evenly spaced.
+        label: the result's label.
+
+    Returns:
+        the :class:`AdaptationResult`.
+    """
+    x, u, y, seg = _check_pairs(x, u, x_next, segment)
+    if x.shape[1] != model.n or u.shape[1] != model.m:
+        raise ValueError(
+            f"validate_adaptation: data has n={x.shape[1]}, m={u.shape[1]}; the model "
+            f"{model.n}, {model.m}"
+        )
+    adapter = RLSAdapter(model.weights, model.normalizer, model.activation, config)
+    fixed: dict[str, NDArray[np.float64]] = {}
+    adapted: dict[str, NDArray[np.float64]] = {}
+    steps = {_metric_key(T): max(1, round(T / model.dt)) for T in horizons}
+    starts = {key: rollout_starts(seg, H, max_starts) for key, H in steps.items()}
+    n_starts = {key: int(st.size) for key, st in starts.items()}
+    every = np.unique(np.concatenate([np.zeros(0, np.int64), *starts.values()]))
+    theta_all, per = adapted_parameters(adapter, x, u, y, every, session)  # one walk
+    stats = AdaptationStats(
+        *(sum(getattr(s, f) for s in per) for f in AdaptationStats.__dataclass_fields__)
+    )
+    hidden = tuple(model.weights[:-1])
+    for key, H in steps.items():
+        st = starts[key]
+        if st.size == 0:
+            fixed[key] = adapted[key] = np.full(model.n, np.nan)
+            continue
+        theta = theta_all[np.searchsorted(every, st)]
+        W, b, lin = (np.stack(a) for a in zip(*(adapter.split(t) for t in theta), strict=True))
+        idx = st[:, None] + np.arange(H)[None, :]
+        X0, U, Y = x[st], u[idx], y[idx]
+        err_f = np.asarray(_mlp_rollout(model, X0, U)) - Y
+        pred = _adapted_rollout(hidden, model.normalizer, W, b, lin, X0, U, model.activation)
+        err_a = np.asarray(pred) - Y
+        fixed[key] = np.sqrt(np.mean(err_f.reshape(-1, model.n) ** 2, axis=0))
+        adapted[key] = np.sqrt(np.mean(err_a.reshape(-1, model.n) ** 2, axis=0))
+    return AdaptationResult(
+        label=label,
+        output_names=model.state_names,
+        units=model.state_units,
+        horizon_steps=steps,
+        n_starts=n_starts,
+        fixed=fixed,
+        adapted=adapted,
+        stats=stats,
+        config=config,
+    )
+
+
+def adaptation_table(results: Sequence[AdaptationResult], title: str = "online adaptation"):
+    """A rich table: one row per log/session and output, rollout RMSE (units in the output
+    column) without and with adaptation at each horizon, and the change in percent."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(title=title)
+    keys = list(results[0].fixed) if results else []
+    for col in ("session", "output"):
+        t.add_column(col)
+    for key in keys:
+        h = key.removeprefix("rollout_").removesuffix("_rmse")
+        for col in ("fixed", "adapted", "change"):
+            t.add_column(f"{h} {col}", justify="right")
+    t.add_column("fits / skipped / fallbacks", justify="right")
+    for r in results:
+        for i, name in enumerate(r.output_names):
+            unit = escape(f" [{r.units[i]}]") if r.units else ""
+            cells = []
+            for key in keys:
+                f, a, c = r.fixed[key][i], r.adapted[key][i], r.change(key)[i]
+                cells += [
+                    "n/a" if not math.isfinite(f) else f"{f:.4f}",
+                    "n/a" if not math.isfinite(a) else f"{a:.4f}",
+                    "n/a" if not math.isfinite(c) else f"{c:+.1f} %",
+                ]
+            s = r.stats
+            counts = (
+                f"{s.updates} / {s.skipped_nonfinite + s.skipped_residual} / {s.fallbacks}"
+                if i == 0
+                else ""
+            )
+            t.add_row(r.label if i == 0 else "", name + unit, *cells, counts)
+    t.caption = (
+        "rollout RMSE of the trained model and of its last layer fitted online (recursive "
+        "least squares) on the log's past only; change < 0: adaptation helps"
+    )
+    return t
+
+
+# --------------------------------------------------------------------------------------------
+# Ensemble spread
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SpreadTable:
+    """Predictive spread of an ensemble beside its error, per output and horizon.
+
+    Attributes:
+        output_names: the ``n`` outputs; units: their units (may be empty).
+        members: ``K``.
+        spread: ``{metric: [n]}``, the RMS over starts and steps of the members' standard
+            deviation (``ddof = 0``) about their mean rollout.
+        rmse: ``{metric: [n]}``, RMSE of member 0's rollouts (the model the MPC plans on).
+        correlation: ``{metric: [n]}``, Spearman rank correlation across rollout starts of
+            each start's spread with member 0's error there (both RMS over the steps); > 0:
+            the spread is larger where the model is wrong. ``nan`` with fewer than 3 starts
+            or a constant spread (identical members).
+        n_starts: starts per metric.
+    """
+
+    output_names: tuple[str, ...]
+    units: tuple[str, ...]
+    members: int
+    spread: dict[str, NDArray[np.float64]]
+    rmse: dict[str, NDArray[np.float64]]
+    correlation: dict[str, NDArray[np.float64]]
+    n_starts: dict[str, int]
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready: ``{members, outputs: {name: {metric: {spread, rmse, correlation}}}}``."""
+
+        def num(v: float) -> float | None:
+            return None if not math.isfinite(v) else float(v)
+
+        return {
+            "members": self.members,
+            "n_starts": dict(self.n_starts),
+            "outputs": {
+                name: {
+                    m: {
+                        "spread": num(self.spread[m][i]),
+                        "rmse": num(self.rmse[m][i]),
+                        "correlation": num(self.correlation[m][i]),
+                    }
+                    for m in self.spread
+                }
+                for i, name in enumerate(self.output_names)
+            },
+        }
+
+    def rich_table(self, title: str = "ensemble spread"):  # -> rich.table.Table
+        """One row per output and horizon: spread, RMSE (units in the output column) and
+        their rank correlation across starts."""
+        from rich.markup import escape
+        from rich.table import Table
+
+        t = Table(title=f"{title} ({self.members} members)")
+        for col in ("output", "metric", "starts", "spread", "RMSE (member 0)", "corr."):
+            t.add_column(col, justify="left" if col in ("output", "metric") else "right")
+
+        def cell(v: float, fmt: str) -> str:
+            return "n/a" if not math.isfinite(v) else format(v, fmt)
+
+        for i, name in enumerate(self.output_names):
+            unit = escape(f" [{self.units[i]}]") if self.units else ""
+            for m in self.spread:
+                t.add_row(
+                    name + unit, m, str(self.n_starts[m]), cell(self.spread[m][i], ".4f"),
+                    cell(self.rmse[m][i], ".4f"), cell(self.correlation[m][i], "+.2f"),
+                )  # fmt: skip
+        return t
+
+
+def ensemble_spread(
+    members: Sequence[MLPModel],
+    x: ArrayLike,
+    u: ArrayLike,
+    x_next: ArrayLike,
+    segment: ArrayLike,
+    *,
+    horizons: Sequence[float] = (1.0, 3.0),
+    max_starts: int | None = 2000,
+) -> SpreadTable:
+    """The members' rollout spread and member 0's rollout error on the same starts as
+    :func:`validate` (one-step: ``horizon`` of one period, key ``one_step_rmse``).
+
+    Args:
+        members: the ``K`` ensemble members (same names and dt).
+        x: ``[K_rows, n]``; u: ``[K_rows, m]``; x_next: ``[K_rows, n]``; segment: ``[K_rows]``.
+        horizons: rollout horizons, s.
+        max_starts: at most this many starts per horizon.
+
+    Returns:
+        the :class:`SpreadTable`.
+    """
+    from scipy.stats import spearmanr
+
+    if not members:
+        raise ValueError("ensemble_spread: no members")
+    x, u, y, seg = _check_pairs(x, u, x_next, segment)
+    m0 = members[0]
+    for k, mem in enumerate(members):
+        if mem.state_names != m0.state_names or not math.isclose(mem.dt, m0.dt):
+            raise ValueError(f"ensemble_spread: member {k} has other states or dt than member 0")
+    spread: dict[str, NDArray[np.float64]] = {}
+    rmse_: dict[str, NDArray[np.float64]] = {}
+    corr: dict[str, NDArray[np.float64]] = {}
+    n_starts: dict[str, int] = {}
+    keys = [("one_step_rmse", 1)] + [(_metric_key(T), max(1, round(T / m0.dt))) for T in horizons]
+    for key, H in keys:
+        starts = rollout_starts(seg, H, max_starts)
+        n_starts[key] = int(starts.size)
+        if starts.size == 0:
+            spread[key] = rmse_[key] = corr[key] = np.full(m0.n, np.nan)
+            continue
+        idx = starts[:, None] + np.arange(H)[None, :]
+        X0, U, Y = x[starts], u[idx], y[idx]
+        P = np.stack([np.asarray(_mlp_rollout(mem, X0, U)) for mem in members])  # [K, S, H, n]
+        sd = P.std(axis=0)  # [S, H, n]
+        err = P[0] - Y
+        spread[key] = np.sqrt(np.mean(sd**2, axis=(0, 1)))
+        rmse_[key] = np.sqrt(np.mean(err**2, axis=(0, 1)))
+        sd_s = np.sqrt(np.mean(sd**2, axis=1))  # [S, n]
+        err_s = np.sqrt(np.mean(err**2, axis=1))
+        c = np.full(m0.n, np.nan)
+        tiny = 1e-12 * np.maximum(np.max(np.abs(P), axis=(0, 1, 2)), 1e-300)  # rounding only
+        for i in range(m0.n):
+            if starts.size >= 3 and np.ptp(sd_s[:, i]) > tiny[i] and np.ptp(err_s[:, i]) > 0:
+                c[i] = float(spearmanr(sd_s[:, i], err_s[:, i]).statistic)
+        corr[key] = c
+    return SpreadTable(
+        output_names=m0.state_names,
+        units=m0.state_units,
+        members=len(members),
+        spread=spread,
+        rmse=rmse_,
+        correlation=corr,
+        n_starts=n_starts,
+    )
