@@ -18,7 +18,8 @@ of ``nnilqr.ilqr_numba``; ``--backends`` picks them):
 3. **Profile** of one warm MPC step, stage by stage (the body of ``MPC.step`` replayed with a
    timer around each stage, on observations recorded in the closed loop), plus the jitted
    solve split into its pieces (derivatives, backward pass, one rollout) jitted alone, and the
-   pure dispatch cost of a jitted call.
+   pure dispatch cost of a jitted call; and for the compiled kernel, its wrapper and its
+   passes on the solves recorded in the closed loop (:func:`profile_kernel`).
 
     python benchmarks/bench_mpc.py [--smoke] [--out benchmarks/results/bench_mpc.json]
 """
@@ -46,6 +47,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numba
 import numpy as np
 from rich.console import Console
 from rich.progress import Progress
@@ -131,6 +133,22 @@ class TimedController:
     wall_ms: list[float] = field(default_factory=list)
     observations: list[Observation] = field(default_factory=list)
     records: list[StepRecord] = field(default_factory=list)
+    #: the arguments of each compiled-kernel solve (``ilqr_numba.Solver.step``), numba only
+    kernel_calls: list[tuple] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        kernel = self.inner._numba
+        if kernel is None:
+            return
+        solve = kernel.step
+
+        def recorded(*args: Any) -> Any:
+            self.kernel_calls.append(
+                tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args)
+            )
+            return solve(*args)
+
+        kernel.step = recorded  # type: ignore[method-assign]
 
     @property
     def spec(self) -> Any:
@@ -445,6 +463,120 @@ def profile_step(
     }
 
 
+# ----------------------------------------------------------------------------- 3b. kernel
+
+
+@numba.njit(cache=True)
+def _repeat_simulate(R, x0, U, X, pi, pf, ref, w, mlp, act, mw, Fd, Dx):  # pragma: no cover
+    for _ in range(R):
+        ilqr_numba._simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fd, Dx)
+
+
+@numba.njit(cache=True)
+def _repeat_derivatives(R, X, U, F, lq, pi, pf, ref, w, mlp, act, mw, Dx):  # pragma: no cover
+    for _ in range(R):
+        ilqr_numba._derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, Dx)
+
+
+@numba.njit(cache=True)
+def _repeat_backward(
+    R, F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, gu, dv, ws
+):  # pragma: no cover
+    for _ in range(R):
+        ilqr_numba._backward(
+            F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, gu, dv, ws
+        )
+
+
+def _kernel_stages(kernel: ilqr_numba.Solver, args: tuple, inner: int) -> dict[str, Any]:
+    """CPU ms of :func:`profile_kernel`'s stages on one recorded solve (``args`` of
+    ``Solver.step``), and its iteration and line-search counts."""
+    st = kernel.settings
+    x0 = kernel.error_state(*args[:7])
+    U0 = np.ascontiguousarray(args[9], dtype=np.float64)
+    N, m = U0.shape
+    n = x0.shape[0]
+    lo, hi = ilqr_numba._bounds(args[11], N, m), ilqr_numba._bounds(args[12], N, m)
+    win = np.asarray(args[7], dtype=np.float64)
+    ref = tuple(np.ascontiguousarray(win[:, c]) for c in (0, 4, 5))
+    mlp = kernel.model(args[8])
+    w, pi = kernel._default_weights, kernel._pi
+    lever, mu0 = float(args[6]), float(args[10])
+    pf = np.array([*kernel._geometry, lever])
+    sol = kernel._run(x0, U0, lo, hi, mu0, ref, w, lever, mlp)
+    mw, Dx, _, Fd, F, lq, _, _, _, _, kn, Kn, gu, dv, ws = ilqr_numba._workspace(N, n, m, mlp[0])
+    X = np.empty((N + 1, n))
+    U = np.ascontiguousarray(sol.U)
+    k0 = np.ascontiguousarray(sol.stats.k)
+    act, box, mu = int(pi[4]), st.bounds == "box", max(float(sol.mu), 1e-6)
+    qp = (st.qp_max_iterations, st.qp_tolerance)
+    stages: dict[str, tuple[Callable[[], Any], int]] = {
+        "Solver.step (error state, model lookup, kernel, Solution)": (
+            lambda: kernel.step(*args), 1),
+        "  error_state (numpy)": (lambda: kernel.error_state(*args[:7]), 1),
+        "  model lookup (packed-parameter cache hit)": (lambda: kernel.model(args[8]), 1),
+        "  kernel call (Solver._run: outputs, one compiled call)": (
+            lambda: kernel._run(x0, U0, lo, hi, mu0, ref, w, lever, mlp), 1),
+        "  pass: rollout, one line-search trial (N steps)": (
+            lambda: _repeat_simulate(inner, x0, U, X, pi, pf, ref, w, mlp, act, mw, Fd, Dx),
+            inner),
+        "  pass: derivatives (MLP Jacobians, kinematics, cost; N steps)": (
+            lambda: _repeat_derivatives(inner, X, U, F, lq, pi, pf, ref, w, mlp, act, mw, Dx),
+            inner),
+        "  pass: backward incl. box QP (N steps)": (
+            lambda: _repeat_backward(inner, F, lq, X[N], U, lo, hi, k0, mu, box, *qp, w, pi,
+                                     kn, Kn, gu, dv, ws),
+            inner),
+    }  # fmt: skip
+    out: dict[str, Any] = {}
+    for name, (fn, per) in stages.items():  # in order: the rollout fills X and Dx first
+        fn()
+        c0 = time.process_time()
+        fn()
+        out[name] = (time.process_time() - c0) * 1e3 / per
+    return {
+        "ms": out,
+        "iterations": int(sol.iterations),
+        "trials": int(np.sum(sol.stats.line_search_steps)),
+    }
+
+
+def profile_kernel(mpc: MPC, calls: list[tuple], repeats: int) -> dict[str, Any]:
+    """Stage-by-stage CPU time of the compiled kernel's warm solve (``MPCConfig.backend =
+    "numba"``), on the solve arguments recorded in the closed loop.
+
+    On ``repeats`` recorded warm solves spread over the run: the wrapper ``Solver.step``
+    whole, its parts (error state, the packed-model lookup, the kernel call alone), and the
+    passes of one iteration run in compiled loops (no dispatch counted): the open-loop rollout
+    (what one line-search trial costs), the derivatives (MLP Jacobians and kinematics) and the
+    backward pass with the box QP. Medians and 90th percentiles over the solves, ms.
+    """
+    kernel = mpc._numba
+    assert kernel is not None
+    warm = calls[1:]
+    picks = warm[:: max(len(warm) // max(repeats, 1), 1)][:repeats]
+    per = [_kernel_stages(kernel, args, inner=20) for args in picks]
+    s = kernel.settings
+    names = list(per[0]["ms"]) if per else []
+    return {
+        "vehicle": mpc.problem.vehicle,
+        "N": int(np.asarray(picks[0][9]).shape[0]) if picks else 0,
+        "iterations": s.max_iterations,
+        "bounds": s.bounds,
+        "solves": len(per),
+        "mean_iterations": float(np.mean([p["iterations"] for p in per])) if per else math.nan,
+        "mean_line_search_trials": float(np.mean([p["trials"] for p in per])) if per else math.nan,
+        "stages": [
+            {
+                "stage": k,
+                "cpu_ms_p50": float(np.median([p["ms"][k] for p in per])),
+                "cpu_ms_p90": float(np.percentile([p["ms"][k] for p in per], 90)),
+            }
+            for k in names
+        ],
+    }
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -533,6 +665,7 @@ def main(argv: list[str] | None = None) -> dict:
     console = Console(width=160)
     machine = machine_info()
     latency, clamp_box, profiles, models = [], [], [], {}
+    kernel_profiles: list[dict[str, Any]] = []
     cases = [(v, N, it) for v in args.vehicles for N in horizons for it in iteration_counts]
     with Progress(console=console, transient=True) as progress:
         n_runs = len(args.backends) * (len(cases) + len(args.vehicles))
@@ -561,6 +694,10 @@ def main(argv: list[str] | None = None) -> dict:
                                         aot=not args.smoke,
                                     )
                                 )  # fmt: skip
+                            if timed.kernel_calls:
+                                kernel_profiles.append(
+                                    profile_kernel(timed.inner, timed.kernel_calls, repeats)
+                                )
                             clamp_box.append(row)
                         progress.advance(task)
             for backend in args.backends:
@@ -588,6 +725,18 @@ def main(argv: list[str] | None = None) -> dict:
                 f"{100 * r['share_of_step']:.0f} %",
             )  # fmt: skip
         console.print(t)
+    for prof in kernel_profiles:
+        t = Table(
+            title=f"Compiled kernel (numba), {prof['vehicle']} N={prof['N']} "
+            f"iters={prof['iterations']} ({prof['bounds']}): median over {prof['solves']} "
+            f"recorded solves ({prof['mean_iterations']:.2f} iterations, "
+            f"{prof['mean_line_search_trials']:.2f} line-search trials per solve)"
+        )
+        for c in ("stage", "cpu ms p50", "cpu ms p90"):
+            t.add_column(c, justify="right" if c != "stage" else "left", no_wrap=True)
+        for r in prof["stages"]:
+            t.add_row(r["stage"], f"{r['cpu_ms_p50']:.3f}", f"{r['cpu_ms_p90']:.3f}")
+        console.print(t)
     machine["load_average_end"] = list(os.getloadavg())
     doc = {
         "benchmark": "bench_mpc",
@@ -599,6 +748,7 @@ def main(argv: list[str] | None = None) -> dict:
         "clamp_vs_box": clamp_box,
         "backends": backends,
         "profile": profiles,
+        "kernel_profile": kernel_profiles,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2, default=float) + "\n")

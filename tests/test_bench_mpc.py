@@ -73,6 +73,12 @@ def test_bench_mpc_smoke(tmp_path, model_cache):
     assert any(s.startswith("fused step") for s in stages)
     assert all(r["wall_ms"] >= 0 and r["cpu_ms"] >= 0 for r in prof["stages"])
     assert prof["status"] in ("CONVERGED", "MAX_ITERATIONS")
+    (kprof,) = doc["kernel_profile"]  # the compiled kernel's passes, on its recorded solves
+    assert kprof["vehicle"] == "warthog" and kprof["N"] == 5 and kprof["solves"] >= 1
+    assert 1 <= kprof["mean_iterations"] <= 3 and kprof["mean_line_search_trials"] >= 0
+    kstages = [r["stage"].strip() for r in kprof["stages"]]
+    assert kstages[0].startswith("Solver.step") and any("backward" in k for k in kstages)
+    assert all(0 <= r["cpu_ms_p50"] <= r["cpu_ms_p90"] for r in kprof["stages"])
 
 
 def test_bench_peers_smoke(tmp_path, model_cache):

@@ -31,7 +31,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import nnilqr  # noqa: F401  (enables float64)
-from nnilqr import dynamics, ilqr, ilqr_numba
+from nnilqr import dynamics, ilqr, ilqr_numba, vehicles
 from nnilqr.mpc import MPC, MPCConfig, Observation
 from nnilqr.reference import Reference
 from nnilqr.vehicles.base import VehicleSpec
@@ -388,3 +388,231 @@ def test_mpc_backends_give_the_same_commands(family) -> None:
         if family == "bicycle":
             phi = float(np.clip(phi + second * dt, -0.61, 0.61))
         v, second = float(xm[0]), float(xm[1])
+
+
+# ----------------------------------------------------------------------------- recorded problems
+#
+# The vehicles' own tracking problems (weights, bounds, geometry of vehicles.get(...)) in
+# closed loops; each warm MPC solve the Numba MPC made is recorded (its arguments) and solved
+# again by the JAX oracle, mpc.fused_step, which also builds the error state from the same
+# observation. Fast: a model with a first-order lag in its linear skip term and small random
+# hidden layers, driving itself (its kinematics integrated, as in the MPC test above). Slow
+# (NNILQR_SLOW_TESTS=1 -m slow, >= 1,000 problems): tiny models trained on the vehicles'
+# simulated joystick driving (cached in NNILQR_TEST_MODELS when set), the vehicles' plants with
+# GNSS noise and the EKF (sim.run).
+
+RC_CAR = str(vehicles.EXAMPLES_DIR / "rc_car.toml")
+
+
+def lag_model(vdef, rng: np.random.Generator) -> dynamics.MLPModel:
+    """An MLP of the vehicle's shapes whose linear skip term is a first-order lag of the
+    model states toward the commands (bicycle: speed from throttle - brake), plus small
+    random hidden layers."""
+    spec = vdef.spec
+    m = len(spec.control_names)
+    nin = 2 + m
+    lin = np.zeros((nin, 2))
+    if m == 2:  # (v, w) <- (v_cmd, w_cmd)
+        lin[0, 0], lin[2, 0], lin[1, 1], lin[3, 1] = -0.3, 0.3, -0.3, 0.3
+    else:  # (v, steer rate) <- (throttle, brake, steer-rate command)
+        dt = spec.dt
+        lin[0, 0], lin[2, 0], lin[3, 0] = -0.2 * dt, 4.0 * dt, -6.0 * dt
+        lin[1, 1], lin[4, 1] = -0.3, 0.3
+    weights = dynamics.init_weights(
+        jax.random.PRNGKey(int(rng.integers(1 << 30))), (nin, 64, 64, 2)
+    )
+    weights = tuple(
+        (W * (0.02 if i == 2 else 1.0), b + 0.05 * rng.normal(size=b.shape))
+        for i, (W, b) in enumerate(weights)
+    )
+    normalizer = dynamics.Normalizer(
+        in_mean=jnp.zeros(nin), in_std=jnp.ones(nin), out_mean=jnp.zeros(2),
+        out_std=jnp.ones(2), delta_mask=jnp.ones(2), linear=jnp.asarray(lin),
+    )  # fmt: skip
+    return dynamics.MLPModel(
+        weights=weights, normalizer=normalizer, state_names=spec.state_names,
+        control_names=spec.control_names, dt=spec.dt,
+    )  # fmt: skip
+
+
+def recording_mpc(vdef, model, reference, formulation: str, horizon: int) -> tuple[MPC, list]:
+    """The vehicle's Numba MPC, its kernel wrapped to record each solve's arguments."""
+    config = MPCConfig(horizon=horizon, iterations=3, backend="numba")
+    problem, params = vdef.tracking_problem(model, config.window_points, formulation)
+    mpc = MPC(problem, params, reference, vdef.spec, config)
+    assert mpc.backend == "numba", mpc.backend_note
+    calls: list = []
+    kernel = mpc._numba
+    inner = kernel.step
+
+    def step(*args):
+        calls.append(tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a
+                           for a in args))  # fmt: skip
+        return inner(*args)
+
+    kernel.step = step
+    return mpc, calls
+
+
+def check_recorded(mpc: MPC, calls: list, rng: np.random.Generator) -> int:
+    """Each recorded solve by the kernel and by ``mpc.fused_step``, every other one with the
+    lever moved (both see the same arguments); returns the number compared."""
+    from nnilqr import mpc as mpc_module
+
+    kernel = ilqr_numba.Solver(mpc.problem, mpc._settings)
+    statuses = set()
+    for i, args in enumerate(calls[1:]):  # the first solve is the cold start
+        args = list(args)
+        if i % 2:
+            args[6] = float(args[6]) + float(rng.uniform(-0.6, 0.6))
+        b = kernel.step(*args)
+        a = jax.device_get(
+            mpc_module.fused_step(mpc.problem, mpc._settings, *args[:11], mpc._lower_N,
+                                  mpc._upper_N)
+        )  # fmt: skip
+        a = ilqr.Solution(
+            X=None, U=a.U, cost=a.cost, iterations=a.iterations, mu=a.mu,
+            alpha=b.alpha,  # fused_step does not return it
+            status=ilqr.Status(int(a.status)), stats=None,
+        )  # fmt: skip
+        assert_same(a, b, f"{mpc.problem.vehicle}/{mpc.problem.formulation} problem {i}")
+        assert_contract(b, mpc.lower, mpc.upper)
+        statuses.add(b.status)
+    assert ilqr.Status.MAX_ITERATIONS in statuses or ilqr.Status.CONVERGED in statuses
+    return len(calls) - 1
+
+
+def _curve(top_speed: float, length: float) -> Reference:
+    x = np.linspace(0.0, length, 400)
+    return Reference.from_xy(
+        x, 0.1 * length * np.sin(x / (0.2 * length)), np.full(x.size, 0.5 * top_speed)
+    )
+
+
+@pytest.mark.parametrize(
+    ("vehicle", "formulation"),
+    [("warthog", "frenet"), ("gem", "paper"), (RC_CAR, "frenet")],
+    ids=["warthog-unicycle-frenet", "gem-bicycle-paper", "rc_car-bicycle-frenet"],
+)
+def test_matches_jax_on_recorded_vehicle_problems(vehicle, formulation) -> None:
+    """Closed loops on the vehicles' own problems (the model drives itself); every warm
+    solve of the Numba MPC equals the JAX oracle's."""
+    vdef = vehicles.get(vehicle)
+    rng = np.random.default_rng(31)
+    model = lag_model(vdef, rng)
+    spec = vdef.spec
+    ref = _curve(vdef.top_speed, 40.0 * vdef.top_speed)
+    mpc, calls = recording_mpc(vdef, model, ref, formulation, horizon=30)
+    bicycle = "phi" in mpc.problem.state_names
+    L = float(mpc.problem._kinematics.wheelbase) if bicycle else 1.0
+    ms = float(mpc.problem._kinematics.max_steer) if bicycle else 1.0
+    px, py, th, phi = 0.0, 0.3, 0.1, 0.0
+    xm = np.array([0.4 * vdef.top_speed, 0.0])
+    params = mpc.model_params
+    for k in range(40):
+        obs = Observation(
+            t=k * spec.dt, pose=np.array([px, py, th]) + rng.normal(size=3) * [0.02, 0.02, 0.005],
+            model_state=xm.copy(), steer=phi if bicycle else None, lever=0.25,
+        )  # fmt: skip
+        u, _ = mpc.step(obs)
+        v = float(xm[0])
+        yaw = v * math.tan(phi) / L if bicycle else float(xm[1])
+        px, py, th = (
+            px + v * math.cos(th) * spec.dt,
+            py + v * math.sin(th) * spec.dt,
+            th + yaw * spec.dt,
+        )
+        if bicycle:
+            phi = float(np.clip(phi + xm[1] * spec.dt, -ms, ms))
+        xm = np.asarray(dynamics.mlp_apply(*params, xm, u))
+    assert check_recorded(mpc, calls, rng) >= 30
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    os.environ.get("NNILQR_SLOW_TESTS") != "1",
+    reason="minutes of training and closed loops; run with NNILQR_SLOW_TESTS=1 -m slow",
+)
+def test_matches_jax_on_1000_recorded_closed_loop_problems(tmp_path_factory) -> None:
+    """>= 1,000 warm problems from closed loops of trained models on the vehicles' plants
+    (sim.run: GNSS noise, EKF, its lever estimate), every family and formulation."""
+    from nnilqr import experiments, sim, tracks
+
+    cache = Path(os.environ.get("NNILQR_TEST_MODELS", tmp_path_factory.mktemp("models")))
+    total = 0
+    rng = np.random.default_rng(41)
+    for vehicle in ("warthog", "gem", RC_CAR):
+        vdef = vehicles.get(vehicle)
+        path = cache / f"{vdef.name}_tiny.npz"
+        if path.exists():
+            model = dynamics.load(path)
+        else:
+            model, _, _ = experiments.train_on_simulated_driving(vehicle, 0.3, 0, 3, progress=False)
+            dynamics.save(model, path)
+        track = {"warthog": "warthog-combination", "gem": "gem-snake"}.get(vehicle)
+        ref = (tracks.load_reference(track, vehicle=vehicle, seed=0) if track
+               else _curve(vdef.top_speed, 60.0 * vdef.top_speed))  # fmt: skip
+        for formulation in ("frenet", "paper"):
+            mpc, calls = recording_mpc(vdef, model, ref, formulation, horizon=60)
+            steps = 175
+            table = ref.table(max(ref.length / 4000, 0.05))
+            factor = steps * vdef.spec.dt * max(float(np.mean(table.speed)), 0.5) / ref.length
+            sim.run(
+                vdef.plant()[0], mpc, ref, vdef.spec.state_names, seed=0,
+                config=sim.SimConfig(time_limit_factor=factor, time_limit_extra=0.0),
+            )  # fmt: skip
+            total += check_recorded(mpc, calls, rng)
+    assert total >= 1000
+
+
+def test_packed_model_follows_parameters_changed_in_place() -> None:
+    """The kernel caches the packed MLP; parameters whose values change (numpy arrays written
+    in place, as an online adaptation might) are packed again, never served stale."""
+    problem = make_problem("unicycle", "frenet", False)
+    rng = np.random.default_rng(13)
+    weights, nrm = random_mlp(rng, problem.m)
+    weights = tuple((np.array(W), np.array(b)) for W, b in weights)  # mutable leaves
+    nrm = dynamics.Normalizer(*(np.array(getattr(nrm, f)) for f in nrm.__dataclass_fields__))
+    model = (weights, nrm)
+    window = random_window(rng)
+    x0 = random_state(rng, problem, window)
+    U0 = rng.uniform(problem.lower, problem.upper, size=(N, problem.m))
+    solver = ilqr_numba.Solver(problem, SETTINGS)
+    params = problem.make_params(window, model, lever=0.2)
+    first = solver.solve(x0, U0, params, problem.lower, problem.upper)
+    assert solver.model(model) is solver.model(model)  # unchanged: a cache hit
+    weights[-1][0][:] *= 1.5  # the last layer, in place
+    nrm.linear[:] += 0.05
+    again = solver.solve(x0, U0, params, problem.lower, problem.upper)
+    fresh = ilqr_numba.Solver(problem, SETTINGS).solve(x0, U0, params, problem.lower, problem.upper)
+    assert again.cost == fresh.cost and np.array_equal(again.U, fresh.U)
+    assert again.cost != first.cost
+
+
+@pytest.mark.parametrize("hidden", [(8,), (16, 16), (7, 5, 9)])
+@pytest.mark.parametrize("activation", ["relu", "tanh", "softplus"])
+def test_kernel_mlp_value_and_jacobian_match_jax(hidden, activation) -> None:
+    """The kernel's MLP (one, two, three hidden layers; odd widths) against
+    ``dynamics.mlp_apply`` and its JAX Jacobian, at random points."""
+    rng = np.random.default_rng(len(hidden) * 7 + len(activation))
+    m = 3
+    nin = 2 + m
+    weights = dynamics.init_weights(jax.random.PRNGKey(3), (nin, *hidden, 2))
+    weights = tuple((W, b + 0.1 * rng.normal(size=b.shape)) for W, b in weights)
+    _, nrm = random_mlp(rng, m)
+    mlp = ilqr_numba.pack_model((weights, nrm), m)
+    code = ilqr_numba._ACTIVATION_CODE[activation]
+    h = max(hidden)
+    z, ha, hb, gb = np.empty(nin), np.empty(h), np.empty(h), np.empty((4, h))
+    Dt, y, Jm = np.empty(sum(hidden)), np.empty(2), np.empty((2, nin))
+
+    def f(xu):
+        return dynamics.mlp_apply(weights, nrm, xu[:2], xu[2:], activation=activation)
+
+    jac = jax.jit(jax.jacfwd(f))
+    for _ in range(5):
+        xu = rng.normal(size=nin)
+        ilqr_numba._mlp(xu[:2].copy(), xu[2:].copy(), mlp, code, z, ha, hb, Dt, y)
+        ilqr_numba._mlp_jacobian(Dt, mlp, gb, Jm)
+        np.testing.assert_allclose(y, np.asarray(f(jnp.asarray(xu))), rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(Jm, np.asarray(jac(jnp.asarray(xu))), rtol=1e-10, atol=1e-12)

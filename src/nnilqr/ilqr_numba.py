@@ -31,6 +31,19 @@ Contract (as :mod:`nnilqr.ilqr`)
   (numpy arrays). :class:`Solver` is the MPC's per-step entry: error state, params and solve
   from the raw observation, as ``mpc.fused_step`` does in JAX.
 
+Where the time goes (``benchmarks/bench_mpc.py`` profiles each pass)
+--------------------------------------------------------------------
+- The MLP is most of the arithmetic: its hidden layers run as dot products over the rows of
+  the transposed weights (two rows per pass), the Jacobian backwards from both outputs in one
+  pass over each layer. A rollout keeps each step's activation slopes, so the derivatives of
+  the accepted trajectory need only the backward half (the forward values are its next states).
+- ``F = [f_x f_u]`` is sparse (the kinematics rows have a few entries): the backward pass
+  forms ``F'V_xx F``, ``F'V_x`` and ``f_u'F`` over each row's nonzero columns only, and the
+  symmetric ``V_xx`` update over its upper triangle.
+- Summation orders differ from JAX's (rounding only; the MLP's dot products may also be
+  reassociated): the tests hold the two to the same statuses and iterations, costs within
+  1e-8 relative and controls within 1e-6.
+
 The first call of a process loads the compiled kernel from Numba's on-disk cache (compiling it
 once, some tens of seconds, when the cache is missing or stale).
 """
@@ -40,6 +53,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import jax
 import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -63,6 +77,7 @@ _CONVERGED = int(ilqr.Status.CONVERGED)
 _LSFAIL = int(ilqr.Status.LINE_SEARCH_FAILED)
 _MAXIT = int(ilqr.Status.MAX_ITERATIONS)
 _FLOOR = float(FRENET_MIN_DENOMINATOR)
+_NORMALIZER_FIELDS = ("in_mean", "in_std", "out_mean", "out_std", "delta_mask", "linear")
 
 _jit = numba.njit(cache=True, error_model="numpy")
 #: the MLP's dot products may be reassociated (vectorized) and fused: rounding-level changes,
@@ -163,17 +178,38 @@ def _dact(a: float, code: int) -> float:
 
 
 @_jit_dots
-def _mlp(xm, u, jac, mlp, act, z, ha, hb, D, gb, y, Jm):
-    """Next model state ``y [n_m]`` and (``jac``) ``Jm = d y / d (xm, u) [n_m, n_m+m]``.
+def _dense(h, WT, woff, d_in, d_out, out):
+    """``out[j] = sum_k h[k] WT[woff + j d_in + k]`` for ``j < d_out``: a layer as dot products
+    over the rows of its transposed weights, two rows per pass over ``h``."""
+    j = 0
+    while j + 1 < d_out:
+        r0 = WT[woff + j * d_in : woff + (j + 1) * d_in]
+        r1 = WT[woff + (j + 1) * d_in : woff + (j + 2) * d_in]
+        a0, a1 = 0.0, 0.0
+        for k in range(d_in):
+            a0 += h[k] * r0[k]
+            a1 += h[k] * r1[k]
+        out[j], out[j + 1] = a0, a1
+        j += 2
+    if j < d_out:
+        r0 = WT[woff + j * d_in : woff + (j + 1) * d_in]
+        a0 = 0.0
+        for k in range(d_in):
+            a0 += h[k] * r0[k]
+        out[j] = a0
+
+
+@_jit_dots
+def _mlp(xm, u, mlp, act, z, ha, hb, Dt, y):
+    """Next model state ``y [2] = dynamics.mlp_apply(xm [2], u [m])``; keeps each hidden unit's
+    activation slope in ``Dt [sum of hidden sizes]`` (what :func:`_mlp_jacobian` needs).
 
     ``mlp = (sizes [L+1], W (layers [in, out] row-major, flat), bias (flat), in_mean, in_std,
-    out_mean, out_std, delta_mask, linT [n_m, n_m+m])``, as :func:`pack_model` packs them.
-    The value is ``dynamics.mlp_apply``'s; the Jacobian is ``dynamics._mlp_value_and_jacobian``'s
-    product of layer Jacobians, taken from the outputs backwards (``n_m`` rows instead of
-    ``n_m + m`` columns through the hidden layers). ``D`` keeps each hidden layer's activation
-    slopes, ``gb [2, h]`` the backward rows.
+    out_mean, out_std, delta_mask, linT [2, 2+m], WT (layers [out, in] row-major, flat))``, as
+    :func:`pack_model` packs them. The first layer (few inputs) runs as row updates over ``W``,
+    the others as dot products over ``WT``.
     """
-    sizes, W, bias, in_mean, in_std, out_mean, out_std, dmask, linT = mlp
+    sizes, W, bias, in_mean, in_std, out_mean, out_std, dmask, linT, WT = mlp
     nm = xm.shape[0]
     nin = nm + u.shape[0]
     for c in range(nm):
@@ -182,75 +218,98 @@ def _mlp(xm, u, jac, mlp, act, z, ha, hb, D, gb, y, Jm):
         z[nm + c] = (u[c] - in_mean[nm + c]) / in_std[nm + c]
     nl = sizes.shape[0] - 1
     h, hn = ha, hb
-    for c in range(nin):
-        h[c] = z[c]
+    d_out = sizes[1]
+    for j in range(d_out):
+        hn[j] = 0.0
+    for k in range(nin):
+        zk = z[k]
+        # a slice, so that the index is a plain range variable: no negative-index
+        # wraparound test in the loop, which would keep LLVM from vectorizing it
+        Wk = W[k * d_out : (k + 1) * d_out]
+        for j in range(d_out):
+            hn[j] += zk * Wk[j]
     woff, boff, doff = 0, 0, 0
     d_in = nin
     for layer in range(nl - 1):  # hidden layers: a = h W + b, h = act(a)
         d_out = sizes[layer + 1]
-        for j in range(d_out):
-            hn[j] = 0.0
-        for k in range(d_in):
-            hk = h[k]
-            # a slice, so that the index is a plain range variable: no negative-index
-            # wraparound test in the loop, which would keep LLVM from vectorizing it
-            Wk = W[woff + k * d_out : woff + (k + 1) * d_out]
+        if layer > 0:
+            _dense(h, WT, woff, d_in, d_out, hn)
+        if act == 0:  # relu, as a select (no branch per unit): the loop vectorizes
             for j in range(d_out):
-                hn[j] += hk * Wk[j]
-        for j in range(d_out):
-            a = hn[j] + bias[boff + j]
-            hn[j] = _act(a, act)
-            if jac:
-                D[doff + j] = _dact(a, act)
+                a = hn[j] + bias[boff + j]
+                hn[j] = a if not (a <= 0.0) else 0.0  # NaN propagates, as jax.nn.relu
+                Dt[doff + j] = 1.0 if a > 0.0 else 0.0
+        else:
+            for j in range(d_out):
+                a = hn[j] + bias[boff + j]
+                hn[j] = _act(a, act)
+                Dt[doff + j] = _dact(a, act)
         woff += d_in * d_out
         boff += d_out
         doff += d_out
         d_in = d_out
         h, hn = hn, h
-    for j in range(nm):  # output layer, linear skip, de-normalization, delta mask
-        acc = 0.0
-        for k in range(d_in):
-            acc += h[k] * W[woff + k * nm + j]
+    _dense(h, WT, woff, d_in, nm, hn)  # output layer, linear skip, de-normalization, delta mask
+    for j in range(nm):
         skip = 0.0
         for c in range(nin):
             skip += z[c] * linT[j, c]
-        y[j] = dmask[j] * xm[j] + ((acc + bias[boff + j] + skip) * out_std[j] + out_mean[j])
-    if not jac:
-        return
-    g, gp = gb[0], gb[1]
-    for j in range(nm):
-        # backwards from output j: g = W_L[:, j] * D_{L-1}, then g <- (W_l g) * D_{l-1}, ...
-        wo, do_, di = woff, doff, d_in
+        y[j] = dmask[j] * xm[j] + ((hn[j] + bias[boff + j] + skip) * out_std[j] + out_mean[j])
+
+
+@_jit_dots
+def _mlp_jacobian(Dt, mlp, gb, Jm):
+    """``Jm = d y / d (xm, u) [2, 2+m]`` of :func:`_mlp` at the point whose activation slopes
+    ``Dt`` it kept: ``dynamics._mlp_value_and_jacobian``'s product of layer Jacobians, taken
+    from the two outputs backwards together (one pass over each layer's weights). ``gb [4, h]``
+    is scratch."""
+    sizes, W, _bias, _in_mean, in_std, _out_mean, out_std, dmask, linT, WT = mlp
+    nl = sizes.shape[0] - 1
+    nin = sizes[0]
+    wo, do_ = 0, 0
+    for layer in range(nl - 1):
+        wo += sizes[layer] * sizes[layer + 1]
+        do_ += sizes[layer + 1]
+    di = sizes[nl - 1]
+    g0, g1, p0, p1 = gb[0], gb[1], gb[2], gb[3]
+    for i in range(di):  # the output layer's columns (rows of its WT)
+        g0[i] = WT[wo + i]
+        g1[i] = WT[wo + di + i]
+    for layer in range(nl - 2, -1, -1):  # g <- (W_l (g * D_l)), back to the inputs
+        do_ -= di
         for i in range(di):
-            g[i] = W[wo + i * nm + j]
-        for layer in range(nl - 2, -1, -1):
-            do_ -= di
+            d = Dt[do_ + i]
+            g0[i] *= d
+            g1[i] *= d
+        d_prev = sizes[layer]
+        wo -= d_prev * di
+        for k in range(d_prev):
+            Wk = W[wo + k * di : wo + (k + 1) * di]
+            a0, a1 = 0.0, 0.0
             for i in range(di):
-                g[i] *= D[do_ + i]
-            d_prev = sizes[layer]
-            wo -= d_prev * di
-            for k in range(d_prev):
-                acc = 0.0
-                Wk = W[wo + k * di : wo + (k + 1) * di]
-                for i in range(di):
-                    acc += Wk[i] * g[i]
-                gp[k] = acc
-            for k in range(d_prev):
-                g[k] = gp[k]
-            di = d_prev
-        for c in range(nin):
-            Jm[j, c] = out_std[j] * (g[c] * (1.0 / in_std[c]) + linT[j, c] / in_std[c])
-        Jm[j, j] += dmask[j]
+                a0 += Wk[i] * g0[i]
+                a1 += Wk[i] * g1[i]
+            p0[k], p1[k] = a0, a1
+        g0, p0 = p0, g0
+        g1, p1 = p1, g1
+        di = d_prev
+    for c in range(nin):
+        Jm[0, c] = out_std[0] * (g0[c] * (1.0 / in_std[c]) + linT[0, c] / in_std[c])
+        Jm[1, c] = out_std[1] * (g1[c] * (1.0 / in_std[c]) + linT[1, c] / in_std[c])
+    Jm[0, 0] += dmask[0]
+    Jm[1, 1] += dmask[1]
 
 
 # ----------------------------------------------------------------------------- gamma
 
 
 @_jit
-def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw):
-    """``xn = gamma(x [n], u [m])`` (vehicles/tracking.py) and (``jac``) ``F = [f_x f_u]``
-    ``[n, n+m]``. ``pi = (family, frenet, smooth)``, ``pf = (dt, L, max_steer, lever)``."""
-    z, ha, hb, D, gb, y, Jm, xm, G = mw
+def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
+    """``xn = gamma(x [n], u [m])`` (vehicles/tracking.py), the MLP's activation slopes kept in
+    ``Dt``; or (``jac``) ``F = [f_x f_u] [n, n+m]`` at a point already stepped, ``xn`` then
+    being its next state ``gamma(x, u)`` (read, not written) and ``Dt`` its slopes.
+    ``pi = (family, frenet, smooth)``, ``pf = (dt, L, max_steer, lever)``."""
+    z, ha, hb, gb, y, Jm, xm, G = mw
     n, m = x.shape[0], u.shape[0]
     nz = n + m
     family, frenet, smooth = pi[0], pi[1], pi[2]
@@ -260,9 +319,13 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw):
     i_u = i_s + (1 if frenet else 0)
     d, th, ve, dd, dth = x[0], x[1], x[2], x[3], x[4]
     v = x[6]
-    xm[0], xm[1] = x[6], x[7]
-    _mlp(xm, u, jac, mlp, act, z, ha, hb, D, gb, y, Jm)
-    v_n, s2 = y[0], y[1]
+    if jac:
+        v_n, s2 = xn[6], xn[7]
+        _mlp_jacobian(Dt, mlp, gb, Jm)
+    else:
+        xm[0], xm[1] = x[6], x[7]
+        _mlp(xm, u, mlp, act, z, ha, hb, Dt, y)
+        v_n, s2 = y[0], y[1]
     # rows of G: 0 v_n, 1 second model output, 2 yaw, 3 yaw_n, 4 phi_n, 5 accel, 6..: scratch
     if jac:
         for r in range(G.shape[0]):
@@ -318,7 +381,8 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw):
             F[3, c] = (
                 sn * G[0, c] + v_n * cn * F[1, c] + b * cn * G[3, c] - b * yaw_n * sn * F[1, c]
             )
-    xn[0], xn[1], xn[3] = d_n, th_n, dd_n
+    if not jac:
+        xn[0], xn[1], xn[3] = d_n, th_n, dd_n
     if frenet:
         s = x[i_s]
         kap, vr, dk, dvr_ds = _interp(s, ref[0], ref[1], ref[2])
@@ -363,7 +427,8 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw):
                 F[4, c] = G[3, c] - sdot_n * gk - kap_n * G[11, c]
             F[2, 2] += 1.0
             F[2, 6] -= 1.0
-        xn[i_s] = s_n
+        if not jac:
+            xn[i_s] = s_n
     else:
         ve_n = ve + accel * dt
         dve_n = accel
@@ -374,10 +439,11 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw):
                 F[5, c] = G[5, c]
                 F[4, c] = G[3, c]
             F[2, 2] += 1.0
-    xn[2], xn[4], xn[5] = ve_n, dth_n, dve_n
-    xn[6], xn[7] = v_n, s2
-    if family == _BICYCLE:
-        xn[8] = phi_n
+    if not jac:
+        xn[2], xn[4], xn[5] = ve_n, dth_n, dve_n
+        xn[6], xn[7] = v_n, s2
+        if family == _BICYCLE:
+            xn[8] = phi_n
     if jac:
         for c in range(nz):
             F[6, c] = G[0, c]
@@ -386,9 +452,10 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw):
                 F[8, c] = G[4, c]
     if smooth:
         for j in range(m):
-            xn[i_u + j] = u[j]
             if jac:
                 F[i_u + j, n + j] = 1.0
+            else:
+                xn[i_u + j] = u[j]
 
 
 # ----------------------------------------------------------------------------- the cost
@@ -437,21 +504,23 @@ def _all_finite(a) -> bool:
 
 
 @_jit
-def _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fdummy):
-    """Open-loop rollout of ``U [N, m]`` into ``X [N+1, n]``; returns the cost."""
+def _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fdummy, Dx):
+    """Open-loop rollout of ``U [N, m]`` into ``X [N+1, n]`` (the MLP's slopes into
+    ``Dx [N, h]``); returns the cost."""
     N = U.shape[0]
     smooth, i_u = pi[2], pi[3]
     X[0, :] = x0
     J = 0.0
     for t in range(N):
         J += _cost(X[t], U[t], w, smooth, i_u)
-        _gamma(X[t], U[t], X[t + 1], Fdummy, False, pi, pf, ref, mlp, act, mw)
+        _gamma(X[t], U[t], X[t + 1], Fdummy, False, pi, pf, ref, mlp, act, mw, Dx[t])
     return J + _terminal(X[N], w)
 
 
 @_jit
-def _rollout(x0, X, U, k, K, alpha, lo, hi, Xn, Un, pi, pf, ref, w, mlp, act, mw, dx, Fd):
-    """``u_t = clip(U_t + alpha k_t + K_t (x_t - X_t))`` into ``Xn``, ``Un``; returns the cost."""
+def _rollout(x0, X, U, k, K, alpha, lo, hi, Xn, Un, pi, pf, ref, w, mlp, act, mw, dx, Fd, Dn):
+    """``u_t = clip(U_t + alpha k_t + K_t (x_t - X_t))`` into ``Xn``, ``Un`` (the MLP's slopes
+    into ``Dn [N, h]``); returns the cost."""
     N, m = U.shape
     n = x0.shape[0]
     smooth, i_u = pi[2], pi[3]
@@ -466,7 +535,7 @@ def _rollout(x0, X, U, k, K, alpha, lo, hi, Xn, Un, pi, pf, ref, w, mlp, act, mw
                 fb += K[t, j, i] * dx[i]
             Un[t, j] = _clip(U[t, j] + alpha * k[t, j] + fb, lo[t, j], hi[t, j])
         J += _cost(Xn[t], Un[t], w, smooth, i_u)
-        _gamma(Xn[t], Un[t], Xn[t + 1], Fd, False, pi, pf, ref, mlp, act, mw)
+        _gamma(Xn[t], Un[t], Xn[t + 1], Fd, False, pi, pf, ref, mlp, act, mw, Dn[t])
     return J + _terminal(Xn[N], w)
 
 
@@ -631,15 +700,16 @@ def _box_qp(H0, g, lo, hi, x0, max_it, tol, x, free, inv, H, Hm, grad, dx, xs, x
 
 
 @_jit
-def _derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, xn):
-    """``F [N, n, n+m]`` and the cost gradients ``lq [N, n+m]`` at ``(X, U)``; finite?"""
+def _derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, Dx):
+    """``F [N, n, n+m]`` and the cost gradients ``lq [N, n+m]`` at ``(X, U)``, a trajectory of
+    the dynamics whose MLP slopes ``Dx [N, h]`` its rollout kept; finite?"""
     N, m = U.shape
     n = X.shape[1]
     smooth, i_u = pi[2], pi[3]
     q, r, rr = w[0], w[2], w[3]
     ok = True
     for t in range(N):
-        _gamma(X[t], U[t], xn, F[t], True, pi, pf, ref, mlp, act, mw)
+        _gamma(X[t], U[t], X[t + 1], F[t], True, pi, pf, ref, mlp, act, mw, Dx[t])
         for c in range(n + m):
             lq[t, c] = 0.0
         for i in range(6):
@@ -664,8 +734,8 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
     m = nz - n
     smooth, i_u = pi[2], pi[3]
     qT, r, rr = w[1], w[2], w[3]
-    (Vxx, Vx, lam, A, Q, qv, lamF, Mu, Quu, Qux, Kt, kt, M1,
-     free, inv, H, Hm, qu, gw, dxw, xsw, xnw, du_lo, du_hi, kinit) = ws  # fmt: skip
+    (Vxx, Vx, lam, A, Q, qv, lamF, Mu, Quu, Qux, Kt, kt, M1, free, inv, H, Hm, qu, gw, dxw,
+     xsw, xnw, du_lo, du_hi, kinit, cols, ncol, quk_w) = ws  # fmt: skip
     # terminal: V_xx = 2 diag(q_T) on the errors, V_x = lambda = its gradient
     for i in range(n):
         for j in range(n):
@@ -681,8 +751,16 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
     dv1, dv2 = 0.0, 0.0
     for t in range(N - 1, -1, -1):
         Ft = F[t]
-        # the products as row updates (axpy over contiguous rows, indexed by range
-        # variables only: vectorized)
+        # F is sparse (the kinematics rows have few entries): each row's nonzero columns, and
+        # the products over them only (skipping exact zeros of a finite F changes no sum)
+        for k in range(n):
+            cnt = 0
+            Fk = Ft[k]
+            for c in range(nz):
+                if Fk[c] != 0.0:
+                    cols[k, cnt] = c
+                    cnt += 1
+            ncol[k] = cnt
         for i in range(n):  # A = V_xx F [n, nz]
             Ai = A[i]
             Vi = Vxx[i]
@@ -691,28 +769,30 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
             for k in range(n):
                 v = Vi[k]
                 Fk = Ft[k]
-                for c in range(nz):
+                ck = cols[k]
+                for idx in range(ncol[k]):
+                    c = ck[idx]
                     Ai[c] += v * Fk[c]
         for a in range(nz):  # Q = F'V_xx F, q = l + F'V_x, F'lambda
             Qa = Q[a]
             for c in range(nz):
                 Qa[c] = 0.0
-            qv[a] = 0.0
+            qv[a] = lq[t, a]
             lamF[a] = 0.0
         for k in range(n):
             Fk = Ft[k]
             Ak = A[k]
             vk, lk = Vx[k], lam[k]
-            for a in range(nz):
+            ck = cols[k]
+            for idx in range(ncol[k]):
+                a = ck[idx]
                 f = Fk[a]
                 Qa = Q[a]
                 for c in range(nz):
                     Qa[c] += f * Ak[c]
-            for a in range(nz):
-                qv[a] += Fk[a] * vk
-                lamF[a] += Fk[a] * lk
+                qv[a] += f * vk
+                lamF[a] += f * lk
         for a in range(nz):
-            qv[a] += lq[t, a]
             for c in range(a):
                 sym = 0.5 * (Q[a, c] + Q[c, a])
                 Q[a, c] = sym
@@ -733,8 +813,11 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
             for k in range(n):
                 Fk = Ft[k]
                 f = Fk[n + j]
-                for c in range(nz):
-                    Mj[c] += f * Fk[c]
+                if f != 0.0:
+                    ck = cols[k]
+                    for idx in range(ncol[k]):
+                        c = ck[idx]
+                        Mj[c] += f * Fk[c]
         for i in range(m):
             for j in range(m):
                 Quu[i, j] = 0.5 * ((Q[n + i, n + j] + mu * Mu[i, n + j])
@@ -774,25 +857,26 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
                     Kt[i, c] = -acc
         ok = ok and ok_t
         # value update with the unregularized blocks
-        for i in range(m):  # M1 = Q_uu K [m, n]
+        for i in range(m):  # M1 = Q_ux + Q_uu K [m, n]
             for c in range(n):
-                acc = 0.0
+                acc = Q[n + i, c]
                 for j in range(m):
                     acc += Q[n + i, n + j] * Kt[j, c]
                 M1[i, c] = acc
-        for a in range(n):  # Q_xx + Q_xu K + K'Q_ux + K'Q_uu K
-            Aa = A[a]
+        # V_xx = Q_xx + Q_xu K + K'(Q_ux + Q_uu K): symmetric, so the upper triangle, mirrored
+        for a in range(n):
+            Va = Vxx[a]
             Qa = Q[a]
-            for c in range(n):
-                Aa[c] = Qa[c]
+            for c in range(a, n):
+                Va[c] = Qa[c]
             for j in range(m):
                 qja, kja = Q[n + j, a], Kt[j, a]
-                Kj, Qj, Mj = Kt[j], Q[n + j], M1[j]
-                for c in range(n):
-                    Aa[c] += qja * Kj[c] + kja * Qj[c] + kja * Mj[c]
+                Kj, Mj = Kt[j], M1[j]
+                for c in range(a, n):
+                    Va[c] += qja * Kj[c] + kja * Mj[c]
         for a in range(n):
-            for c in range(n):
-                Vxx[a, c] = 0.5 * (A[a, c] + A[c, a])
+            for c in range(a):
+                Vxx[a, c] = Vxx[c, a]
         quk = 0.0
         kqk = 0.0
         kmk = 0.0
@@ -803,15 +887,13 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
             for j in range(m):
                 acc += Q[n + i, n + j] * kt[j]
                 acc2 += Mu[i, n + j] * kt[j]
+            quk_w[i] = acc + qv[n + i]  # Q_uu k + Q_u
             kqk += kt[i] * acc
             kmk += kt[i] * acc2
-        for a in range(n):
+        for a in range(n):  # V_x = Q_x + Q_xu k + K'(Q_uu k + Q_u)
             acc = qv[a]
             for j in range(m):
-                qk = 0.0
-                for i in range(m):
-                    qk += Q[n + j, n + i] * kt[i]
-                acc += Q[n + j, a] * kt[j] + Kt[j, a] * qk + Kt[j, a] * qv[n + j]
+                acc += Q[n + j, a] * kt[j] + Kt[j, a] * quk_w[j]
             Vx[a] = acc
             lam[a] = lq[t, a] + lamF[a]
         for j in range(m):
@@ -829,21 +911,11 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
 
 
 @_jit
-def _solve_kernel(
-    x0, U0, lower, upper, mu0, iset, fset, pi, pf, ref, w, mlp,
-    X, U, Kfb, kff, hist_cost, hist_mu, hist_alpha, hist_ls, out_f, out_i,
-):  # fmt: skip
-    """The iLQR solve of ``ilqr.solve_pure`` (module docstring); results in the out arrays."""
-    N, m = U0.shape
-    n = x0.shape[0]
+def _workspace(N, n, m, sizes):
+    """The solve's work arrays for ``N`` steps, ``n`` states, ``m`` commands and the MLP's layer
+    ``sizes``: ``(mw, Dx, Dn, Fd, F, lq, dxr, Xn, Un, Uold, kn, Kn, gu, dv, ws)`` as
+    :func:`_solve_kernel` passes them to the passes."""
     nz = n + m
-    max_it, ls_steps, ls_batch, qp_it, box = iset[0], iset[1], iset[2], iset[3], iset[4]
-    mu_min, mu_max, mu_factor = fset[0], fset[1], fset[2]
-    alpha_init, alpha_shrink, accept_ratio = fset[3], fset[4], fset[5]
-    cost_tol, step_tol, qp_tol = fset[6], fset[7], fset[8]
-    act = pi[4]
-    # work arrays, once per solve
-    sizes = mlp[0]
     hmax = 0
     for i in range(sizes.shape[0]):
         hmax = max(hmax, sizes[i])
@@ -851,13 +923,13 @@ def _solve_kernel(
     hsum = 0
     for i in range(1, sizes.shape[0] - 1):
         hsum += sizes[i]
-    mw = (np.empty(nin), np.empty(hmax), np.empty(hmax), np.empty(hsum),
-          np.empty((2, hmax)), np.empty(2), np.empty((2, nin)), np.empty(2),
-          np.zeros((12, nz)))  # fmt: skip
+    mw = (np.empty(nin), np.empty(hmax), np.empty(hmax), np.empty((4, hmax)), np.empty(2),
+          np.empty((2, nin)), np.empty(2), np.zeros((12, nz)))  # fmt: skip
+    Dx = np.empty((N, hsum))  # the MLP's activation slopes along X, and along a trial Xn
+    Dn = np.empty((N, hsum))
     Fd = np.empty((n, nz))
     F = np.empty((N, n, nz))
     lq = np.empty((N, nz))
-    xn = np.empty(n)
     dxr = np.empty(n)
     Xn = np.empty((N + 1, n))
     Un = np.empty((N, m))
@@ -870,7 +942,26 @@ def _solve_kernel(
           np.empty(nz), np.empty(nz), np.empty((m, nz)), np.empty((m, m)), np.empty((m, n)),
           np.empty((m, n)), np.empty(m), np.empty((m, n)), np.empty(m, np.bool_),
           np.empty((m, m)), np.empty((m, m)), np.empty((m, m)), np.empty(m), np.empty(m),
-          np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m))  # fmt: skip
+          np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m),
+          np.empty((n, nz), np.int64), np.empty(n, np.int64), np.empty(m))  # fmt: skip
+    return mw, Dx, Dn, Fd, F, lq, dxr, Xn, Un, Uold, kn, Kn, gu, dv, ws
+
+
+@_jit
+def _solve_kernel(
+    x0, U0, lower, upper, mu0, iset, fset, pi, pf, ref, w, mlp,
+    X, U, Kfb, kff, hist_cost, hist_mu, hist_alpha, hist_ls, out_f, out_i,
+):  # fmt: skip
+    """The iLQR solve of ``ilqr.solve_pure`` (module docstring); results in the out arrays."""
+    N, m = U0.shape
+    n = x0.shape[0]
+    max_it, ls_steps, ls_batch, qp_it, box = iset[0], iset[1], iset[2], iset[3], iset[4]
+    mu_min, mu_max, mu_factor = fset[0], fset[1], fset[2]
+    alpha_init, alpha_shrink, accept_ratio = fset[3], fset[4], fset[5]
+    cost_tol, step_tol, qp_tol = fset[6], fset[7], fset[8]
+    act = pi[4]
+    # work arrays, once per solve
+    mw, Dx, Dn, Fd, F, lq, dxr, Xn, Un, Uold, kn, Kn, gu, dv, ws = _workspace(N, n, m, mlp[0])
     # validity and the initial controls (finite, clipped to the usable bounds)
     valid = _all_finite(x0) and np.isfinite(mu0) and mu0 >= 0
     for t in range(N):
@@ -882,7 +973,7 @@ def _solve_kernel(
             hi_c = np.inf if (hi_ != hi_ or hi_ == -np.inf) else hi_
             u0 = U0[t, j] if np.isfinite(U0[t, j]) else 0.0
             U[t, j] = _clip(u0, lo_c, hi_c)
-    J = _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fd)
+    J = _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fd, Dx)
     finite0 = np.isfinite(J) and _all_finite(X)
     status = _INVALID if not valid else (_RUNNING if finite0 else _NONFINITE)
     if not (finite0 and valid):
@@ -899,7 +990,7 @@ def _solve_kernel(
     it = 0
     P = min(ls_batch, ls_steps)
     while status == _RUNNING:
-        finite_d = _derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, xn)
+        finite_d = _derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, Dx)
         alpha = 0.0
         if not finite_d:
             hist_cost[it + 1] = J
@@ -928,7 +1019,7 @@ def _solve_kernel(
             for j in range(ls_steps):
                 a = alpha_init * alpha_shrink**j
                 Jn = _rollout(x0, X, U, kn, Kn, a, lower, upper, Xn, Un, pi,
-                              pf, ref, w, mlp, act, mw, dxr, Fd)  # fmt: skip
+                              pf, ref, w, mlp, act, mw, dxr, Fd, Dn)  # fmt: skip
                 finite = np.isfinite(Jn) and _all_finite(Xn) and _all_finite(Un)
                 actual = J - Jn
                 exp_a = -(a * dv[0] + a * a * dv[1])
@@ -944,6 +1035,7 @@ def _solve_kernel(
         if accepted:
             X[:, :] = Xn
             U[:, :] = Un
+            Dx, Dn = Dn, Dx
             J = Jn
         ls_failed = do_search and not accepted
         if ls_failed:
@@ -1025,6 +1117,23 @@ def check_problem(problem: TrackingProblem) -> None:
                 raise ValueError(f"ilqr_numba: bicycle kinematics without a valid {name} ({v})")
 
 
+def _model_leaves(model_params: Any) -> list[Any]:
+    """The arrays of ``(weights, normalizer)`` in a fixed order (unpacked as given; anything
+    else: the object itself, which :func:`pack_model` then rejects)."""
+    try:
+        weights, nrm = model_params
+        leaves = [x for layer in weights for x in layer]
+        leaves += [getattr(nrm, k) for k in _NORMALIZER_FIELDS]
+    except (TypeError, ValueError, AttributeError):
+        return [model_params]
+    return leaves
+
+
+def _mutable(a: Any) -> bool:
+    """Whether ``a``'s values may change while it stays the same object."""
+    return not isinstance(a, (jax.Array, int, float))
+
+
 def _f64(a: Any) -> NDArray[np.float64]:
     return np.ascontiguousarray(np.asarray(a, dtype=np.float64))
 
@@ -1038,14 +1147,14 @@ def pack_model(model_params: Any, m: int) -> tuple[NDArray, ...]:
     Returns:
         ``(sizes [L+1] int64, W flat (each layer [in, out] row-major), bias flat,
         in_mean [2+m], in_std [2+m], out_mean [2], out_std [2], delta_mask [2],
-        linT [2, 2+m])``.
+        linT [2, 2+m], WT flat (each layer [out, in] row-major))``.
     Raises:
         ValueError: the parameters are not such an MLP with at least one hidden layer.
     """
     try:
         weights, nrm = model_params
         layers = [(_f64(W), _f64(b)) for W, b in weights]
-        norm = [_f64(getattr(nrm, k)) for k in ("in_mean", "in_std", "out_mean", "out_std")]
+        norm = [_f64(getattr(nrm, k)) for k in _NORMALIZER_FIELDS[:4]]
         dmask, lin = _f64(nrm.delta_mask), _f64(nrm.linear)
     except (TypeError, ValueError, AttributeError) as exc:
         raise ValueError(f"ilqr_numba: model_params are not (weights, normalizer): {exc}") from exc
@@ -1059,8 +1168,9 @@ def pack_model(model_params: Any, m: int) -> tuple[NDArray, ...]:
     if sizes[0] != nin or sizes[-1] != 2 or lin.shape != (nin, 2):
         raise ValueError(f"ilqr_numba: MLP maps {sizes[0]} -> {sizes[-1]}, need {nin} -> 2")
     wt = np.concatenate([W.ravel() for W, _ in layers])
+    wt_t = np.concatenate([W.T.ravel() for W, _ in layers])
     bias = np.concatenate([b for _, b in layers])
-    return (np.asarray(sizes, np.int64), wt, bias, *norm, dmask, _f64(lin.T))
+    return (np.asarray(sizes, np.int64), wt, bias, *norm, dmask, _f64(lin.T), wt_t)
 
 
 class Solver:
@@ -1105,7 +1215,8 @@ class Solver:
             float(kin.max_steer) if bicycle else 1.0,
         )
         self._dt = float(problem.dt)
-        self._model_key: Any = None
+        self._model_leaves: list[Any] | None = None  # the packed parameters' arrays, kept
+        self._model_copies: list[tuple[int, NDArray]] = []  # copies of the mutable ones
         self._model: tuple[NDArray, ...] | None = None
         self._bounds_key: Any = None
         self._bounds: tuple[NDArray, NDArray] | None = None
@@ -1119,10 +1230,29 @@ class Solver:
         return (q, q * w.terminal_scale, _f64(w.control), _f64(rate))
 
     def model(self, model_params: Any) -> tuple[NDArray, ...]:
-        """The packed MLP (:func:`pack_model`), cached by the identity of ``model_params``."""
-        if self._model is None or self._model_key is not model_params:
+        """The packed MLP (:func:`pack_model`), cached on the parameters' content.
+
+        A hit needs the same array objects as the packed ones (kept alive, so their ids stay
+        theirs) and, for mutable (numpy) arrays, the same values as the copies taken when
+        packing: parameters changed in place, or new parameters (an online adaptation), are
+        packed again; a JAX array is immutable, its identity is its content.
+        """
+        leaves = _model_leaves(model_params)
+        old = self._model_leaves
+        hit = (
+            self._model is not None
+            and old is not None
+            and len(leaves) == len(old)
+            and all(a is b for a, b in zip(leaves, old, strict=True))
+            and all(np.array_equal(leaves[i], c, equal_nan=True) for i, c in self._model_copies)
+        )
+        if not hit:
             self._model = pack_model(model_params, self.problem.m)
-            self._model_key = model_params
+            self._model_leaves = leaves
+            self._model_copies = [
+                (i, np.array(a, copy=True)) for i, a in enumerate(leaves) if _mutable(a)
+            ]
+        assert self._model is not None
         return self._model
 
     # -- the solve ---------------------------------------------------------------------------
