@@ -427,7 +427,7 @@ def test_config_show_merges_the_file_over_the_vehicle_defaults(tmp_path: Path) -
     res = runner.invoke(app, ["config", "show", "--vehicle", "gem", "--json"])
     assert res.exit_code == 0, res.output
     base = json.loads(res.output)
-    assert base["mpc.horizon"] == 60 and base["weights.control"] == [0.01, 0.01, 0.1]
+    assert base["mpc.horizon"] == 60 and base["weights.control"] == [0.05, 0.01, 0.1]
     toml = tmp_path / "mpc.toml"
     toml.write_text(
         'formulation = "paper"\n[mpc]\nhorizon = 30\n[weights]\nheading = 3.0\n'

@@ -515,6 +515,15 @@ def train(
     ] = None,
     labels: LabelOpt = None,
     figure: FigureOpt = None,
+    ensemble: Annotated[
+        int,
+        typer.Option(
+            "--ensemble",
+            help="Train K models that differ in their seed (seed, seed+1, ...) and write them "
+            "in one file; member 0 is the model K = 1 gives and the one the MPC plans on, the "
+            "others give the predictive spread that validate reports.",
+        ),
+    ] = 1,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
 ) -> None:
     """Learn the vehicle's dynamics (the paper's MLP) from driving logs.
@@ -543,12 +552,14 @@ def train(
         raise _fail(f"--block-seconds must be positive, got {block_seconds}")
     if epochs < 1:
         raise _fail(f"--epochs must be >= 1, got {epochs}")
+    if ensemble < 1:
+        raise _fail(f"--ensemble must be >= 1, got {ensemble}")
     _check_out(out, ".npz", "--out", force)
     console = _console(quiet)
     t0 = time.perf_counter()
     with _user_errors():
-        from nnilqr.dynamics import FitConfig, fit, save
-        from nnilqr.validation import validate
+        from nnilqr.dynamics import FitConfig, fit_ensemble, save
+        from nnilqr.validation import ensemble_spread, validate
 
         vdef = _vehicle(vehicle)
         spec = vdef.dataset_spec
@@ -564,7 +575,7 @@ def train(
             block_seconds=_auto_block(len(train_ds) * ds.dt, FitConfig.block_seconds),
         )
         units = dict(ds.units)
-        model, summary = fit(
+        members, summaries = fit_ensemble(
             train_ds.x,
             train_ds.u,
             train_ds.x_next,
@@ -595,10 +606,12 @@ def train(
                 },
             },
             progress=not quiet,
+            members=ensemble,
         )
+        model, summary = members[0], summaries[0]
         cov = _coverage_of(train_ds)
         model = model.replace_metadata(coverage=cov.to_dict())
-        save(model, out)
+        save(model, out, members=members[1:])
         console.print(cov.rich_table())
         console.print(
             f"trained on {len(train_ds)} pairs ({summary.n_train} fit / {summary.n_val} early-"
@@ -618,6 +631,10 @@ def train(
         )
         console.print(table.rich_table())
         console.print(_gain_line(table))
+        spread = None
+        if ensemble > 1:
+            spread = ensemble_spread(members, test_ds.x, test_ds.u, test_ds.x_next, test_ds.segment)
+            console.print(spread.rich_table("ensemble spread on the held-out blocks"))
         test_cov = _coverage_line(cov, test_ds, console, "the held-out blocks")
         if figure is not None:
             from nnilqr.plots import plot_validation
@@ -642,6 +659,7 @@ def train(
                     "training": summary.to_dict(history=False),
                     "provenance": model.metadata["provenance"],
                     "model": str(out),
+                    "ensemble_spread": None if spread is None else spread.to_json(),
                 },
                 console,
             )
@@ -695,6 +713,19 @@ def validate_cmd(
     ] = 5,
     epochs: Annotated[int, typer.Option(help="With --by-session: maximum training epochs.")] = 100,
     seed: Annotated[int, typer.Option(help="With --by-session: training seed.")] = 0,
+    adapt: Annotated[
+        bool,
+        typer.Option(
+            "--adapt",
+            help="Also evaluate online adaptation: walk each session in time, fit the model's "
+            "last layer by recursive least squares on the steps before each rollout start "
+            "only, and print the 1 s / 3 s rollout RMSE with and without it (with "
+            "--by-session: of each fold's model on its held-out session).",
+        ),
+    ] = False,
+    forgetting: Annotated[
+        float, typer.Option(help="With --adapt: the RLS forgetting factor in (0, 1].")
+    ] = 0.995,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
 ) -> None:
     """Validate a trained model on a log: the same table as `train` prints.
@@ -715,20 +746,30 @@ def validate_cmd(
         nnilqr validate --model warthog.npz --data other_session.csv --json table.json
 
         nnilqr validate --by-session --vehicle warthog --data a.csv:day1 --data b.csv:day2
+
+        nnilqr validate --model warthog.npz --adapt --data a.csv:day1 --data b.csv:day2
     """
     console = _console(quiet)
     if model is None and not (by_session and vehicle is not None):
         raise _fail("--model is required (or --by-session with --vehicle)")
+    if not (math.isfinite(forgetting) and 0.0 < forgetting <= 1.0):
+        raise _fail(f"--forgetting must lie in (0, 1], got {forgetting}")
+    adapt_cfg = None
+    if adapt:
+        from nnilqr.adaptation import AdaptationConfig
+
+        adapt_cfg = AdaptationConfig(forgetting=forgetting)
     if model is not None:
         _check_files([model], "model file")
     if chunks < 2:
         raise _fail(f"--chunks must be >= 2, got {chunks}")
     with _user_errors():
-        from nnilqr.dynamics import load
+        from nnilqr.dynamics import load_ensemble
         from nnilqr.logs import DatasetSpec
-        from nnilqr.validation import validate
+        from nnilqr.validation import ensemble_spread, validate
 
-        mdl = load(model) if model is not None else None
+        members = load_ensemble(model) if model is not None else ()
+        mdl = members[0] if members else None
         vdef = _vehicle(vehicle) if vehicle is not None else None
         if mdl is not None:
             spec = DatasetSpec(mdl.state_names, mdl.control_names, mdl.dt)
@@ -738,7 +779,10 @@ def validate_cmd(
         fmt, mp, opts = _log_options(vdef, format, mapping, time_col)
         ds, reports = _load_pairs(data, fmt, spec, console, quiet, mp, opts, labs)
         if by_session:
-            _by_session(ds, reports, data, labs, chunks, epochs, seed, console, quiet, json_out)
+            _by_session(
+                ds, reports, data, labs, chunks, epochs, seed, console, quiet, json_out,
+                adapt_cfg,
+            )  # fmt: skip
             return
         assert mdl is not None and model is not None
         table = validate(
@@ -752,6 +796,13 @@ def validate_cmd(
         )
         console.print(table.rich_table())
         console.print(_gain_line(table))
+        spread = None
+        if len(members) > 1:
+            spread = ensemble_spread(members, ds.x, ds.u, ds.x_next, ds.segment)
+            console.print(spread.rich_table())
+        adaptation = None
+        if adapt_cfg is not None:
+            adaptation = _adaptation(mdl, ds, adapt_cfg, console)
         cov = _model_coverage(mdl)
         cov_summary = None
         if cov is None:
@@ -787,9 +838,32 @@ def validate_cmd(
                     "cleaning": [_report_dict(r) for r in reports],
                     "data": _file_hashes(data, labs),
                     "model": str(model),
+                    "ensemble_spread": None if spread is None else spread.to_json(),
+                    "adaptation": adaptation,
                 },
                 console,
             )
+
+
+def _adaptation(
+    model: Any, ds: Any, cfg: Any, console: Any, label: str | None = None
+) -> list[dict[str, Any]]:
+    """``validate --adapt``: rollout RMSE with and without online adaptation, per session of
+    ``ds`` (or of all of it as ``label``); printed and returned as JSON-ready dicts."""
+    from nnilqr.validation import adaptation_table, validate_adaptation
+
+    parts = [(label, ds)] if label is not None else [
+        (lab, ds.take(ds.session == i)) for i, lab in enumerate(ds.sessions)
+    ]  # fmt: skip
+    results = [
+        validate_adaptation(model, p.x, p.u, p.x_next, p.segment, config=cfg, label=str(lab))
+        for lab, p in parts
+        if len(p)
+    ]
+    console.print(
+        adaptation_table(results, title=f"online adaptation (forgetting {cfg.forgetting:g})")
+    )
+    return [r.to_json() for r in results]
 
 
 def _by_session(
@@ -803,9 +877,11 @@ def _by_session(
     console: Any,
     quiet: bool,
     json_out: Path | None,
+    adapt_cfg: Any = None,
 ) -> None:
     """``validate --by-session``: leave-one-session-out on ``ds`` (one session alone is cut
-    into ``chunks`` contiguous parts), with the held-out session's coverage."""
+    into ``chunks`` contiguous parts), with the held-out session's coverage (and with
+    ``adapt_cfg`` the online adaptation of each fold's model on its held-out session)."""
     import dataclasses
 
     import numpy as np
@@ -840,6 +916,8 @@ def _by_session(
         cov = _coverage_of(train)
         summ = _coverage_line(cov, test, console, f"held-out session {f.session}")
         out.append({**f.to_json(), "coverage": summ})
+        if adapt_cfg is not None:
+            out[-1]["adaptation"] = _adaptation(f.model, test, adapt_cfg, console, f.session)
     if json_out is not None:
         _write_json(
             json_out,
@@ -1332,7 +1410,7 @@ def track(
         cfg = _controller_config(vdef, mpc_config, formulation, horizon, iterations)
         mdl = dynamics.load(model) if model is not None and name == "nnilqr" else None
         ref = tracks.load_reference(
-            reference, vehicle=vdef.name, seed=seed, coords=coords, utm_zone=utm_zone
+            reference, vehicle=vdef, seed=seed, coords=coords, utm_zone=utm_zone
         )
         plant_obj, _ = _plant(vdef, plant, terrain)
         ctrl = experiments.make_controller(
@@ -1488,6 +1566,13 @@ def faults_cmd(
             help="Comma-separated: ilqr-nominal, pure-pursuit (default both; quick: pure-pursuit).",
         ),
     ] = None,
+    policies: Annotated[
+        str | None,
+        typer.Option(
+            "--policies",
+            help="Comma-separated safe-stop policies: latched, resume (default both).",
+        ),
+    ] = None,
     seeds: Annotated[
         int | None, typer.Option(min=1, help="Seeds per run (default 5; quick 1).")
     ] = None,
@@ -1537,6 +1622,8 @@ def faults_cmd(
             kw["kinds"] = tuple(k.strip() for k in kinds.split(",") if k.strip())
         if controllers is not None:
             kw["controllers"] = tuple(c.strip() for c in controllers.split(",") if c.strip())
+        if policies is not None:
+            kw["policies"] = tuple(p.strip() for p in policies.split(",") if p.strip())
         if seeds is not None:
             kw["seeds"] = seeds
         if jobs is not None:
@@ -1550,6 +1637,194 @@ def faults_cmd(
     console.print(f"wrote {written['markdown']}, {written['json']}")
     if not results["invariants"]["ok"]:
         raise typer.Exit(1)
+
+
+def _split(text: str | None) -> tuple[str, ...] | None:
+    return None if text is None else tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def _pairs(items: Sequence[str], option: str, what: str) -> dict[str, str]:
+    """``["gem=a.npz"]`` -> ``{"gem": "a.npz"}``; ValueError naming the option otherwise."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise ValueError(f"{option} {item!r}: expected VEHICLE={what}")
+        out[key.strip()] = value.strip()
+    return out
+
+
+@app.command(name="stress")
+def stress_cmd(
+    out: Annotated[
+        Path,
+        typer.Option("--out", "-o", help="Folder for stress.md, stress.json and the figures."),
+    ] = Path("runs/stress"),
+    quick: Annotated[
+        bool,
+        typer.Option(
+            "--quick",
+            help="GEM, pure pursuit and LQR, two scenarios, two seeds, a short S-curve.",
+        ),
+    ] = False,
+    vehicles: Annotated[
+        list[str] | None,
+        typer.Option("--vehicle", help="Vehicles (default gem and warthog; repeat)."),
+    ] = None,
+    scenarios: Annotated[
+        str | None,
+        typer.Option("--scenarios", help="Comma-separated scenario names (default all; --list)."),
+    ] = None,
+    controllers: Annotated[
+        str | None,
+        typer.Option(
+            "--controllers",
+            help="Comma-separated: nnilqr, pure-pursuit, stanley, lqr (default all).",
+        ),
+    ] = None,
+    models: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--model",
+            help="VEHICLE=PATH.npz, the learned model nnilqr uses on VEHICLE (repeat); a "
+            "vehicle without one gets a model trained on 60 min of simulated driving.",
+        ),
+    ] = None,
+    track: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--track",
+            help="VEHICLE=TRACK, the track VEHICLE is stressed on (repeat; default "
+            "gem-combination, warthog-combination).",
+        ),
+    ] = None,
+    seeds: Annotated[
+        int | None, typer.Option(min=2, help="Seeds per run (default 5; quick 2).")
+    ] = None,
+    jobs: Annotated[
+        int | None,
+        typer.Option("--jobs", "-j", min=1, help="Worker processes (default: the CPU cores)."),
+    ] = None,
+    list_scenarios: Annotated[
+        bool, typer.Option("--list", help="List the scenarios with what each changes.")
+    ] = False,
+    force: ForceOpt = False,
+) -> None:
+    """Stress suite: every controller (the iLQR MPC on the learned model, pure pursuit,
+    Stanley, LQR) on each vehicle under the scenarios of nnilqr.stress.SCENARIOS (speed x1.5
+    and x2, wet and icy ground, the Warthog's sand and gravel, actuator lag x2, payload +50 %,
+    GNSS latency 100 ms, RTK-class and VN-300-class sensing), several seeds each, in a
+    process pool. Writes OUT/stress.md and OUT/stress.json (true and GPS-measured ACE, MCE,
+    MVE, completion, safe stops, solve time, with 95 % intervals over the completed seeds; a
+    controller that did not complete is marked, never averaged in; the verdict of nnilqr
+    against the best baseline) and a figure per scenario family, OUT/stress-<family>.png.
+
+    Example:
+
+        nnilqr stress --quick --out runs/stress-quick
+
+        nnilqr stress --vehicle gem --model gem=runs/paper/gem/model.npz --seeds 5
+    """
+    from nnilqr import stress
+
+    console = _console()
+    if list_scenarios:
+        for s in stress.SCENARIOS:
+            console.print(f"[bold]{s.name}[/] ({s.family}): {s.what}", soft_wrap=True)
+        return
+    with _user_errors():
+        kw: dict[str, Any] = {}
+        if vehicles:
+            kw["vehicles"] = tuple(vehicles)
+        if (names := _split(scenarios)) is not None:
+            kw["scenarios"] = names
+        if (names := _split(controllers)) is not None:
+            kw["controllers"] = names
+        if models:
+            kw["models"] = {v: Path(p) for v, p in _pairs(models, "--model", "PATH.npz").items()}
+        if track:
+            kw["tracks"] = {**stress.DEFAULT_TRACKS, **_pairs(track, "--track", "TRACK")}
+        if seeds is not None:
+            kw["seeds"] = seeds
+        if jobs is not None:
+            kw["jobs"] = jobs
+        config = (stress.StressConfig.quick if quick else stress.StressConfig)(**kw)
+        families = list(dict.fromkeys(stress.scenario(s).family for s in config.scenarios))
+        there = [p.name for p in stress.output_paths(out, families).values() if p.exists()]
+        if there and not force:
+            raise _fail(f"--out {out} holds {', '.join(there)}: pass --force to overwrite")
+        with _interrupt_is_one_line("stress suite stopped, nothing written"):
+            results = stress.run_suite(config, console=console, model_dir=out / "models")
+        written = stress.write(results, out, force=True)
+    console.print(written["markdown"].read_text())
+    console.print(f"wrote {', '.join(str(p) for p in written.values())}")
+
+
+@app.command(name="tune")
+def tune_cmd(
+    vehicle: VehicleOpt,
+    controller: Annotated[
+        str,
+        typer.Option("--controller", "-c", help="nnilqr, pure-pursuit, stanley (GEM) or lqr."),
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Folder for CONTROLLER.toml and its JSON.")
+    ] = Path("runs/tune"),
+    trials: Annotated[
+        int, typer.Option(min=1, help="The budget: Optuna trials (the defaults are the first).")
+    ] = 30,
+    train: Annotated[
+        str | None,
+        typer.Option(
+            "--train", help="Comma-separated training tracks (default per vehicle, nnilqr.tune)."
+        ),
+    ] = None,
+    evaluate: Annotated[
+        str | None,
+        typer.Option("--eval", help="Comma-separated evaluation tracks, disjoint from --train."),
+    ] = None,
+    model: Annotated[
+        Path | None, typer.Option("--model", "-m", help="Learned model (.npz); nnilqr only.")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seeds the runs and the sampler.")] = 0,
+    force: ForceOpt = False,
+) -> None:
+    """Tune one controller's own parameters with Optuna's TPE sampler (iLQR: cost weights and
+    horizon; pure pursuit: look-ahead gains; Stanley: gains; LQR: weights) on training tracks,
+    the objective mean true ACE + 0.1 x mean MVE (a run that does not complete scores 10 m),
+    and compare the defaults with the tuned set on disjoint evaluation tracks. Writes
+    OUT/CONTROLLER.toml (nnilqr: an mpc.toml that --mpc-config reads) and
+    OUT/CONTROLLER-tune.json (every trial, the evaluation, the wall time).
+
+    Example:
+
+        nnilqr tune --vehicle gem --controller stanley --trials 30 --out runs/tune
+
+        nnilqr tune --vehicle gem --controller nnilqr --model gem.npz --trials 30
+    """
+    console = _console()
+    with _user_errors():
+        from nnilqr import tune
+
+        config = tune.TuneConfig(
+            vehicle=vehicle, controller=controller, trials=trials,
+            train_tracks=_split(train) or (), eval_tracks=_split(evaluate) or (),
+            seed=seed, model=model,
+        )  # fmt: skip
+        paths = [out / f"{controller}.toml", out / f"{controller}-tune.json"]
+        there = [p.name for p in paths if p.exists()]
+        if there and not force:
+            raise _fail(f"--out {out} holds {', '.join(there)}: pass --force to overwrite")
+        with _interrupt_is_one_line("tuning stopped, nothing written"):
+            results = tune.tune(config, console=console)
+        written = tune.write(results, out, force=True)
+    ev = results["evaluation"]
+    console.print(
+        f"best training objective {results['best']['objective']:.3f} m in {trials} trials "
+        f"({results['wall_s']:.0f} s); evaluation objective: defaults "
+        f"{ev['default']['objective']:.3f}, tuned {ev['tuned']['objective']:.3f}"
+    )
+    console.print(f"wrote {written['toml']}, {written['json']}")
 
 
 @config_app.command("show")

@@ -1,0 +1,349 @@
+"""One tuner for every controller (``nnilqr tune``): Optuna's TPE sampler searches each
+controller's own parameters with the same budget on training tracks, and the result is
+evaluated on different tracks.
+
+Search spaces (:func:`search_space`), each parameter log-uniform in ``[default / 4,
+default x 4]`` around the shipped default:
+
+- ``nnilqr``: the cost weights of ``TrackingWeights`` (``A``: cross-track, heading, speed and
+  their rates; ``B``: one per command) and the horizon (integer, ``[default / 2, default x
+  3 / 2]`` steps);
+- a baseline (``baselines.default_params``): every top-level positive float field of its
+  parameter dataclass (pure pursuit: its look-ahead gains; Stanley: its gains; LQR: its
+  weights and linearisation speeds); the nested inner loops (steering, speed) keep their
+  tuned defaults. A sampled set the dataclass rejects (e.g. max < min look-ahead) scores
+  :data:`FAIL_SCORE`.
+
+Objective (lower is better), over the training tracks, one run each, seed ``seed``:
+``mean(true ACE) + MVE_WEIGHT x mean(true MVE)`` in metres; a run that does not complete
+scores :data:`FAIL_SCORE` (never averaged as if it had). The defaults are the first trial,
+so a tuned set is never worse than the defaults on the training tracks. The same number of
+trials (``trials``) is the budget of every controller.
+
+Tracks: names of ``tracks.load_reference``, or ``s-curve:SECONDS`` for the short S-curve of
+``stress.short_reference`` (tests). Training and evaluation tracks must be disjoint.
+
+Outputs (:func:`write`): ``<controller>.toml`` (``nnilqr``: the ``mpc.toml`` layout that
+``control_config.effective`` and ``nnilqr track --mpc-config`` read; a baseline: its
+parameter dataclass's fields under ``[params]``) and ``<controller>-tune.json`` (every trial,
+the best, the evaluation of the defaults and the tuned set on the evaluation tracks, the
+wall time).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from nnilqr import baselines, dynamics, experiments, sim, stress, tracks, vehicles
+from nnilqr.mpc import MPCConfig
+from nnilqr.reference import Reference
+from nnilqr.vehicles.tracking import TrackingWeights
+
+#: m per m/s: weight of the MVE in the objective
+MVE_WEIGHT = 0.1
+#: m: the score of a run that does not complete, or of a parameter set that is rejected
+FAIL_SCORE = 10.0
+#: the search range of every parameter: default / SPREAD .. default * SPREAD
+SPREAD = 4.0
+#: weights of ``TrackingWeights`` that are searched (besides ``control``)
+WEIGHT_FIELDS: tuple[str, ...] = (
+    "cross_track", "heading", "speed", "cross_track_rate", "heading_rate", "speed_rate",
+)  # fmt: skip
+#: default training and evaluation tracks per vehicle (disjoint)
+DEFAULT_TRACKS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "gem": (("gem-circle", "gem-snake"), ("gem-oval", "gem-eight", "gem-combination")),
+    "warthog": (("rellis-loop",), ("warthog-combination",)),
+}
+
+
+@dataclass(frozen=True)
+class Param:
+    """One searched parameter: ``name`` (dotted for a command weight, ``control.0``), its
+    default and bounds, whether it is an integer."""
+
+    name: str
+    default: float
+    low: float
+    high: float
+    integer: bool = False
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """What ``nnilqr tune`` runs.
+
+    Attributes:
+        vehicle: a vehicle name (``vehicles.get``).
+        controller: one of ``stress.CONTROLLERS`` the vehicle supports.
+        trials: the budget, Optuna trials (the defaults are the first).
+        train_tracks: tracks the objective is measured on.
+        eval_tracks: tracks the defaults and the tuned set are compared on (disjoint).
+        seed: the runs' seed and the sampler's.
+        sensors: sensor grade, a key of ``stress.SENSORS`` (default RTK-class: the error
+            against the true position then reflects the controller, not the receiver).
+        model: the learned model (.npz) for ``nnilqr``.
+        progress: show a progress bar.
+    """
+
+    vehicle: str
+    controller: str
+    trials: int = 30
+    train_tracks: tuple[str, ...] = ()
+    eval_tracks: tuple[str, ...] = ()
+    seed: int = 0
+    sensors: str = "rtk"
+    model: Path | None = None
+    progress: bool = True
+    _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
+
+    def __post_init__(self) -> None:
+        vdef = vehicles.get(self.vehicle)
+        if self.controller not in stress.CONTROLLERS:
+            raise ValueError(
+                f"TuneConfig.controller must be one of {stress.CONTROLLERS}, "
+                f"got {self.controller!r}"
+            )
+        if not experiments.supports(self.controller, vdef):
+            raise ValueError(f"TuneConfig: {self.controller} cannot drive the {vdef.name}")
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
+            raise ValueError(f"TuneConfig.trials must be an integer >= 1, got {self.trials!r}")
+        train, evl = DEFAULT_TRACKS.get(vdef.name, ((), ()))
+        train = tuple(self.train_tracks) or train
+        evl = tuple(self.eval_tracks) or evl
+        if not train or not evl:
+            raise ValueError(f"TuneConfig: name training and evaluation tracks for {vdef.name}")
+        both = sorted(set(train) & set(evl))
+        if both:
+            raise ValueError(f"TuneConfig: tracks {both} are both training and evaluation tracks")
+        object.__setattr__(self, "_tracks", (train, evl))
+        if self.sensors not in stress.SENSORS:
+            raise ValueError(f"TuneConfig.sensors must be one of {tuple(stress.SENSORS)}")
+        if self.controller == experiments.NNILQR:
+            if self.model is None or not Path(self.model).is_file():
+                raise ValueError(f"TuneConfig.model: nnilqr needs a model file, got {self.model}")
+
+    @property
+    def training(self) -> tuple[str, ...]:
+        """The training tracks (defaults: :data:`DEFAULT_TRACKS`)."""
+        return self._tracks[0]
+
+    @property
+    def evaluation(self) -> tuple[str, ...]:
+        """The evaluation tracks (defaults: :data:`DEFAULT_TRACKS`)."""
+        return self._tracks[1]
+
+
+def search_space(controller: str, vehicle: str) -> list[Param]:
+    """The parameters tuned for ``controller`` on ``vehicle`` (module docstring)."""
+    vdef = vehicles.get(vehicle)
+    out: list[Param] = []
+    if controller == experiments.NNILQR:
+        w = vdef.default_weights
+        for name in WEIGHT_FIELDS:
+            d = float(getattr(w, name))
+            if d > 0:
+                out.append(Param(name, d, d / SPREAD, d * SPREAD))
+        for i, d in enumerate(w.control):
+            out.append(Param(f"control.{i}", float(d), d / SPREAD, d * SPREAD))
+        h = int(vdef.default_horizon)
+        out.append(Param("horizon", h, max(h // 2, 2), (3 * h) // 2, integer=True))
+        return out
+    params = baselines.default_params(controller, vdef)
+    for f in dataclasses.fields(params):
+        d = getattr(params, f.name)
+        if isinstance(d, float) and not isinstance(d, bool) and d > 0:
+            out.append(Param(f.name, d, d / SPREAD, d * SPREAD))
+    return out
+
+
+def build(controller: str, vehicle: str, values: Mapping[str, float]) -> dict[str, Any]:
+    """The controller's settings from sampled ``values``: ``{"weights", "horizon"}`` for
+    ``nnilqr``, ``{"params"}`` (the parameter dataclass) for a baseline.
+
+    Raises:
+        ValueError: the settings' dataclass rejects the values.
+    """
+    vdef = vehicles.get(vehicle)
+    if controller == experiments.NNILQR:
+        w = vdef.default_weights
+        control = tuple(values.get(f"control.{i}", c) for i, c in enumerate(w.control))
+        kw = {k: v for k, v in values.items() if k in WEIGHT_FIELDS}
+        weights = dataclasses.replace(w, control=control, **kw)
+        return {"weights": weights, "horizon": int(values.get("horizon", vdef.default_horizon))}
+    base = baselines.default_params(controller, vdef)
+    names = {f.name for f in dataclasses.fields(base)}
+    return {"params": dataclasses.replace(base, **{k: v for k, v in values.items() if k in names})}
+
+
+def load_track(name: str, vehicle: str) -> Reference:
+    """A track by name, or ``s-curve:SECONDS`` (module docstring)."""
+    if name.startswith("s-curve:"):
+        return stress.short_reference(vehicle, float(name.split(":", 1)[1]))
+    return tracks.load_reference(name, vehicle=vehicle, seed=0)
+
+
+def evaluate(
+    config: TuneConfig,
+    settings: Mapping[str, Any],
+    track_names: Sequence[str],
+    refs: dict[str, Reference],
+    cache: dict[Any, Any],
+    model: dynamics.MLPModel | None,
+) -> dict[str, Any]:
+    """Run the controller with ``settings`` (:func:`build`) once per track: per-track true
+    ACE, MVE, completion, and the objective (module docstring)."""
+    vdef = vehicles.get(config.vehicle)
+    rows = []
+    for name in track_names:
+        if name not in refs:
+            refs[name] = load_track(name, config.vehicle)
+        ref = refs[name]
+        if config.controller == experiments.NNILQR:
+            key = (settings["horizon"], settings["weights"])
+            if cache.get("settings") != key:  # the weights are part of the problem: rebuild
+                cache.clear()
+                cache["settings"] = key
+            ctrl = experiments.make_mpc(
+                vdef, model, ref, config=MPCConfig(horizon=settings["horizon"]),
+                weights=settings["weights"], cache=cache.setdefault("problems", {}),
+            )  # fmt: skip
+        else:
+            ctrl = baselines.make_baseline(config.controller, vdef, ref, params=settings["params"])
+        result = sim.run(
+            vdef.plant()[0], ctrl, ref, vdef.spec.state_names, seed=config.seed,
+            config=sim.SimConfig(gps=stress.SENSORS[config.sensors]),
+        )  # fmt: skip
+        m = result.metrics.to_dict()
+        rows.append(
+            {"track": name, "completed": bool(result.completed), "ace": float(m["ace"]),
+             "mve": float(m["mve"]), "ace_measured": float(m["ace_measured"])}
+        )  # fmt: skip
+    done = [r for r in rows if r["completed"]]
+    if len(done) < len(rows):
+        score = FAIL_SCORE
+    else:
+        score = float(
+            np.mean([r["ace"] for r in rows]) + MVE_WEIGHT * np.mean([r["mve"] for r in rows])
+        )
+    return {"runs": rows, "objective": score}
+
+
+def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
+    """Run the study (module docstring); returns ``{"config", "space", "trials", "best",
+    "evaluation": {"default", "tuned"}, "wall_s"}``."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    console = console or Console()
+    space = search_space(config.controller, config.vehicle)
+    model = dynamics.load(config.model) if config.model is not None else None
+    refs: dict[str, Reference] = {}
+    cache: dict[Any, Any] = {}
+    trials: list[dict[str, Any]] = []
+
+    def objective(trial: optuna.Trial) -> float:
+        values: dict[str, float] = {}
+        for p in space:
+            if p.integer:
+                values[p.name] = trial.suggest_int(p.name, int(p.low), int(p.high))
+            else:
+                values[p.name] = trial.suggest_float(p.name, p.low, p.high, log=True)
+        try:
+            settings = build(config.controller, config.vehicle, values)
+        except ValueError as err:
+            trials.append({"values": values, "objective": FAIL_SCORE, "rejected": str(err)})
+            return FAIL_SCORE
+        res = evaluate(config, settings, config.training, refs, cache, model)
+        trials.append({"values": values, **res})
+        return res["objective"]
+
+    t0 = time.perf_counter()
+    sampler = optuna.samplers.TPESampler(seed=config.seed)
+    study = optuna.create_study(direction="minimize", sampler=sampler)
+    study.enqueue_trial({p.name: (int(p.default) if p.integer else p.default) for p in space})
+    bar = Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=console, disable=not config.progress,
+    )  # fmt: skip
+    with bar:
+        task = bar.add_task(f"tuning {config.controller} on {config.vehicle}", total=config.trials)
+
+        def advance(*_: Any) -> None:
+            bar.advance(task)
+
+        study.optimize(objective, n_trials=config.trials, callbacks=[advance])
+    best = dict(study.best_params)
+    defaults = {p.name: p.default for p in space}
+    evaluation = {
+        "default": evaluate(config, build(config.controller, config.vehicle, defaults),
+                            config.evaluation, refs, cache, model),
+        "tuned": evaluate(config, build(config.controller, config.vehicle, best),
+                          config.evaluation, refs, cache, model),
+    }  # fmt: skip
+    cfg = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()}
+    cfg.pop("_tracks", None)
+    cfg.update(train_tracks=list(config.training), eval_tracks=list(config.evaluation))
+    return {
+        "config": cfg,
+        "space": [dataclasses.asdict(p) for p in space],
+        "trials": trials,
+        "best": {"values": best, "objective": float(study.best_value)},
+        "evaluation": evaluation,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def config_toml(controller: str, vehicle: str, values: Mapping[str, float]) -> str:
+    """The tuned settings as TOML (module docstring, "Outputs")."""
+    settings = build(controller, vehicle, values)
+    if controller == experiments.NNILQR:
+        w: TrackingWeights = settings["weights"]
+        weights = {k: float(getattr(w, k)) for k in WEIGHT_FIELDS}
+        weights["control"] = [float(c) for c in w.control]
+        data: dict[str, Any] = {"mpc": {"horizon": settings["horizon"]}, "weights": weights}
+    else:
+        p = settings["params"]
+        data = {
+            "controller": controller,
+            "params": {f.name: getattr(p, f.name) for f in dataclasses.fields(p)
+                       if isinstance(getattr(p, f.name), float)},
+        }  # fmt: skip
+    head = f"# {controller} on {vehicle}, tuned by `nnilqr tune` (nnilqr.tune)\n"
+    return head + tomli_w.dumps(data)
+
+
+def write(results: Mapping[str, Any], out_dir: Path, force: bool = False) -> dict[str, Path]:
+    """Write ``<controller>.toml`` and ``<controller>-tune.json`` into ``out_dir``.
+
+    Raises:
+        FileExistsError: a file exists and ``force`` is False.
+    """
+    c, v = results["config"]["controller"], results["config"]["vehicle"]
+    out_dir = Path(out_dir)
+    paths = {"toml": out_dir / f"{c}.toml", "json": out_dir / f"{c}-tune.json"}
+    if not force:
+        there = [str(p) for p in paths.values() if p.exists()]
+        if there:
+            raise FileExistsError(f"{', '.join(there)} exist(s): pass --force to overwrite")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    texts = {
+        "toml": config_toml(c, v, results["best"]["values"]),
+        "json": json.dumps(stress._no_nan(dict(results)), indent=2) + "\n",
+    }
+    for k, text in texts.items():
+        tmp = paths[k].with_name(f".{paths[k].name}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, paths[k])
+    return paths

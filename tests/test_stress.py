@@ -1,0 +1,177 @@
+"""The stress suite: its scenario table, the statistics and verdicts, a quick end-to-end run."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import stats as sps
+from typer.testing import CliRunner
+
+from nnilqr import faults, stress
+from nnilqr.cli import app
+
+
+def test_scenario_table_builds_on_each_vehicle() -> None:
+    names = [s.name for s in stress.SCENARIOS]
+    assert len(set(names)) == len(names)
+    assert {s.family for s in stress.SCENARIOS} == {"speed", "friction", "actuation", "sensing"}
+    for s in stress.SCENARIOS:
+        for v in ("gem", "warthog"):
+            if not s.applies(v):
+                continue
+            cfg = s.sim_config(v)
+            assert cfg.gps is stress.SENSORS[s.sensors]
+            if s.fault is None:
+                assert cfg.faults == ()
+            else:
+                (f,) = cfg.faults
+                assert f.kind == s.fault and f.start == 0.0 and math.isinf(f.duration)
+    # the per-vehicle lag is each plant's own, the payload +50 %, the latency 100 ms
+    lag = stress.scenario("lag-2x")
+    assert lag.sim_config("warthog").faults[0].magnitude == 0.25
+    assert lag.sim_config("gem").faults[0].magnitude == 0.1
+    assert isinstance(stress.scenario("payload+50%").sim_config("gem").faults[0], faults.Payload)
+    assert stress.scenario("gnss-latency").sim_config("gem").faults[0].magnitude == 0.1
+
+
+def test_sensor_grades_and_terrains() -> None:
+    assert stress.RTK.position_sigma < 0.03 < stress.VN300.position_sigma
+    assert stress.scenario("nominal-vn300").sim_config("gem").gps == stress.VN300
+    # terrains apply to the vehicle whose plant knows them only
+    assert stress.scenario("sand").applies("warthog")
+    assert not stress.scenario("sand").applies("gem")
+    tasks = stress.plan(
+        stress.StressConfig(vehicles=("gem", "warthog"), scenarios=("sand",), seeds=2)
+    )
+    assert {t.vehicle for t in tasks} == {"warthog"}
+    # Stanley has no law for a skid-steer robot
+    assert "stanley" not in {t.controller for t in tasks}
+
+
+def test_bad_configuration_is_one_clear_error() -> None:
+    with pytest.raises(ValueError, match="unknown stress scenario 'mud'"):
+        stress.StressConfig(scenarios=("mud",))
+    with pytest.raises(ValueError, match="seeds must be an integer >= 2"):
+        stress.StressConfig(seeds=1)
+    with pytest.raises(ValueError, match="controllers must be from"):
+        stress.StressConfig(controllers=("mpc",))
+    with pytest.raises(ValueError, match="model file"):
+        stress.StressConfig(models={"gem": "/nonexistent/gem.npz"})
+    with pytest.raises(ValueError, match="sensors must be one of"):
+        stress.Scenario("x", "sensing", "x", sensors="dgps")
+    with pytest.raises(ValueError, match="speed_scale"):
+        stress.Scenario("x", "speed", "x", speed_scale=-1.0)
+
+
+_REF = stress.short_reference("gem", 8.0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(scale=st.floats(1.0, 4.0), top=st.floats(2.0, 15.0))
+def test_scaled_speed_respects_its_caps(scale: float, top: float) -> None:
+    v0 = _REF.speed
+    v = stress.scaled_speed(_REF, scale, top)
+    assert v.shape == v0.shape and np.all(np.isfinite(v))
+    assert np.all(v >= v0 - 1e-12)  # never below the paper's own speed
+    assert np.all(v <= np.maximum(scale * v0, v0) + 1e-12)
+    raised = v > v0 + 1e-12  # where it was raised it keeps the lateral and top-speed caps
+    assert np.all(v[raised] ** 2 * np.abs(_REF.curvature[raised]) <= stress.LATERAL_LIMIT + 1e-9)
+    assert np.all(v[raised] <= 0.95 * top + 1e-12)
+
+
+def test_speed_scenario_raises_the_reference_speed() -> None:
+    ref2 = stress.scenario("speed-2x").reference(_REF, 11.0)
+    assert ref2.speed.max() > 1.5 * _REF.speed.max()
+    np.testing.assert_array_equal(ref2.x, _REF.x)
+    assert stress.scenario("nominal-rtk").reference(_REF, 11.0) is _REF
+
+
+def test_interval_is_the_student_t_interval() -> None:
+    a = [0.2, 0.25, 0.31, 0.22, 0.28]
+    mean, lo, hi = stress.interval(a)
+    half = sps.t.ppf(0.975, len(a) - 1) * np.std(a, ddof=1) / math.sqrt(len(a))
+    assert mean == pytest.approx(np.mean(a))
+    assert (lo, hi) == pytest.approx((mean - half, mean + half))
+    assert math.isnan(stress.interval([0.3])[1]) and stress.interval([0.3])[0] == 0.3
+    assert all(math.isnan(x) for x in stress.interval([]))
+    assert stress.interval([0.5, 0.5, 0.5]) == (0.5, 0.5, 0.5)
+
+
+def _row(controller: str, seed: int, ace: float, completed: bool = True) -> dict:
+    return dict(
+        vehicle="gem", scenario="ice", controller=controller, seed=seed, completed=completed,
+        safe_stop=not completed, bad_commands=0, ace=ace, ace_measured=ace, mce=2 * ace,
+        mve=0.5, solve_ms=1.0,
+    )  # fmt: skip
+
+
+def test_a_controller_that_does_not_complete_is_never_averaged_in() -> None:
+    runs = [_row("lqr", 0, 0.2), _row("lqr", 1, 0.4), _row("lqr", 2, 9.0, completed=False)]
+    runs += [_row("stanley", s, 5.0, completed=False) for s in range(3)]
+    table = {r["controller"]: r for r in stress.summarize(runs)}
+    assert table["lqr"]["status"] == "done 2/3"
+    assert table["lqr"]["ace"] == pytest.approx(0.3)  # the failed seed's 9 m is left out
+    assert table["lqr"]["safe_stops"] == 1
+    assert table["stanley"]["status"] == "did not complete"
+    assert math.isnan(table["stanley"]["ace"])
+
+
+def test_verdicts_need_a_large_gap_with_intervals_apart() -> None:
+    base = [_row("lqr", s, a) for s, a in enumerate((0.30, 0.31, 0.29, 0.30, 0.30))]
+    win = [_row("nnilqr", s, a) for s, a in enumerate((0.10, 0.11, 0.09, 0.10, 0.10))]
+    (v,) = stress.verdicts(stress.summarize(base + win))
+    assert (v["verdict"], v["best_baseline"]) == ("win", "lqr")
+    assert v["ace_change"] == pytest.approx(-2 / 3)
+    # 40 % lower on average, but the seeds scatter so much that the intervals overlap: a tie
+    wide = [_row("nnilqr", s, a) for s, a in enumerate((0.01, 0.5, 0.02, 0.3, 0.07))]
+    assert stress.verdicts(stress.summarize(base + wide))[0]["verdict"] == "tie"
+    worse = [_row("nnilqr", s, 0.33 + 0.001 * s) for s in range(5)]
+    assert stress.verdicts(stress.summarize(base + worse))[0]["verdict"] == "loss"
+    failed = [_row("nnilqr", 0, 0.1, completed=False), *win[1:]]
+    assert stress.verdicts(stress.summarize(base + failed))[0]["verdict"] == "did not complete"
+
+
+def test_quick_suite_end_to_end(tmp_path) -> None:
+    config = stress.StressConfig.quick(jobs=2, progress=False)
+    res = stress.run_suite(config)
+    assert len(res["runs"]) == 2 * 2 * config.seeds
+    assert [(r["scenario"], r["controller"]) for r in res["table"]] == [
+        (s, c) for s in config.scenarios for c in config.controllers
+    ]
+    for r in res["runs"]:
+        assert r["completed"], r
+        assert r["bad_commands"] == 0
+    nominal = [r for r in res["runs"] if r["scenario"] == "nominal-rtk"]
+    fast = [r for r in res["runs"] if r["scenario"] == "speed-1.5x"]
+    assert min(r["max_ref_speed"] for r in fast) > max(r["max_ref_speed"] for r in nominal)
+    for r in res["table"]:
+        assert r["status"] == "ok" and r["completed"] == config.seeds
+        assert r["ace"] < 0.5, r  # closed-loop error bound with RTK-class sensing
+        assert r["ace_lo"] <= r["ace"] <= r["ace_hi"]
+    seeds = {r["seed"] for r in res["runs"]}
+    assert seeds == set(range(config.seeds))
+    written = stress.write(res, tmp_path)
+    assert set(written) == {"json", "markdown", "sensing", "speed"}
+    assert all(p.stat().st_size > 0 for p in written.values())
+    back = json.loads(written["json"].read_text())
+    assert len(back["runs"]) == len(res["runs"])
+    assert "nominal-rtk" in written["markdown"].read_text()
+    with pytest.raises(FileExistsError, match="--force"):
+        stress.write(res, tmp_path)
+
+
+def test_cli_help_list_and_bad_model() -> None:
+    runner = CliRunner()
+    r = runner.invoke(app, ["stress", "--help"])
+    assert r.exit_code == 0 and "--quick" in r.output
+    r = runner.invoke(app, ["stress", "--list"])
+    assert r.exit_code == 0
+    for s in stress.SCENARIOS:
+        assert s.name in r.output
+    r = runner.invoke(app, ["stress", "--model", "gem", "--out", "/tmp/nnilqr-stress-unused"])
+    assert r.exit_code == 2
