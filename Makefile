@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)  ## the main job on built-in defaults
-	$(BIN)/nnilqr paper --out runs/paper
+	$(BIN)/nnilqr paper --out runs/paper --force  # the demo replaces its own last run
 
 test: lint $(STAMP) .venv-ros2/.installed  ## ruff + the test suite (live ROS 2 test alone)
 	$(BIN)/python -m pytest -q -m live -rx

@@ -74,6 +74,9 @@ def _real_reference(
         # low-pass at the vehicle's scale: heading error past its limit, safe stop); it ends
         # at a pivot (a turn back within 2 m), where the cleaner cuts it
         ("rellis-loop", 0, None, "pure-pursuit"),
+        # the same with the iLQR-MPC: at s ~ 57 m a turn of 160 deg within 2.3 m, slower than
+        # 1 m/s after the speed cap, where the MPC stood still before the launch floor
+        ("rellis-loop", 0, None, "ilqr-nominal"),
         ("rellis-loop", None, 195.0, "pure-pursuit"),  # the longest segment's first 195 m
         # TAMU runs dead-reckoned from wheel odometry, whole: bends of 0.5-0.9 m radius at s ~
         # 30, 47, 63 and 79 m recorded at up to 3.2 m/s (1.25 rad/s at s ~ 78 m; uncapped, the
