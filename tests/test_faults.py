@@ -322,6 +322,20 @@ def test_faults_list_and_bad_kind() -> None:
     assert bad.exit_code == 2 and "unknown fault" in bad.output
 
 
+def _workers(pid: int) -> list[int]:
+    """The multiprocessing workers among the children of ``pid`` (not its resource tracker,
+    which the pool starts first)."""
+    out = []
+    for child in _children(pid):
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"spawn_main" in cmdline:
+            out.append(child)
+    return out
+
+
 def _children(pid: int) -> list[int]:
     """Process ids whose parent is ``pid`` (Linux /proc)."""
     out = []
@@ -348,9 +362,11 @@ def test_ctrl_c_ends_the_campaign_with_one_line(tmp_path: Path) -> None:
         start_new_session=True,
     )  # fmt: skip
     deadline = time.monotonic() + 120.0
-    while not _children(proc.pid) and time.monotonic() < deadline:
+    while len(_workers(proc.pid)) < 2 and time.monotonic() < deadline:
         time.sleep(0.5)  # the parent imports, then spawns the workers inside the campaign
-    time.sleep(5.0)  # the workers import and run
+    # the workers import and run; the parent has left the window in which it spawns them
+    # with SIGINT ignored (a Ctrl-C inside it is lost: experiments.interrupts_ignored)
+    time.sleep(5.0)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
