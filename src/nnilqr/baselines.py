@@ -717,17 +717,7 @@ class _Baseline:
         self.s_prev: float | None = s0
         self._t_proj: float | None = None  # time of the last projection
         self.invalid = 0
-        c = self.safety
-        self.guard = SafeStopGuard(
-            self.spec,
-            max_cross_track=c.max_cross_track,
-            max_heading_error=c.max_heading_error,
-            resume=c.resume,
-            resume_after=c.resume_after,
-            resume_margin=c.resume_margin,
-            stale_pose_after=c.stale_pose_after,
-            stale_pose_speed=c.stale_pose_speed,
-        )
+        self.guard = SafeStopGuard.from_config(self.spec, self.safety)
         self.startup = StartupWait(self.safety.startup_timeout)
         self.u_last = np.asarray(self.spec.safe_command, dtype=np.float64).copy()
         self._reset_loops()

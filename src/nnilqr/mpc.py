@@ -41,7 +41,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Protocol
+from typing import Any, ClassVar, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -228,6 +228,22 @@ class SafeStopGuard:
         self.stale_pose_after = float(stale_pose_after)
         self.stale_pose_speed = float(stale_pose_speed)
         self.reset()
+
+    #: the configuration fields the guard reads (``MPCConfig`` and ``baselines.SafetyConfig``)
+    FIELDS: ClassVar[tuple[str, ...]] = (
+        "max_cross_track",
+        "max_heading_error",
+        "resume",
+        "resume_after",
+        "resume_margin",
+        "stale_pose_after",
+        "stale_pose_speed",
+    )
+
+    @classmethod
+    def from_config(cls, spec: VehicleSpec, config: Any) -> SafeStopGuard:
+        """The guard of a controller's ``config`` (any object with :attr:`FIELDS`)."""
+        return cls(spec, **{name: getattr(config, name) for name in cls.FIELDS})
 
     def reset(self) -> None:
         """Not stopped; forget the pose history and the resume count."""
@@ -688,17 +704,7 @@ class MPC:
         self.s_prev: float | None = s0
         self._t_proj: float | None = None  # time of the last projection
         self.failures = 0
-        c = self.config
-        self.guard = SafeStopGuard(
-            self.spec,
-            max_cross_track=c.max_cross_track,
-            max_heading_error=c.max_heading_error,
-            resume=c.resume,
-            resume_after=c.resume_after,
-            resume_margin=c.resume_margin,
-            stale_pose_after=c.stale_pose_after,
-            stale_pose_speed=c.stale_pose_speed,
-        )
+        self.guard = SafeStopGuard.from_config(self.spec, self.config)
         self.started = False
         self.u_last = np.clip(np.asarray(self.spec.safe_command, float), self.lower, self.upper)
         self._v_prev: float | None = None
