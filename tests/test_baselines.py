@@ -449,15 +449,18 @@ def test_warthog_resumes_only_after_the_cause_is_gone(runs: list[tuple[str, int]
         assert in_bounds(u, spec)
         if rec.safe_stop or was_ramping:
             assert np.all(np.abs(u - u_prev) <= rates), (k, kind, u, u_prev)
-        if was_stopped and not ctrl.stopping:  # a resume: the cause gone for resume_after
-            recent = kinds[k - n_clear + 1 : k + 1]
-            assert all(c in ("ok", "frozen") for c in recent), (k, recent)
-            last = shown[k - n_clear - n_fresh : k + 1]
-            assert any(not np.array_equal(a, b) for a, b in itertools.pairwise(last)), k
+        # the step's projection within the resume margin (what the controller saw: a "near"
+        # pose 3 m to the left of a vehicle that is itself right of the path can be within it)
         within.append(
             abs(rec.cross_track) <= RESUME.resume_margin * RESUME.max_cross_track
             and abs(rec.heading_error) <= RESUME.resume_margin * RESUME.max_heading_error
         )
+        if was_stopped and not ctrl.stopping:  # a resume: the cause gone for resume_after
+            recent = kinds[k - n_clear + 1 : k + 1]
+            assert all(c != "nan" for c in recent), (k, recent)
+            assert all(within[k - n_clear + 1 : k + 1]), (k, recent)
+            last = shown[k - n_clear - n_fresh : k + 1]
+            assert any(not np.array_equal(a, b) for a, b in itertools.pairwise(last)), k
         if k >= n_clear and all(
             c == "ok" and w
             for c, w in zip(kinds[k - n_clear : k + 1], within[-n_clear - 1 :], strict=True)

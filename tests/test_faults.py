@@ -354,7 +354,13 @@ def test_ctrl_c_ends_the_campaign_with_one_line(tmp_path: Path) -> None:
     """SIGINT to the whole process group (as a terminal's Ctrl-C): one line, exit 130, no
     traceback from the parent or a worker, nothing written."""
     out = tmp_path / "faults"
-    cmd = [sys.executable, "-m", "nnilqr.cli", "faults", "--quick", "--out", str(out)]
+    # as from a terminal: SIGINT at its default, whatever this test process inherited (a test
+    # runner's worker may ignore it, and an ignored SIGINT stays ignored in its children)
+    start = (
+        "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "sys.argv[0] = 'nnilqr'; runpy.run_module('nnilqr.cli', run_name='__main__')"
+    )
+    cmd = [sys.executable, "-c", start, "faults", "--quick", "--out", str(out)]
     cmd += ["--vehicle", "gem", "--jobs", "2"]
     env = dict(os.environ, COLUMNS="120")
     proc = subprocess.Popen(
