@@ -57,7 +57,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from nnilqr import baselines, experiments, sim, vehicles
 from nnilqr.baselines import SafetyConfig
@@ -359,15 +358,7 @@ def run_campaign(
             pool.submit(run_one, task, config): task for task in tasks
         }
     try:
-        bar = Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-            disable=not config.progress,
-        )
-        with bar:
+        with experiments._progress_bar(console, config.progress) as bar:
             bar_id = bar.add_task("faulted runs", total=len(tasks))
             pending = set(futures)
             while pending:

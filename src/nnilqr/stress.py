@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 from scipy import stats
 
 from nnilqr import dynamics, experiments, sim, tracks, vehicles
@@ -473,17 +473,6 @@ def verdicts(table: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _progress(console: Console, enabled: bool) -> Progress:
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        disable=not enabled,
-    )
-
-
 def _gather(
     pool: ProcessPoolExecutor, futures: Mapping[Future[Any], Any], bar: Progress, label: str
 ) -> dict[Any, Any]:
@@ -530,7 +519,7 @@ def run_suite(
     with experiments._worker_environment(), experiments.interrupts_ignored():
         pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=experiments._worker_init)
     try:
-        with _progress(console, config.progress) as bar:
+        with experiments._progress_bar(console, config.progress) as bar:
             if need:
                 folder = Path(model_dir) if model_dir is not None else Path("runs/stress/models")
                 folder.mkdir(parents=True, exist_ok=True)
