@@ -94,7 +94,7 @@ import itertools
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyproj
@@ -368,6 +368,19 @@ class Projection(NamedTuple):
 
 # ----------------------------------------------------------------------------------------------
 # input checks
+
+
+def _compiled() -> Any:
+    """:mod:`nnilqr.reference_numba`, imported on first use (Numba loads only when needed)."""
+    global _COMPILED
+    if _COMPILED is None:
+        from nnilqr import reference_numba
+
+        _COMPILED = reference_numba
+    return _COMPILED
+
+
+_COMPILED: Any = None
 
 
 def _as_1d(name: str, a: object) -> np.ndarray:
@@ -1597,6 +1610,15 @@ class Reference:
         return sxy, dxy, sh, sk, sv, trend
 
     @cached_property
+    def _packed(self) -> Any:
+        """The grid and the splines' coefficients for the compiled queries (reference_numba)."""
+        from nnilqr import reference_numba
+
+        return reference_numba.pack(
+            self.s, self.x, self.y, self._splines, self.length, self.ds, self.turning, self.closed
+        )
+
+    @cached_property
     def _extent(self) -> tuple[float, float, float, float]:
         """``(x_min, x_max, y_min, y_max)`` of the path's points, m."""
         return float(self.x.min()), float(self.x.max()), float(self.y.min()), float(self.y.max())
@@ -1616,12 +1638,21 @@ class Reference:
         """Reference at arc lengths s (any shape, m) -> RefSample of arrays shaped like s.
 
         Closed paths wrap s (heading continues: + turning per lap); open paths clamp s to
-        [0, length].
+        [0, length]. Scalars and 1-D arrays are evaluated by the compiled kernel
+        (:mod:`nnilqr.reference_numba`, the same spline pieces); other shapes by scipy.
         """
         s = np.asarray(s, dtype=float)
         if not np.all(np.isfinite(s)):
             i = int(np.flatnonzero(~np.isfinite(s.ravel()))[0])
             raise PathError(f"sample: s[{i}] = {float(s.ravel()[i])} is not finite")
+        if s.ndim == 1:
+            return RefSample(*_compiled().sample(self._packed, s))
+        if s.ndim == 0:
+            return RefSample(*_compiled().sample(self._packed, s.reshape(1)).reshape(5))
+        return self._sample_scipy(s)
+
+    def _sample_scipy(self, s: np.ndarray) -> RefSample:
+        """:meth:`sample` by scipy's splines (any shape of finite s): the kernel's oracle."""
         sxy, _, sh, sk, sv, trend = self._splines
         if self.closed:
             lap = np.floor(s / self.length)
@@ -1769,7 +1800,7 @@ class Reference:
     def _projection(
         self, px: np.ndarray, py: np.ndarray, ph: np.ndarray, s: np.ndarray
     ) -> Projection:
-        r = self.sample(s)
+        r = self._sample_scipy(s)
         c, sn = np.cos(r.heading), np.sin(r.heading)
         cross = -(px - r.x) * sn + (py - r.y) * c
         return Projection(
@@ -1797,8 +1828,35 @@ class Reference:
         the nearest point within +-window metres of arc length of s_prev, so the projection
         stays on its branch where the path crosses itself (closed: s continuous across laps).
         """
-        p = self.project_many([x], [y], [heading], s0=s_prev, window=window)
-        return Projection(*(float(f[0]) for f in p))
+        if s_prev is None:
+            p = self.project_many([x], [y], [heading], window=window)
+            return Projection(*(float(f[0]) for f in p))
+        x, y, heading, s_prev = float(x), float(y), float(heading), float(s_prev)
+        for name, v in (("x", x), ("y", y), ("heading", heading)):
+            if not math.isfinite(v):
+                raise PathError(f"project: {name} = {v} is not finite")
+        if not math.isfinite(s_prev):
+            raise PathError(f"s_prev must be finite, got {s_prev!r}")
+        if not (math.isfinite(window) and window > 0):
+            raise PathError(f"window must be finite and > 0 m, got {window!r}")
+        x0, x1, y0, y1 = self._extent
+        if max(x0 - x, x - x1, y0 - y, y - y1) > MAX_POSE_DISTANCE:
+            self._check_extent(np.array([x]), np.array([y]))  # raises, with the message
+        r = _compiled().project(self._packed, x, y, heading, s_prev, float(window))
+        return Projection(*r.tolist())
+
+    def _check_extent(self, px: np.ndarray, py: np.ndarray) -> None:
+        """PathError when a pose [N] lies more than MAX_POSE_DISTANCE outside the path's box."""
+        x0, x1, y0, y1 = self._extent
+        far = np.maximum(np.maximum(x0 - px, px - x1), np.maximum(y0 - py, py - y1))
+        if np.any(far > MAX_POSE_DISTANCE):
+            i = int(np.argmax(far > MAX_POSE_DISTANCE))
+            raise PathError(
+                f"pose {i} at ({px[i]:.6g}, {py[i]:.6g}) m is {far[i]:.3g} m outside the path's "
+                f"extent (x {x0:.6g}..{x1:.6g}, y {y0:.6g}..{y1:.6g}): poses and path must be "
+                "in the same local metric frame (is one of them in degrees, or in another UTM "
+                "zone?)"
+            )
 
     def project_many(
         self,
@@ -1821,16 +1879,7 @@ class Reference:
             raise PathError(f"window must be finite and > 0 m, got {window!r}")
         if s0 is not None and not math.isfinite(s0):
             raise PathError(f"s_prev must be finite, got {s0!r}")
-        x0, x1, y0, y1 = self._extent
-        far = np.maximum(np.maximum(x0 - px, px - x1), np.maximum(y0 - py, py - y1))
-        if np.any(far > MAX_POSE_DISTANCE):
-            i = int(np.argmax(far > MAX_POSE_DISTANCE))
-            raise PathError(
-                f"pose {i} at ({px[i]:.6g}, {py[i]:.6g}) m is {far[i]:.3g} m outside the path's "
-                f"extent (x {x0:.6g}..{x1:.6g}, y {y0:.6g}..{y1:.6g}): poses and path must be "
-                "in the same local metric frame (is one of them in degrees, or in another UTM "
-                "zone?)"
-            )
+        self._check_extent(px, py)
         coarse = np.empty(n)
         if s0 is None:
             _, k = self._tree.query([px[0], py[0]])
