@@ -11,7 +11,11 @@ import pytest
 from nnilqr import vehicles
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "nnilqr"
-FOUNDATIONS = ("ilqr.py", "dynamics.py", "logs.py", "reference.py", "coverage.py")
+FOUNDATIONS = (
+    "ilqr.py", "dynamics.py", "logs.py", "reference.py", "reference_numba.py", "coverage.py"
+)  # fmt: skip
+#: a foundation's compiled twin, itself a foundation, is the one import allowed
+TWINS = {"reference.py": {"reference_numba"}}
 
 
 def _sources(exclude_vehicles: bool = True) -> list[Path]:
@@ -63,7 +67,11 @@ def test_foundations_import_nothing_of_the_package(name: str) -> None:
         if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("nnilqr."):
             bad.append(node.module)
         if isinstance(node, ast.ImportFrom) and node.module == "nnilqr":
-            bad += [a.name for a in node.names if a.name != "__version__"]
+            bad += [
+                a.name
+                for a in node.names
+                if a.name != "__version__" and a.name not in TWINS.get(name, set())
+            ]
         if isinstance(node, ast.Import):
             bad += [a.name for a in node.names if a.name.startswith("nnilqr.")]
     assert not bad, f"{name} imports {bad}"
