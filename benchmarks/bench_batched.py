@@ -9,8 +9,10 @@ N = 60 and the MPC's settings (box bounds, 3 iterations):
 2. the warm MPC-like problem is the next step: the state advanced one step under the plan's
    first command, the plan shifted by one as warm start;
 3. these B warm problems are solved (a) one at a time with ``ilqr.solve`` (what ``MPC.step``
-   calls) and (b) at once with ``jit(vmap(solve_pure))`` for several batch sizes; the batched
-   costs are checked against the one-at-a-time costs (max relative difference in the JSON).
+   calls with the JAX backend), (a') one at a time with ``ilqr_numba.solve`` (the compiled CPU
+   kernel, the default backend) and (b) at once with ``jit(vmap(solve_pure))`` for several
+   batch sizes; the costs are checked against the one-at-a-time JAX costs (max relative
+   difference in the JSON).
 
 Throughput is MPC solves per second of wall time and per second of process CPU time (the
 machine is shared; CPU time is the figure to compare). One process, one XLA thread: a second
@@ -19,10 +21,14 @@ core would at best double the CPU-time figure (two processes, one batch each).
 4. Closed loops, where vmap does not fit (the plants are MuJoCo / commonroad, not JAX): S
    scenarios (GNSS noise seeds) of T control periods each, ``sim.run`` with the plant, the
    estimator and the MPC, in a spawn process pool of 1 worker (one at a time) and of 2 (the
-   machine's cores); each worker compiles its solver once, before the clock starts. Reported:
-   MPC steps per second of wall time, the workers' CPU seconds, the solve-time median.
+   machine's cores), for each solver backend (``--backends``, both by default, in the same
+   run); each worker compiles its solver once, before the clock starts. Reported: MPC steps per
+   second of wall time and of the workers' CPU time, the share of that CPU time spent inside
+   the controller's steps (the rest is the plant, the sensors, the estimator and the run log),
+   the solve-time median.
 
-    python benchmarks/bench_batched.py [--smoke] [--out benchmarks/results/bench_batched.json]
+    python benchmarks/bench_batched.py [--smoke] [--backends numba jax]
+        [--out benchmarks/results/bench_batched.json]
 """
 
 from __future__ import annotations
@@ -54,7 +60,7 @@ from rich.table import Table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_mpc import TRACK, VEHICLES, build_mpc, learned_model, machine_info, sim_config_for_steps
-from nnilqr import dynamics, ilqr, sim, tracks
+from nnilqr import dynamics, ilqr, ilqr_numba, sim, tracks
 from nnilqr.mpc import MPC
 from nnilqr.vehicles import get as get_vehicle
 from nnilqr.vehicles.tracking import PathPoint
@@ -155,6 +161,24 @@ def bench_vehicle(
          "max_rel_cost_diff_vs_single": 0.0}
     )  # fmt: skip
     costs_single = np.asarray(costs_single)
+    # (a') one at a time with the compiled kernel (what MPC.step calls with backend "numba")
+    ilqr_numba.solve(p, np.asarray(one["x0"]), np.asarray(one["U0"]), one["params"],
+                     mpc.lower, mpc.upper, s, mu0=float(one["mu0"]))  # fmt: skip
+    costs_numba = []
+    t0, c0 = time.perf_counter(), time.process_time()
+    for b in range(B_max):
+        q = _take(sc, b)
+        sol = ilqr_numba.solve(p, np.asarray(q["x0"]), np.asarray(q["U0"]), q["params"],
+                               mpc.lower, mpc.upper, s, mu0=float(q["mu0"]))  # fmt: skip
+        costs_numba.append(float(sol.cost))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    diff = np.abs(np.asarray(costs_numba) - costs_single) / np.maximum(np.abs(costs_single), 1e-12)
+    rows.append(
+        {"vehicle": vehicle, "N": N, "mode": "one at a time (ilqr_numba.solve)", "batch": 1,
+         "solves": B_max, "compile_s": 0.0, "wall_s": wall, "cpu_s": cpu,
+         "solves_per_s_wall": B_max / wall, "solves_per_s_cpu": B_max / cpu,
+         "max_rel_cost_diff_vs_single": float(np.max(diff))}
+    )  # fmt: skip
     # (b) batched
     for B in batch_sizes:
         fn = _batched_solver(mpc, s, sc["params"])
@@ -187,17 +211,25 @@ def bench_vehicle(
 _PROBLEMS: dict[Any, Any] = {}
 
 
-def closed_loop_task(vehicle: str, model_path: str, seed: int, steps: int, N: int) -> dict:
+def closed_loop_task(
+    vehicle: str, model_path: str, seed: int, steps: int, N: int, backend: str
+) -> dict:
     """Worker task: one closed loop of ``steps`` periods (``sim.run``: plant, GNSS, EKF, MPC
-    with N and 3 iterations) with GNSS noise ``seed``; its MPC steps, wall and CPU seconds."""
+    with N and 3 iterations on ``backend``) with GNSS noise ``seed``; its MPC steps, wall and
+    CPU seconds, and the CPU seconds inside the controller's steps."""
     vdef = get_vehicle(vehicle)
     model = dynamics.load(model_path)
     ref = tracks.load_reference(TRACK[vehicle], vehicle=vehicle, seed=0)
-    mpc = build_mpc(vehicle, model, ref, N, 3, cache=_PROBLEMS)
+    mpc = build_mpc(vehicle, model, ref, N, 3, cache=_PROBLEMS, backend=backend)
+    if mpc.backend != backend:
+        raise RuntimeError(
+            f"{vehicle}: the MPC runs {mpc.backend}, not {backend}: {mpc.backend_note}"
+        )
+    timed = CpuTimed(mpc)
     t0, c0 = time.perf_counter(), time.process_time()
     result = sim.run(
         tracks.default_plant(vehicle),
-        mpc,
+        timed,
         ref,
         vdef.spec.state_names,
         seed=seed,
@@ -208,13 +240,39 @@ def closed_loop_task(vehicle: str, model_path: str, seed: int, steps: int, N: in
         "steps": len(log),
         "wall_s": time.perf_counter() - t0,
         "cpu_s": time.process_time() - c0,
+        "controller_cpu_s": timed.cpu_s,
         "solve_ms": [float(v) for v in log["solve_ms"].to_numpy()[1:]],
         "fallback_steps": int(log["fallback"].sum()),
     }
 
 
+class CpuTimed:
+    """A controller that counts the process CPU time spent in its steps (``cpu_s``)."""
+
+    def __init__(self, inner: MPC) -> None:
+        self.inner, self.cpu_s = inner, 0.0
+
+    def reset(self, *args: Any, **kw: Any) -> Any:
+        return self.inner.reset(*args, **kw)
+
+    def step(self, obs: Any) -> Any:
+        c0 = time.process_time()
+        out = self.inner.step(obs)
+        self.cpu_s += time.process_time() - c0
+        return out
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
 def closed_loop_pool(
-    vehicle: str, model_path: str, scenarios: int, steps: int, N: int, jobs_list: list[int]
+    vehicle: str,
+    model_path: str,
+    scenarios: int,
+    steps: int,
+    N: int,
+    jobs_list: list[int],
+    backend: str,
 ) -> list[dict[str, Any]]:
     """Section 4 (module docstring): rows for each worker count in ``jobs_list``."""
     ctx = multiprocessing.get_context("spawn")  # JAX is not fork-safe
@@ -222,14 +280,15 @@ def closed_loop_pool(
     rows = []
     try:
         t0 = time.perf_counter()  # start and compile every worker: a short loop each
-        warm = [p.submit(closed_loop_task, vehicle, model_path, 10_000 + i, 3, N)
+        warm = [p.submit(closed_loop_task, vehicle, model_path, 10_000 + i, 3, N, backend)
                 for i, p in enumerate(pools)]  # fmt: skip
         for f in warm:
             f.result()
         warm_s = time.perf_counter() - t0
         for jobs in jobs_list:
             t0 = time.perf_counter()
-            futures = [pools[i % jobs].submit(closed_loop_task, vehicle, model_path, i, steps, N)
+            futures = [pools[i % jobs].submit(closed_loop_task, vehicle, model_path, i, steps, N,
+                                              backend)
                        for i in range(scenarios)]  # fmt: skip
             out = [f.result() for f in futures]
             wall = time.perf_counter() - t0
@@ -237,9 +296,12 @@ def closed_loop_pool(
             solve = np.concatenate([r["solve_ms"] for r in out]) if n else np.zeros(0)
             rows.append(
                 {"vehicle": vehicle, "N": N, "mode": f"closed loops, {jobs}-process pool",
-                 "jobs": jobs, "scenarios": scenarios, "steps_per_scenario": steps,
-                 "mpc_steps": n, "wall_s": wall, "worker_cpu_s": sum(r["cpu_s"] for r in out),
+                 "backend": backend, "jobs": jobs, "scenarios": scenarios,
+                 "steps_per_scenario": steps, "mpc_steps": n, "wall_s": wall,
+                 "worker_cpu_s": sum(r["cpu_s"] for r in out),
+                 "controller_cpu_s": sum(r["controller_cpu_s"] for r in out),
                  "mpc_steps_per_s_wall": n / wall,
+                 "mpc_steps_per_worker_cpu_s": n / max(sum(r["cpu_s"] for r in out), 1e-9),
                  "solve_ms_p50": float(np.median(solve)) if solve.size else float("nan"),
                  "fallback_steps": sum(r["fallback_steps"] for r in out),
                  "workers_start_and_compile_s": warm_s}
@@ -266,6 +328,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--smoke", action="store_true", help="tiny size, for the test suite")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="JSON output file")
     parser.add_argument("--vehicles", nargs="+", default=list(VEHICLES), choices=VEHICLES)
+    parser.add_argument(
+        "--backends",
+        nargs="+",
+        default=["numba", "jax"],
+        choices=["numba", "jax"],
+        help="MPC solver backends of the closed loops (section 4), side by side",
+    )
     args = parser.parse_args(argv)
     N = 5 if args.smoke else 60
     batch_sizes = [2] if args.smoke else [8, 64, 256]
@@ -292,15 +361,21 @@ def main(argv: list[str] | None = None) -> dict:
     scen, steps = (2, 5) if args.smoke else (8, 200)
     for vehicle in args.vehicles:
         _, info = learned_model(vehicle, minutes, epochs)
-        console.print(f"{vehicle}: {scen} closed loops of {steps} steps, process pools")
-        loops += closed_loop_pool(vehicle, info["path"], scen, steps, N, [1, 2])
+        for backend in args.backends:
+            console.print(
+                f"{vehicle}: {scen} closed loops of {steps} steps, {backend}, process pools"
+            )
+            loops += closed_loop_pool(vehicle, info["path"], scen, steps, N, [1, 2], backend)
     console.print(
         _table(
             "Closed loops (plant, GNSS, EKF, MPC) in a process pool, N, 3 iterations",
-            "vehicle N workers scenarios mpc_steps wall_s steps/s_wall worker_cpu_s solve_p50_ms",
-            [(r["vehicle"], str(r["N"]), str(r["jobs"]), str(r["scenarios"]),
+            "vehicle N backend workers scenarios mpc_steps wall_s steps/s_wall steps/s_cpu "
+            "worker_cpu_s controller_share solve_p50_ms",
+            [(r["vehicle"], str(r["N"]), r["backend"], str(r["jobs"]), str(r["scenarios"]),
               str(r["mpc_steps"]), f"{r['wall_s']:.1f}", f"{r['mpc_steps_per_s_wall']:.0f}",
-              f"{r['worker_cpu_s']:.1f}", f"{r['solve_ms_p50']:.1f}")
+              f"{r['mpc_steps_per_worker_cpu_s']:.0f}", f"{r['worker_cpu_s']:.1f}",
+              f"{r['controller_cpu_s'] / max(r['worker_cpu_s'], 1e-9):.0%}",
+              f"{r['solve_ms_p50']:.2f}")
              for r in loops],
         )
     )  # fmt: skip

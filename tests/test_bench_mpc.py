@@ -102,11 +102,18 @@ def test_bench_batched_smoke(tmp_path, model_cache):
     doc = _run("bench_batched.py", tmp_path / "batched.json", model_cache)
     modes = [r["mode"] for r in doc["rows"]]
     assert modes[0].startswith("one at a time") and "jit(vmap(solve_pure))" in modes
+    assert "one at a time (ilqr_numba.solve)" in modes
     for r in doc["rows"]:
         assert r["solves"] >= 1 and r["solves_per_s_cpu"] > 0
-        assert r["max_rel_cost_diff_vs_single"] < 1e-6  # vmap solves the same problems
+        assert r["max_rel_cost_diff_vs_single"] < 1e-6  # vmap and numba: the same problems
     loops = doc["closed_loops"]
-    assert [r["jobs"] for r in loops] == [1, 2]
+    assert [(r["backend"], r["jobs"]) for r in loops] == [
+        ("numba", 1),
+        ("numba", 2),
+        ("jax", 1),
+        ("jax", 2),
+    ]
     for r in loops:  # every scenario ran its periods on the plant, none fell back
+        assert 0 < r["controller_cpu_s"] <= r["worker_cpu_s"]
         assert r["mpc_steps"] >= r["scenarios"] * (r["steps_per_scenario"] - 1)
         assert r["mpc_steps_per_s_wall"] > 0 and r["fallback_steps"] == 0
