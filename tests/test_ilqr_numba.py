@@ -1,8 +1,9 @@
 """The compiled (Numba) warm iLQR solve against its oracle, the JAX solve (src/nnilqr/ilqr.py).
 
-Problems: both kinematics families the kernel knows (bicycle, unicycle), both formulations,
-with and without the control-rate penalty, the lever random per problem, on small random MLPs
-(``dynamics.init_weights`` with a random normalizer: whitening, linear skip, delta mask).
+Problems: the kinematics families the kernel knows (bicycle, unicycle, single track), both
+formulations, with and without the control-rate penalty, the lever random per problem, on small
+random MLPs (``dynamics.init_weights`` with a random normalizer: whitening, linear skip, delta
+mask; three outputs for the single track).
 Each random problem is a short closed loop on the model itself: solve, step the error state
 to the plan's next state (plus noise), shift the plan, warm-start the next solve with its
 ``mu``, so the solves are the MPC's warm problems. On every solve: the same status and
@@ -35,7 +36,12 @@ from nnilqr import dynamics, ilqr, ilqr_numba, vehicles
 from nnilqr.mpc import MPC, MPCConfig, Observation
 from nnilqr.reference import Reference
 from nnilqr.vehicles.base import VehicleSpec
-from nnilqr.vehicles.tracking import TrackingWeights, bicycle_problem, unicycle_problem
+from nnilqr.vehicles.tracking import (
+    TrackingWeights,
+    bicycle_problem,
+    single_track_problem,
+    unicycle_problem,
+)
 
 if not jax.config.jax_compilation_cache_dir:
     jax.config.update(
@@ -50,15 +56,22 @@ N = 20  # horizon
 K = 24  # reference window rows
 HIDDEN = (16, 16)
 SETTINGS = ilqr.Settings(max_iterations=4)
-DT = {"bicycle": 1.0 / 30.0, "unicycle": 0.05}
+FAMILIES = ("bicycle", "unicycle", "single-track")
+DT = {"bicycle": 1.0 / 30.0, "unicycle": 0.05, "single-track": 0.04}
 BOUNDS = {
     "bicycle": ((0.0, 0.0, -math.radians(60.0)), (1.0, 1.0, math.radians(60.0))),
     "unicycle": ((-4.5, -math.pi), (4.5, math.pi)),
+    "single-track": ((0.0, 0.0, -0.3), (1.0, 1.0, 0.3)),
 }
-CONTROLS = {"bicycle": ("throttle", "brake", "steer_rate_cmd"), "unicycle": ("v_cmd", "w_cmd")}
+CONTROLS = {
+    "bicycle": ("throttle", "brake", "steer_rate_cmd"),
+    "unicycle": ("v_cmd", "w_cmd"),
+    "single-track": ("throttle", "brake", "steer"),
+}
+STATES = {"bicycle": ("v", "phi_dot"), "unicycle": ("v", "w"), "single-track": ("v", "vy", "w")}
 VARIANTS = [
     (family, formulation, smooth)
-    for family in ("bicycle", "unicycle")
+    for family in FAMILIES
     for formulation in ("paper", "frenet")
     for smooth in (False, True)
 ]
@@ -85,26 +98,38 @@ def make_problem(family: str, formulation: str, smooth: bool, activation: str = 
         step = dynamics.MLPStep(activation)
         if family == "bicycle":
             p = bicycle_problem(step, wheelbase=2.5, max_steer=0.61, **common)
+        elif family == "single-track":
+            p = single_track_problem(step, **common)
         else:
             p = unicycle_problem(step, **common)
         _PROBLEMS[key] = p
     return _PROBLEMS[key]
 
 
-def random_mlp(rng: np.random.Generator, m: int) -> tuple:
-    """``(weights, normalizer)`` of a random small MLP of ``(v, second) x u -> (v, second)``."""
-    nin = 2 + m
+def model_dim(problem) -> int:
+    """``n_m``, the size of the problem's learned model state (its MLP's outputs)."""
+    return problem._kinematics.model_dim
+
+
+def problem_mlp(rng: np.random.Generator, problem) -> tuple:
+    """:func:`random_mlp` of the problem's shapes (commands, learned model states)."""
+    return random_mlp(rng, problem.m, model_dim(problem))
+
+
+def random_mlp(rng: np.random.Generator, m: int, nm: int = 2) -> tuple:
+    """``(weights, normalizer)`` of a random small MLP of ``xm [nm] x u [m] -> xm [nm]``."""
+    nin = nm + m
     weights = dynamics.init_weights(
-        jax.random.PRNGKey(int(rng.integers(1 << 30))), (nin, *HIDDEN, 2)
+        jax.random.PRNGKey(int(rng.integers(1 << 30))), (nin, *HIDDEN, nm)
     )
     weights = tuple((W, b + 0.1 * rng.normal(size=b.shape)) for W, b in weights)
     normalizer = dynamics.Normalizer(
         in_mean=jnp.asarray(rng.normal(size=nin) * 0.3),
         in_std=jnp.asarray(rng.uniform(0.3, 2.0, nin)),
-        out_mean=jnp.asarray(rng.normal(size=2) * 0.02),
-        out_std=jnp.asarray(rng.uniform(0.02, 0.2, 2)),
-        delta_mask=jnp.asarray(rng.integers(0, 2, 2).astype(float)),
-        linear=jnp.asarray(rng.normal(size=(nin, 2)) * 0.2),
+        out_mean=jnp.asarray(rng.normal(size=nm) * 0.02),
+        out_std=jnp.asarray(rng.uniform(0.02, 0.2, nm)),
+        delta_mask=jnp.asarray(rng.integers(0, 2, nm).astype(float)),
+        linear=jnp.asarray(rng.normal(size=(nin, nm)) * 0.2),
     )
     return weights, normalizer
 
@@ -125,6 +150,8 @@ def random_state(rng: np.random.Generator, problem, window: np.ndarray) -> np.nd
     x0[7] = rng.normal() * 0.3
     if "phi" in problem.state_names:
         x0[problem.index("phi")] = rng.uniform(-0.5, 0.5)
+    if "vy" in problem.state_names:  # single track: (v, vy, w)
+        x0[problem.index("w")] = rng.normal() * 0.3
     if problem.formulation == "frenet":
         x0[problem.index("s")] = window[0, 0] + (rng.uniform(0, 0.5) if rng.random() < 0.5 else 0)
     if problem.weights.smooth:
@@ -169,7 +196,7 @@ def test_matches_jax_on_warm_closed_loop_problems(family, formulation, smooth) -
     rng = np.random.default_rng(VARIANTS.index((family, formulation, smooth)))
     statuses = set()
     for case in range(6):
-        model = random_mlp(rng, problem.m)
+        model = problem_mlp(rng, problem)
         window = random_window(rng)
         lever = float(rng.choice([0.0, rng.uniform(-1.0, 1.5)]))
         params = problem.make_params(window, model, lever=lever)
@@ -206,7 +233,7 @@ def test_matches_jax_clamp_mode_and_other_activations(bounds) -> None:
         problem = make_problem(family, formulation, smooth, activation)
         for case in range(4):
             window = random_window(rng)
-            params = problem.make_params(window, random_mlp(rng, problem.m), lever=0.4)
+            params = problem.make_params(window, problem_mlp(rng, problem), lever=0.4)
             x0 = random_state(rng, problem, window)
             U0 = rng.uniform(problem.lower, problem.upper, size=(N, problem.m))
             a = jax_solve(problem, x0, U0, params, 0.0, s)
@@ -220,7 +247,7 @@ def test_hot_start_converges() -> None:
     problem = make_problem("bicycle", "frenet", False)
     rng = np.random.default_rng(3)
     window = random_window(rng)
-    params = problem.make_params(window, random_mlp(rng, problem.m), lever=0.2)
+    params = problem.make_params(window, problem_mlp(rng, problem), lever=0.2)
     x0 = random_state(rng, problem, window)
     s = ilqr.Settings(max_iterations=60)
     U0 = np.tile((problem.lower + problem.upper) / 2, (N, 1))
@@ -238,7 +265,7 @@ def test_error_state_matches_problem_error_state() -> None:
         solver = ilqr_numba.Solver(problem, SETTINGS)
         for _ in range(5):
             pose = rng.normal(size=3) * np.array([2.0, 2.0, 3.0])
-            xm = np.array([rng.uniform(0, 4), rng.normal() * 0.3])
+            xm = np.array([rng.uniform(0, 4), *rng.normal(size=model_dim(problem) - 1) * 0.3])
             point = np.array([rng.uniform(0, 50), *rng.normal(size=3), rng.normal() * 0.1, 2.0])
             steer = float(rng.uniform(-0.5, 0.5))
             u_prev = rng.uniform(problem.lower, problem.upper)
@@ -270,7 +297,7 @@ def test_contract_on_bad_inputs(variant, seed, x_bad, u_bad, mu0) -> None:
     problem = make_problem(*variant)
     rng = np.random.default_rng(seed)
     window = random_window(rng)
-    params = problem.make_params(window, random_mlp(rng, problem.m), lever=0.3)
+    params = problem.make_params(window, problem_mlp(rng, problem), lever=0.3)
     x0 = random_state(rng, problem, window)
     for i, v in x_bad:
         x0[i % problem.n] = v
@@ -298,7 +325,7 @@ def test_invalid_bounds_and_shapes() -> None:
     problem = make_problem("unicycle", "frenet", False)
     rng = np.random.default_rng(5)
     window = random_window(rng)
-    params = problem.make_params(window, random_mlp(rng, problem.m))
+    params = problem.make_params(window, problem_mlp(rng, problem))
     x0 = random_state(rng, problem, window)
     U0 = np.full((N, problem.m), np.nan)
     lo, hi = np.array([1.0, -1.0]), np.array([0.0, 1.0])  # lower > upper on command 0
@@ -319,10 +346,13 @@ def test_invalid_bounds_and_shapes() -> None:
 
 def test_unknown_kinematics_or_model_raise_naming_them() -> None:
     problem = make_problem("bicycle", "paper", False)
-    kin = dataclasses.replace(problem._kinematics, family="single_track")
+    kin = dataclasses.replace(problem._kinematics, family="tricycle")
     other = dataclasses.replace(problem, _kinematics=kin)
-    with pytest.raises(ValueError, match="single_track"):
+    with pytest.raises(ValueError, match="tricycle"):
         ilqr_numba.check_problem(other)
+    three = dataclasses.replace(problem._kinematics, family="single-track", model_dim=2)
+    with pytest.raises(ValueError, match="model state of size 2"):
+        ilqr_numba.check_problem(dataclasses.replace(problem, _kinematics=three))
     lag = unicycle_problem(
         lambda xm, u, p: xm + 0.25 * (u - xm), vehicle="lag", control_names=CONTROLS["unicycle"],
         bounds=BOUNDS["unicycle"], weights=TrackingWeights(control=(0.01, 0.01)), dt=0.05,
@@ -339,21 +369,23 @@ def test_unknown_kinematics_or_model_raise_naming_them() -> None:
 
 def _spec(family: str) -> VehicleSpec:
     lo, hi = BOUNDS[family]
-    states = ("v", "phi_dot") if family == "bicycle" else ("v", "w")
+    states = STATES[family]
     return VehicleSpec(
-        name=f"test-{family}", dt=DT[family], state_names=states, state_units=("", ""),
+        name=f"test-{family}", dt=DT[family], state_names=states,
+        state_units=("",) * len(states),
         control_names=CONTROLS[family], control_units=("",) * len(lo), lower=lo, upper=hi,
         safe_command=tuple(0.0 for _ in lo), stop_rates=tuple(1.0 for _ in lo),
     )  # fmt: skip
 
 
-@pytest.mark.parametrize("family", ["bicycle", "unicycle"])
+@pytest.mark.parametrize("family", FAMILIES)
 def test_mpc_backends_give_the_same_commands(family) -> None:
     """A short closed loop (kinematic plant driven by the MLP itself) with the JAX MPC; the
     Numba MPC, fed the same observations, commands the same within 1e-6."""
     rng = np.random.default_rng(21)
     m = len(CONTROLS[family])
-    model = random_mlp(rng, m)
+    nm = len(STATES[family])
+    model = random_mlp(rng, m, nm)
     config = MPCConfig(horizon=N, iterations=3, window_points=K)
     weights = TrackingWeights(control=(0.01,) * m)
     common = dict(
@@ -362,6 +394,8 @@ def test_mpc_backends_give_the_same_commands(family) -> None:
     )  # fmt: skip
     if family == "bicycle":
         problem = bicycle_problem(dynamics.MLPStep(), wheelbase=2.5, max_steer=0.61, **common)
+    elif family == "single-track":
+        problem = single_track_problem(dynamics.MLPStep(), **common)
     else:
         problem = unicycle_problem(dynamics.MLPStep(), **common)
     x = np.linspace(0, 80, 80)
@@ -372,22 +406,33 @@ def test_mpc_backends_give_the_same_commands(family) -> None:
     ]
     assert [c.backend for c in mpcs] == ["jax", "numba"]
     dt = DT[family]
-    px, py, th, v, second, phi = 0.0, 0.5, 0.05, 1.5, 0.0, 0.0
+    px, py, th, phi = 0.0, 0.5, 0.05, 0.0
+    xm = np.array([1.5] + [0.0] * (nm - 1))  # (v, phi_dot), (v, w) or (v, vy, w)
     for k in range(12):
         obs = Observation(
-            t=k * dt, pose=np.array([px, py, th]), model_state=np.array([v, second]),
+            t=k * dt, pose=np.array([px, py, th]), model_state=xm.copy(),
             steer=phi if family == "bicycle" else None, lever=0.3,
         )  # fmt: skip
         (ua, ra), (ub, rb) = (c.step(obs) for c in mpcs)
         assert rb.status == ra.status and rb.iterations == ra.iterations
         np.testing.assert_allclose(ub, ua, rtol=0, atol=1e-6)
         assert abs(rb.cost - ra.cost) <= 1e-8 * abs(ra.cost)
-        xm = np.asarray(dynamics.mlp_apply(*model, np.array([v, second]), ua))
-        yaw = v * math.tan(phi) / 2.5 if family == "bicycle" else second
-        px, py, th = px + v * math.cos(th) * dt, py + v * math.sin(th) * dt, th + yaw * dt
-        if family == "bicycle":
-            phi = float(np.clip(phi + second * dt, -0.61, 0.61))
-        v, second = float(xm[0]), float(xm[1])
+        px, py, th, phi = _drive(family, px, py, th, phi, xm, dt, 2.5, 0.61)
+        xm = np.asarray(dynamics.mlp_apply(*model, xm, ua))
+
+
+def _drive(family, px, py, th, phi, xm, dt, L, max_steer):
+    """One explicit-Euler step of the pose (and the bicycle's steering angle) from the model
+    state ``xm``: ``(px, py, th, phi)`` next."""
+    v = float(xm[0])
+    vy = float(xm[1]) if family == "single-track" else 0.0
+    if family == "bicycle":
+        yaw = v * math.tan(phi) / L
+        phi = float(np.clip(phi + float(xm[1]) * dt, -max_steer, max_steer))
+    else:
+        yaw = float(xm[-1])
+    c, s = math.cos(th), math.sin(th)
+    return px + (v * c - vy * s) * dt, py + (v * s + vy * c) * dt, th + yaw * dt, phi
 
 
 # ----------------------------------------------------------------------------- recorded problems
@@ -402,32 +447,41 @@ def test_mpc_backends_give_the_same_commands(family) -> None:
 # GNSS noise and the EKF (sim.run).
 
 RC_CAR = str(vehicles.EXAMPLES_DIR / "rc_car.toml")
+IAC = str(vehicles.EXAMPLES_DIR / "iac.toml")
 
 
 def lag_model(vdef, rng: np.random.Generator) -> dynamics.MLPModel:
     """An MLP of the vehicle's shapes whose linear skip term is a first-order lag of the
-    model states toward the commands (bicycle: speed from throttle - brake), plus small
-    random hidden layers."""
+    model states toward the commands (bicycle: speed from throttle - brake; single track:
+    speed from throttle - brake, yaw rate from the steering angle), plus small random hidden
+    layers."""
     spec = vdef.spec
     m = len(spec.control_names)
-    nin = 2 + m
-    lin = np.zeros((nin, 2))
-    if m == 2:  # (v, w) <- (v_cmd, w_cmd)
+    nm = len(spec.state_names)
+    nin = nm + m
+    lin = np.zeros((nin, nm))
+    in_std = np.ones(nin)
+    dt = spec.dt
+    if nm == 3:  # (v, vy, w) <- (throttle, brake pressure kPa, steering angle)
+        in_std[4] = 1000.0  # the brake pressure, whitened
+        lin[0, 0], lin[3, 0], lin[4, 0] = -0.02 * dt, 7.7 * dt, -2.2 * dt
+        lin[1, 1], lin[5, 1] = -0.3, -0.1
+        lin[2, 2], lin[5, 2] = -0.3, 0.3 * 0.4 * vdef.top_speed / 3.0
+    elif m == 2:  # (v, w) <- (v_cmd, w_cmd)
         lin[0, 0], lin[2, 0], lin[1, 1], lin[3, 1] = -0.3, 0.3, -0.3, 0.3
     else:  # (v, steer rate) <- (throttle, brake, steer-rate command)
-        dt = spec.dt
         lin[0, 0], lin[2, 0], lin[3, 0] = -0.2 * dt, 4.0 * dt, -6.0 * dt
         lin[1, 1], lin[4, 1] = -0.3, 0.3
     weights = dynamics.init_weights(
-        jax.random.PRNGKey(int(rng.integers(1 << 30))), (nin, 64, 64, 2)
+        jax.random.PRNGKey(int(rng.integers(1 << 30))), (nin, 64, 64, nm)
     )
     weights = tuple(
         (W * (0.02 if i == 2 else 1.0), b + 0.05 * rng.normal(size=b.shape))
         for i, (W, b) in enumerate(weights)
     )
     normalizer = dynamics.Normalizer(
-        in_mean=jnp.zeros(nin), in_std=jnp.ones(nin), out_mean=jnp.zeros(2),
-        out_std=jnp.ones(2), delta_mask=jnp.ones(2), linear=jnp.asarray(lin),
+        in_mean=jnp.zeros(nin), in_std=jnp.asarray(in_std), out_mean=jnp.zeros(nm),
+        out_std=jnp.ones(nm), delta_mask=jnp.ones(nm), linear=jnp.asarray(lin),
     )  # fmt: skip
     return dynamics.MLPModel(
         weights=weights, normalizer=normalizer, state_names=spec.state_names,
@@ -491,9 +545,11 @@ def _curve(top_speed: float, length: float) -> Reference:
 
 @pytest.mark.parametrize(
     ("vehicle", "formulation"),
-    [("warthog", "frenet"), ("gem", "paper"), (RC_CAR, "frenet")],
-    ids=["warthog-unicycle-frenet", "gem-bicycle-paper", "rc_car-bicycle-frenet"],
-)
+    [("warthog", "frenet"), ("gem", "paper"), (RC_CAR, "frenet"), (IAC, "frenet"),
+     (IAC, "paper")],
+    ids=["warthog-unicycle-frenet", "gem-bicycle-paper", "rc_car-bicycle-frenet",
+         "iac-single-track-frenet", "iac-single-track-paper"],
+)  # fmt: skip
 def test_matches_jax_on_recorded_vehicle_problems(vehicle, formulation) -> None:
     """Closed loops on the vehicles' own problems (the model drives itself); every warm
     solve of the Numba MPC equals the JAX oracle's."""
@@ -506,8 +562,10 @@ def test_matches_jax_on_recorded_vehicle_problems(vehicle, formulation) -> None:
     bicycle = "phi" in mpc.problem.state_names
     L = float(mpc.problem._kinematics.wheelbase) if bicycle else 1.0
     ms = float(mpc.problem._kinematics.max_steer) if bicycle else 1.0
+    family = mpc.problem._kinematics.family
     px, py, th, phi = 0.0, 0.3, 0.1, 0.0
-    xm = np.array([0.4 * vdef.top_speed, 0.0])
+    xm = np.zeros(len(spec.state_names))
+    xm[0] = 0.4 * vdef.top_speed
     params = mpc.model_params
     for k in range(40):
         obs = Observation(
@@ -515,15 +573,7 @@ def test_matches_jax_on_recorded_vehicle_problems(vehicle, formulation) -> None:
             model_state=xm.copy(), steer=phi if bicycle else None, lever=0.25,
         )  # fmt: skip
         u, _ = mpc.step(obs)
-        v = float(xm[0])
-        yaw = v * math.tan(phi) / L if bicycle else float(xm[1])
-        px, py, th = (
-            px + v * math.cos(th) * spec.dt,
-            py + v * math.sin(th) * spec.dt,
-            th + yaw * spec.dt,
-        )
-        if bicycle:
-            phi = float(np.clip(phi + xm[1] * spec.dt, -ms, ms))
+        px, py, th, phi = _drive(family, px, py, th, phi, xm, spec.dt, L, ms)
         xm = np.asarray(dynamics.mlp_apply(*params, xm, u))
     assert check_recorded(mpc, calls, rng) >= 30
 
@@ -535,34 +585,53 @@ def test_matches_jax_on_recorded_vehicle_problems(vehicle, formulation) -> None:
 )
 def test_matches_jax_on_1000_recorded_closed_loop_problems(tmp_path_factory) -> None:
     """>= 1,000 warm problems from closed loops of trained models on the vehicles' plants
-    (sim.run: GNSS noise, EKF, its lever estimate), every family and formulation."""
+    (sim.run: GNSS noise, EKF, its lever estimate), the bicycle and unicycle families, both
+    formulations."""
+    cache = Path(os.environ.get("NNILQR_TEST_MODELS", tmp_path_factory.mktemp("models")))
+    rng = np.random.default_rng(41)
+    total = sum(_recorded_closed_loops(v, cache, 175, rng) for v in ("warthog", "gem", RC_CAR))
+    assert total >= 1000
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    os.environ.get("NNILQR_SLOW_TESTS") != "1",
+    reason="minutes of training and closed loops; run with NNILQR_SLOW_TESTS=1 -m slow",
+)
+def test_matches_jax_on_1000_recorded_single_track_problems(tmp_path_factory) -> None:
+    """>= 1,000 warm problems of the single-track family (the IAC car, both formulations)
+    from closed loops of a trained model on its plant (sim.run)."""
+    cache = Path(os.environ.get("NNILQR_TEST_MODELS", tmp_path_factory.mktemp("models")))
+    assert _recorded_closed_loops(IAC, cache, 505, np.random.default_rng(43)) >= 1000
+
+
+def _recorded_closed_loops(vehicle, cache: Path, steps: int, rng: np.random.Generator) -> int:
+    """Closed loops (``steps`` periods each formulation) of a tiny model trained on the
+    vehicle's simulated joystick driving (cached in ``cache``) on its plant; every recorded
+    warm solve checked against the JAX oracle. Returns the number compared."""
     from nnilqr import experiments, sim, tracks
 
-    cache = Path(os.environ.get("NNILQR_TEST_MODELS", tmp_path_factory.mktemp("models")))
+    vdef = vehicles.get(vehicle)
+    path = cache / f"{vdef.name}_tiny.npz"
+    if path.exists():
+        model = dynamics.load(path)
+    else:
+        model, _, _ = experiments.train_on_simulated_driving(vehicle, 0.3, 0, 3, progress=False)
+        dynamics.save(model, path)
+    track = {"warthog": "warthog-combination", "gem": "gem-snake"}.get(vehicle)
+    ref = (tracks.load_reference(track, vehicle=vehicle, seed=0) if track
+           else _curve(vdef.top_speed, 60.0 * vdef.top_speed))  # fmt: skip
     total = 0
-    rng = np.random.default_rng(41)
-    for vehicle in ("warthog", "gem", RC_CAR):
-        vdef = vehicles.get(vehicle)
-        path = cache / f"{vdef.name}_tiny.npz"
-        if path.exists():
-            model = dynamics.load(path)
-        else:
-            model, _, _ = experiments.train_on_simulated_driving(vehicle, 0.3, 0, 3, progress=False)
-            dynamics.save(model, path)
-        track = {"warthog": "warthog-combination", "gem": "gem-snake"}.get(vehicle)
-        ref = (tracks.load_reference(track, vehicle=vehicle, seed=0) if track
-               else _curve(vdef.top_speed, 60.0 * vdef.top_speed))  # fmt: skip
-        for formulation in ("frenet", "paper"):
-            mpc, calls = recording_mpc(vdef, model, ref, formulation, horizon=60)
-            steps = 175
-            table = ref.table(max(ref.length / 4000, 0.05))
-            factor = steps * vdef.spec.dt * max(float(np.mean(table.speed)), 0.5) / ref.length
-            sim.run(
-                vdef.plant()[0], mpc, ref, vdef.spec.state_names, seed=0,
-                config=sim.SimConfig(time_limit_factor=factor, time_limit_extra=0.0),
-            )  # fmt: skip
-            total += check_recorded(mpc, calls, rng)
-    assert total >= 1000
+    for formulation in ("frenet", "paper"):
+        mpc, calls = recording_mpc(vdef, model, ref, formulation, horizon=60)
+        table = ref.table(max(ref.length / 4000, 0.05))
+        factor = steps * vdef.spec.dt * max(float(np.mean(table.speed)), 0.5) / ref.length
+        sim.run(
+            vdef.plant()[0], mpc, ref, vdef.spec.state_names, seed=0,
+            config=sim.SimConfig(time_limit_factor=factor, time_limit_extra=0.0),
+        )  # fmt: skip
+        total += check_recorded(mpc, calls, rng)
+    return total
 
 
 def test_packed_model_follows_parameters_changed_in_place() -> None:
@@ -570,7 +639,7 @@ def test_packed_model_follows_parameters_changed_in_place() -> None:
     in place, as an online adaptation might) are packed again, never served stale."""
     problem = make_problem("unicycle", "frenet", False)
     rng = np.random.default_rng(13)
-    weights, nrm = random_mlp(rng, problem.m)
+    weights, nrm = problem_mlp(rng, problem)
     weights = tuple((np.array(W), np.array(b)) for W, b in weights)  # mutable leaves
     nrm = dynamics.Normalizer(*(np.array(getattr(nrm, f)) for f in nrm.__dataclass_fields__))
     model = (weights, nrm)
@@ -589,30 +658,79 @@ def test_packed_model_follows_parameters_changed_in_place() -> None:
     assert again.cost != first.cost
 
 
+@pytest.mark.parametrize("nm", [2, 3])
 @pytest.mark.parametrize("hidden", [(8,), (16, 16), (7, 5, 9)])
 @pytest.mark.parametrize("activation", ["relu", "tanh", "softplus"])
-def test_kernel_mlp_value_and_jacobian_match_jax(hidden, activation) -> None:
-    """The kernel's MLP (one, two, three hidden layers; odd widths) against
-    ``dynamics.mlp_apply`` and its JAX Jacobian, at random points."""
-    rng = np.random.default_rng(len(hidden) * 7 + len(activation))
+def test_kernel_mlp_value_and_jacobian_match_jax(hidden, activation, nm) -> None:
+    """The kernel's MLP (one, two, three hidden layers; odd widths; two or three outputs)
+    against ``dynamics.mlp_apply`` and its JAX Jacobian, at random points."""
+    rng = np.random.default_rng(len(hidden) * 7 + len(activation) + 100 * (nm - 2))
     m = 3
-    nin = 2 + m
-    weights = dynamics.init_weights(jax.random.PRNGKey(3), (nin, *hidden, 2))
+    nin = nm + m
+    weights = dynamics.init_weights(jax.random.PRNGKey(3), (nin, *hidden, nm))
     weights = tuple((W, b + 0.1 * rng.normal(size=b.shape)) for W, b in weights)
-    _, nrm = random_mlp(rng, m)
-    mlp = ilqr_numba.pack_model((weights, nrm), m)
+    _, nrm = random_mlp(rng, m, nm)
+    mlp = ilqr_numba.pack_model((weights, nrm), m, nm)
     code = ilqr_numba._ACTIVATION_CODE[activation]
     h = max(hidden)
-    z, ha, hb, gb = np.empty(nin), np.empty(h), np.empty(h), np.empty((4, h))
-    Dt, y, Jm = np.empty(sum(hidden)), np.empty(2), np.empty((2, nin))
+    z, ha, hb, gb = np.empty(nin), np.empty(h), np.empty(h), np.empty((2 * nm, h))
+    Dt, y, Jm = np.empty(sum(hidden)), np.empty(nm), np.empty((nm, nin))
 
     def f(xu):
-        return dynamics.mlp_apply(weights, nrm, xu[:2], xu[2:], activation=activation)
+        return dynamics.mlp_apply(weights, nrm, xu[:nm], xu[nm:], activation=activation)
 
     jac = jax.jit(jax.jacfwd(f))
     for _ in range(5):
         xu = rng.normal(size=nin)
-        ilqr_numba._mlp(xu[:2].copy(), xu[2:].copy(), mlp, code, z, ha, hb, Dt, y)
+        ilqr_numba._mlp(xu[:nm].copy(), xu[nm:].copy(), mlp, code, z, ha, hb, Dt, y)
         ilqr_numba._mlp_jacobian(Dt, mlp, gb, Jm)
         np.testing.assert_allclose(y, np.asarray(f(jnp.asarray(xu))), rtol=1e-12, atol=1e-13)
         np.testing.assert_allclose(Jm, np.asarray(jac(jnp.asarray(xu))), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize(("family", "formulation", "smooth"), VARIANTS)
+def test_kernel_gamma_jacobian_matches_central_differences(family, formulation, smooth) -> None:
+    """The kernel's analytic ``F = [f_x f_u]`` of ``gamma`` against central differences of
+    its own rollout step (smooth tanh MLP; random points away from the corners of ``clip``,
+    the Frenet floor and the window's knots, which a step of 1e-6 crosses with negligible
+    probability)."""
+    problem = make_problem(family, formulation, smooth, "tanh")
+    rng = np.random.default_rng(100 + VARIANTS.index((family, formulation, smooth)))
+    solver = ilqr_numba.Solver(problem, SETTINGS)
+    n, m = problem.n, problem.m
+    for case in range(5):
+        window = random_window(rng)
+        params = problem.make_params(window, problem_mlp(rng, problem), lever=rng.uniform(-1, 1))
+        mlp = solver.model(params["model"])
+        ref = tuple(np.asarray(params[k], dtype=np.float64)
+                    for k in ("ref_s", "ref_curvature", "ref_speed"))  # fmt: skip
+        pf = np.array([*solver._geometry, float(params["lever"])])
+        mw = ilqr_numba._workspace(1, n, m, mlp[0])[0]
+        Dt = np.empty(sum(int(h) for h in mlp[0][1:-1]))
+        kernel = (solver._pi, pf, ref, mlp, solver._pi[4], mw, Dt)
+        x = random_state(rng, problem, window)
+        u = rng.uniform(problem.lower, problem.upper)
+        xu = np.concatenate([x, u])
+        xn, _ = _gamma(xu, n, kernel)  # the point's MLP slopes into Dt, then its F
+        _, F = _gamma(xu, n, kernel, xn)
+        h = 1e-6
+        fd = np.empty((n, n + m))
+        for c in range(n + m):
+            e = np.zeros(n + m)
+            e[c] = h
+            fd[:, c] = (_gamma(xu + e, n, kernel)[0] - _gamma(xu - e, n, kernel)[0]) / (2 * h)
+        np.testing.assert_allclose(F, fd, rtol=1e-5, atol=1e-6, err_msg=f"{family} case {case}")
+
+
+def _gamma(xu: np.ndarray, n: int, kernel: tuple, xn: np.ndarray | None = None):
+    """The kernel's ``gamma`` at ``xu = (x [n], u [m])``: ``(x_next, None)``, or with ``xn``
+    (the point's next state, its MLP slopes left in the workspace by the step) ``(xn, F)``."""
+    m = xu.shape[0] - n
+    x, u = xu[:n].copy(), xu[n:].copy()
+    F = np.zeros((n, n + m))
+    if xn is None:
+        out = np.empty(n)
+        ilqr_numba._gamma(x, u, out, F, False, *kernel)
+        return out, None
+    ilqr_numba._gamma(x, u, xn, F, True, *kernel)
+    return xn, F

@@ -21,11 +21,13 @@ Contract (as :mod:`nnilqr.ilqr`)
   Every returned control is finite and within the bounds, whatever the status.
 - Kinematics supported, keyed on ``problem._kinematics.family``: ``"bicycle"`` (speed,
   steering-angle rate from the model, steering angle integrated and clipped to
-  ``+-max_steer``, yaw rate ``v tan(phi) / L``) and ``"unicycle"`` (speed and yaw rate from the
-  model); both formulations (``"paper"``, ``"frenet"``), the lever ``params["lever"]`` and the
-  control-rate penalty (``u_prev`` in the state). Any other family, or a model that is not an
-  :class:`~nnilqr.dynamics.MLPStep`, raises ValueError naming it (:func:`check_problem`), and
-  the MPC keeps the JAX backend.
+  ``+-max_steer``, yaw rate ``v tan(phi) / L``), ``"unicycle"`` (speed and yaw rate from the
+  model) and ``"single-track"`` (longitudinal speed, lateral speed ``vy`` and yaw rate from a
+  three-output model; ``vy`` moves the tracked point sideways with the lever term: ``b yaw``
+  reads ``vy + b yaw``); both formulations (``"paper"``, ``"frenet"``), the lever
+  ``params["lever"]`` and the control-rate penalty (``u_prev`` in the state). Any other
+  family, or a model that is not an :class:`~nnilqr.dynamics.MLPStep`, raises ValueError
+  naming it (:func:`check_problem`), and the MPC keeps the JAX backend.
 - :func:`solve` mirrors ``ilqr.solve(problem.dynamics, problem.cost, problem.terminal_cost,
   x0, U0, params, lower, upper, settings, mu0=...)`` and returns an :class:`ilqr.Solution`
   (numpy arrays). :class:`Solver` is the MPC's per-step entry: error state, params and solve
@@ -34,9 +36,10 @@ Contract (as :mod:`nnilqr.ilqr`)
 Where the time goes (``benchmarks/bench_mpc.py`` profiles each pass)
 --------------------------------------------------------------------
 - The MLP is most of the arithmetic: its hidden layers run as dot products over the rows of
-  the transposed weights (two rows per pass), the Jacobian backwards from both outputs in one
-  pass over each layer. A rollout keeps each step's activation slopes, so the derivatives of
-  the accepted trajectory need only the backward half (the forward values are its next states).
+  the transposed weights (two rows per pass), the Jacobian backwards from all (two or three)
+  outputs in one pass over each layer. A rollout keeps each step's activation slopes, so the
+  derivatives of the accepted trajectory need only the backward half (the forward values are
+  its next states).
 - ``F = [f_x f_u]`` is sparse (the kinematics rows have a few entries): the backward pass
   forms ``F'V_xx F``, ``F'V_x`` and ``f_u'F`` over each row's nonzero columns only, and the
   symmetric ``V_xx`` update over its upper triangle.
@@ -64,10 +67,13 @@ from nnilqr.vehicles.tracking import FRENET_MIN_DENOMINATOR, TrackingProblem
 
 __all__ = ["FAMILIES", "Solver", "check_problem", "pack_model", "solve"]
 
-FAMILIES = ("bicycle", "unicycle")
+FAMILIES = ("bicycle", "unicycle", "single-track")
 """Kinematics families the kernel knows (``problem._kinematics.family``)."""
 
-_BICYCLE, _UNICYCLE = 0, 1
+_BICYCLE, _UNICYCLE, _SINGLE_TRACK = 0, 1, 2
+_FAMILY_CODE = {"bicycle": _BICYCLE, "unicycle": _UNICYCLE, "single-track": _SINGLE_TRACK}
+#: the learned model's state size ``n_m`` of each family (outputs of the MLP)
+_MODEL_DIM = {"bicycle": 2, "unicycle": 2, "single-track": 3}
 _ACTIVATION_CODE = {"relu": 0, "tanh": 1, "softplus": 2}
 _RUNNING = -1
 _NONFINITE = int(ilqr.Status.NONFINITE)
@@ -201,13 +207,13 @@ def _dense(h, WT, woff, d_in, d_out, out):
 
 @_jit_dots
 def _mlp(xm, u, mlp, act, z, ha, hb, Dt, y):
-    """Next model state ``y [2] = dynamics.mlp_apply(xm [2], u [m])``; keeps each hidden unit's
-    activation slope in ``Dt [sum of hidden sizes]`` (what :func:`_mlp_jacobian` needs).
+    """Next model state ``y [n_m] = dynamics.mlp_apply(xm [n_m], u [m])``; keeps each hidden
+    unit's activation slope in ``Dt [sum of hidden sizes]`` (what :func:`_mlp_jacobian` needs).
 
     ``mlp = (sizes [L+1], W (layers [in, out] row-major, flat), bias (flat), in_mean, in_std,
-    out_mean, out_std, delta_mask, linT [2, 2+m], WT (layers [out, in] row-major, flat))``, as
-    :func:`pack_model` packs them. The first layer (few inputs) runs as row updates over ``W``,
-    the others as dot products over ``WT``.
+    out_mean, out_std, delta_mask, linT [n_m, n_m+m], WT (layers [out, in] row-major, flat))``,
+    as :func:`pack_model` packs them. The first layer (few inputs) runs as row updates over
+    ``W``, the others as dot products over ``WT``.
     """
     sizes, W, bias, in_mean, in_std, out_mean, out_std, dmask, linT, WT = mlp
     nm = xm.shape[0]
@@ -259,12 +265,15 @@ def _mlp(xm, u, mlp, act, z, ha, hb, Dt, y):
 
 @_jit_dots
 def _mlp_jacobian(Dt, mlp, gb, Jm):
-    """``Jm = d y / d (xm, u) [2, 2+m]`` of :func:`_mlp` at the point whose activation slopes
-    ``Dt`` it kept: ``dynamics._mlp_value_and_jacobian``'s product of layer Jacobians, taken
-    from the two outputs backwards together (one pass over each layer's weights). ``gb [4, h]``
-    is scratch."""
+    """``Jm = d y / d (xm, u) [n_m, n_m+m]`` of :func:`_mlp` at the point whose activation
+    slopes ``Dt`` it kept: ``dynamics._mlp_value_and_jacobian``'s product of layer Jacobians,
+    taken from the outputs (two, or three: :func:`_mlp_jacobian3`) backwards together (one pass
+    over each layer's weights). ``gb [2 n_m, h]`` is scratch."""
     sizes, W, _bias, _in_mean, in_std, _out_mean, out_std, dmask, linT, WT = mlp
     nl = sizes.shape[0] - 1
+    if sizes[nl] == 3:
+        _mlp_jacobian3(Dt, mlp, gb, Jm)
+        return
     nin = sizes[0]
     wo, do_ = 0, 0
     for layer in range(nl - 1):
@@ -300,6 +309,52 @@ def _mlp_jacobian(Dt, mlp, gb, Jm):
     Jm[1, 1] += dmask[1]
 
 
+@_jit_dots
+def _mlp_jacobian3(Dt, mlp, gb, Jm):
+    """:func:`_mlp_jacobian` of a three-output MLP (``Jm [3, 3+m]``, ``gb [6, h]``): the three
+    outputs backwards together."""
+    sizes, W, _bias, _in_mean, in_std, _out_mean, out_std, dmask, linT, WT = mlp
+    nl = sizes.shape[0] - 1
+    nin = sizes[0]
+    wo, do_ = 0, 0
+    for layer in range(nl - 1):
+        wo += sizes[layer] * sizes[layer + 1]
+        do_ += sizes[layer + 1]
+    di = sizes[nl - 1]
+    g0, g1, g2, p0, p1, p2 = gb[0], gb[1], gb[2], gb[3], gb[4], gb[5]
+    for i in range(di):  # the output layer's columns (rows of its WT)
+        g0[i] = WT[wo + i]
+        g1[i] = WT[wo + di + i]
+        g2[i] = WT[wo + 2 * di + i]
+    for layer in range(nl - 2, -1, -1):  # g <- (W_l (g * D_l)), back to the inputs
+        do_ -= di
+        for i in range(di):
+            d = Dt[do_ + i]
+            g0[i] *= d
+            g1[i] *= d
+            g2[i] *= d
+        d_prev = sizes[layer]
+        wo -= d_prev * di
+        for k in range(d_prev):
+            Wk = W[wo + k * di : wo + (k + 1) * di]
+            a0, a1, a2 = 0.0, 0.0, 0.0
+            for i in range(di):
+                a0 += Wk[i] * g0[i]
+                a1 += Wk[i] * g1[i]
+                a2 += Wk[i] * g2[i]
+            p0[k], p1[k], p2[k] = a0, a1, a2
+        g0, p0 = p0, g0
+        g1, p1 = p1, g1
+        g2, p2 = p2, g2
+        di = d_prev
+    for c in range(nin):
+        Jm[0, c] = out_std[0] * (g0[c] * (1.0 / in_std[c]) + linT[0, c] / in_std[c])
+        Jm[1, c] = out_std[1] * (g1[c] * (1.0 / in_std[c]) + linT[1, c] / in_std[c])
+        Jm[2, c] = out_std[2] * (g2[c] * (1.0 / in_std[c]) + linT[2, c] / in_std[c])
+    for j in range(3):
+        Jm[j, j] += dmask[j]
+
+
 # ----------------------------------------------------------------------------- gamma
 
 
@@ -314,28 +369,34 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
     nz = n + m
     family, frenet, smooth = pi[0], pi[1], pi[2]
     dt, L, ms, b = pf[0], pf[1], pf[2], pf[3]
-    nv = 3 if family == _BICYCLE else 2
+    nm = xm.shape[0]  # the model's states: x[6 : 6 + nm]
+    nv = 2 if family == _UNICYCLE else 3
     i_s = 6 + nv
     i_u = i_s + (1 if frenet else 0)
     d, th, ve, dd, dth = x[0], x[1], x[2], x[3], x[4]
     v = x[6]
     if jac:
         v_n, s2 = xn[6], xn[7]
+        s3 = xn[8] if nm == 3 else 0.0
         _mlp_jacobian(Dt, mlp, gb, Jm)
     else:
-        xm[0], xm[1] = x[6], x[7]
+        for j in range(nm):
+            xm[j] = x[6 + j]
         _mlp(xm, u, mlp, act, z, ha, hb, Dt, y)
         v_n, s2 = y[0], y[1]
-    # rows of G: 0 v_n, 1 second model output, 2 yaw, 3 yaw_n, 4 phi_n, 5 accel, 6..: scratch
+        s3 = y[2] if nm == 3 else 0.0
+    # rows of G: 0 v_n, 1 second model output, 2 yaw, 3 yaw_n, 4 phi_n, 5 accel, 6..11
+    # scratch, 12 side (the tracked point's lateral velocity), 13 side_n, 14 third model output
     if jac:
         for r in range(G.shape[0]):
             for c in range(nz):
                 G[r, c] = 0.0
-        for j in range(2):
-            G[j, 6] = Jm[j, 0]
-            G[j, 7] = Jm[j, 1]
+        for j in range(nm):
+            row = 14 if j == 2 else j
+            for c in range(nm):
+                G[row, 6 + c] = Jm[j, c]
             for c in range(m):
-                G[j, n + c] = Jm[j, 2 + c]
+                G[row, n + c] = Jm[j, nm + c]
     if family == _BICYCLE:
         pd, phi = x[7], x[8]
         raw = phi + pd * dt
@@ -353,7 +414,7 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
             a1, a2 = tphin / L, v_n * (1.0 + tphin * tphin) / L
             for c in range(nz):
                 G[3, c] = a1 * G[0, c] + a2 * G[4, c]
-    else:
+    elif family == _UNICYCLE:
         phi_n = 0.0
         yaw = x[7]
         yaw_n = s2
@@ -361,11 +422,34 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
             G[2, 7] = 1.0
             for c in range(nz):
                 G[3, c] = G[1, c]
+    else:  # single track: (v, vy, w) from the model
+        phi_n = 0.0
+        yaw = x[8]
+        yaw_n = s3
+        if jac:
+            G[2, 8] = 1.0
+            for c in range(nz):
+                G[3, c] = G[14, c]
+    # the tracked point's lateral velocity: b yaw, plus the body's vy (single track)
+    if family == _SINGLE_TRACK:
+        side = x[7] + b * yaw
+        side_n = s2 + b * yaw_n
+    else:
+        side = b * yaw
+        side_n = b * yaw_n
+    if jac:
+        for c in range(nz):
+            G[12, c] = b * G[2, c]
+            G[13, c] = b * G[3, c]
+        if family == _SINGLE_TRACK:
+            G[12, 7] += 1.0
+            for c in range(nz):
+                G[13, c] += G[1, c]
     accel = (v_n - v) / dt
     d_n = d + dd * dt
     th_n = _wrap(th + dth * dt)
     sn, cn = math.sin(th_n), math.cos(th_n)
-    dd_n = v_n * sn + b * yaw_n * cn
+    dd_n = v_n * sn + side_n * cn
     if jac:
         for r in range(n):
             for c in range(nz):
@@ -378,16 +462,14 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
         F[1, 1] = 1.0
         F[1, 4] = dt
         for c in range(nz):
-            F[3, c] = (
-                sn * G[0, c] + v_n * cn * F[1, c] + b * cn * G[3, c] - b * yaw_n * sn * F[1, c]
-            )
+            F[3, c] = sn * G[0, c] + v_n * cn * F[1, c] + cn * G[13, c] - side_n * sn * F[1, c]
     if not jac:
         xn[0], xn[1], xn[3] = d_n, th_n, dd_n
     if frenet:
         s = x[i_s]
         kap, vr, dk, dvr_ds = _interp(s, ref[0], ref[1], ref[2])
         st, ct = math.sin(th), math.cos(th)
-        along = v * ct - b * yaw * st
+        along = v * ct - side * st
         zz = 1.0 - kap * d
         den = _maximum(zz, _FLOOR)
         s_n = s + along / den * dt
@@ -395,7 +477,7 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
         dvr = vr_n - vr
         ve_n = ve + (v_n - v) - dvr
         dve_n = accel - dvr / dt
-        along_n = v_n * cn - b * yaw_n * sn
+        along_n = v_n * cn - side_n * sn
         den_n = _maximum(1.0 - kap_n * d_n, _FLOOR)
         sdot_n = along_n / den_n
         dth_n = yaw_n - kap_n * sdot_n
@@ -403,9 +485,9 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
             # G rows 6 along, 7 den, 8 s_n (then F), 9 along_n, 10 den_n, 11 sdot_n
             cd = _floor_slope(zz, _FLOOR)
             for c in range(nz):
-                G[6, c] = -b * st * G[2, c]
+                G[6, c] = -st * G[12, c]
             G[6, 6] += ct
-            G[6, 1] += -v * st - b * yaw * ct
+            G[6, 1] += -v * st - side * ct
             G[7, i_s] = cd * (-(dk * d))
             G[7, 0] = cd * (-kap)
             for c in range(nz):
@@ -419,9 +501,7 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
                     gdvr -= dvr_ds
                 F[2, c] = G[0, c] - gdvr
                 F[5, c] = G[5, c] - gdvr / dt
-                G[9, c] = (
-                    cn * G[0, c] - v_n * sn * F[1, c] - b * sn * G[3, c] - b * yaw_n * cn * F[1, c]
-                )
+                G[9, c] = cn * G[0, c] - v_n * sn * F[1, c] - sn * G[13, c] - side_n * cn * F[1, c]
                 G[10, c] = cdn * (-(d_n * gk + kap_n * F[0, c]))
                 G[11, c] = G[9, c] / den_n - along_n / (den_n * den_n) * G[10, c]
                 F[4, c] = G[3, c] - sdot_n * gk - kap_n * G[11, c]
@@ -444,12 +524,16 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
         xn[6], xn[7] = v_n, s2
         if family == _BICYCLE:
             xn[8] = phi_n
+        elif family == _SINGLE_TRACK:
+            xn[8] = s3
     if jac:
         for c in range(nz):
             F[6, c] = G[0, c]
             F[7, c] = G[1, c]
             if family == _BICYCLE:
                 F[8, c] = G[4, c]
+            elif family == _SINGLE_TRACK:
+                F[8, c] = G[14, c]
     if smooth:
         for j in range(m):
             if jac:
@@ -920,11 +1004,12 @@ def _workspace(N, n, m, sizes):
     for i in range(sizes.shape[0]):
         hmax = max(hmax, sizes[i])
     nin = sizes[0]
+    nm = sizes[sizes.shape[0] - 1]
     hsum = 0
     for i in range(1, sizes.shape[0] - 1):
         hsum += sizes[i]
-    mw = (np.empty(nin), np.empty(hmax), np.empty(hmax), np.empty((4, hmax)), np.empty(2),
-          np.empty((2, nin)), np.empty(2), np.zeros((12, nz)))  # fmt: skip
+    mw = (np.empty(nin), np.empty(hmax), np.empty(hmax), np.empty((2 * nm, hmax)), np.empty(nm),
+          np.empty((nm, nin)), np.empty(nm), np.zeros((15, nz)))  # fmt: skip
     Dx = np.empty((N, hsum))  # the MLP's activation slopes along X, and along a trial Xn
     Dn = np.empty((N, hsum))
     Fd = np.empty((n, nz))
@@ -1108,8 +1193,16 @@ def check_problem(problem: TrackingProblem) -> None:
             f"ilqr_numba: {problem.vehicle}: the model_step {kin.model_step!r} is not an "
             "nnilqr.dynamics.MLPStep (only the learned MLP is compiled); use the JAX backend"
         )
-    if kin.model_dim != 2:
-        raise ValueError(f"ilqr_numba: model state size {kin.model_dim} != 2")
+    if kin.model_dim != _MODEL_DIM[family]:
+        raise ValueError(
+            f"ilqr_numba: {family} kinematics with a model state of size {kin.model_dim} "
+            f"(compiled: {_MODEL_DIM[family]})"
+        )
+    if family == "single-track" and kin.lateral_index != 1:
+        raise ValueError(
+            f"ilqr_numba: single-track kinematics with the lateral velocity at "
+            f"{kin.lateral_index} (compiled: 1, the model state (v, vy, w))"
+        )
     if family == "bicycle":
         for name in ("wheelbase", "max_steer", "dt"):
             v = float(getattr(kin, name))
@@ -1138,19 +1231,24 @@ def _f64(a: Any) -> NDArray[np.float64]:
     return np.ascontiguousarray(np.asarray(a, dtype=np.float64))
 
 
-def pack_model(model_params: Any, m: int) -> tuple[NDArray, ...]:
+def pack_model(model_params: Any, m: int, nm: int = 2) -> tuple[NDArray, ...]:
     """``(weights, normalizer)`` of the MLP as the kernel's flat arrays.
 
     Args:
-        model_params: ``(weights ((W_0 [2+m, h_0], b_0), ..., (W_L [h, 2], b_L)), normalizer)``.
+        model_params: ``(weights ((W_0 [nm+m, h_0], b_0), ..., (W_L [h, nm], b_L)),
+            normalizer)``.
         m: the number of commands.
+        nm: the number of model states (outputs): 2 or 3.
     Returns:
         ``(sizes [L+1] int64, W flat (each layer [in, out] row-major), bias flat,
-        in_mean [2+m], in_std [2+m], out_mean [2], out_std [2], delta_mask [2],
-        linT [2, 2+m], WT flat (each layer [out, in] row-major))``.
+        in_mean [nm+m], in_std [nm+m], out_mean [nm], out_std [nm], delta_mask [nm],
+        linT [nm, nm+m], WT flat (each layer [out, in] row-major))``.
     Raises:
-        ValueError: the parameters are not such an MLP with at least one hidden layer.
+        ValueError: the parameters are not such an MLP with at least one hidden layer, or
+            ``nm`` is not 2 or 3.
     """
+    if nm not in (2, 3):
+        raise ValueError(f"ilqr_numba: the kernel's MLP has 2 or 3 outputs, not {nm}")
     try:
         weights, nrm = model_params
         layers = [(_f64(W), _f64(b)) for W, b in weights]
@@ -1161,12 +1259,16 @@ def pack_model(model_params: Any, m: int) -> tuple[NDArray, ...]:
     if len(layers) < 2:
         raise ValueError("ilqr_numba: the MLP needs at least one hidden layer")
     sizes = [layers[0][0].shape[0]] + [W.shape[1] for W, _ in layers]
-    nin = 2 + m
+    nin = nm + m
     for (W, b), d_in, d_out in zip(layers, sizes[:-1], sizes[1:], strict=True):
         if W.shape != (d_in, d_out) or b.shape != (d_out,):
             raise ValueError(f"ilqr_numba: MLP layer shapes {W.shape}, {b.shape} do not chain")
-    if sizes[0] != nin or sizes[-1] != 2 or lin.shape != (nin, 2):
-        raise ValueError(f"ilqr_numba: MLP maps {sizes[0]} -> {sizes[-1]}, need {nin} -> 2")
+    if sizes[0] != nin or sizes[-1] != nm or lin.shape != (nin, nm):
+        raise ValueError(f"ilqr_numba: MLP maps {sizes[0]} -> {sizes[-1]}, need {nin} -> {nm}")
+    for name, a in zip(_NORMALIZER_FIELDS[:5], (*norm, dmask), strict=True):
+        want = (nin,) if name.startswith("in_") else (nm,)
+        if a.shape != want:
+            raise ValueError(f"ilqr_numba: normalizer {name} has shape {a.shape}, need {want}")
     wt = np.concatenate([W.ravel() for W, _ in layers])
     wt_t = np.concatenate([W.T.ravel() for W, _ in layers])
     bias = np.concatenate([b for _, b in layers])
@@ -1202,10 +1304,11 @@ class Solver:
         bicycle = kin.family == "bicycle"
         frenet = problem.formulation == "frenet"
         smooth = problem.weights.smooth
-        nv = 3 if bicycle else 2
+        self._nm = _MODEL_DIM[kin.family]
+        nv = 2 if kin.family == "unicycle" else 3
         i_u = 6 + nv + (1 if frenet else 0)
         self._pi = np.array(
-            [_BICYCLE if bicycle else _UNICYCLE, int(frenet), int(smooth), i_u,
+            [_FAMILY_CODE[kin.family], int(frenet), int(smooth), i_u,
              _ACTIVATION_CODE[kin.model_step.activation]],
             dtype=np.int64,
         )  # fmt: skip
@@ -1247,7 +1350,7 @@ class Solver:
             and all(np.array_equal(leaves[i], c, equal_nan=True) for i, c in self._model_copies)
         )
         if not hit:
-            self._model = pack_model(model_params, self.problem.m)
+            self._model = pack_model(model_params, self.problem.m, self._nm)
             self._model_leaves = leaves
             self._model_copies = [
                 (i, np.array(a, copy=True)) for i, a in enumerate(leaves) if _mutable(a)
@@ -1341,25 +1444,32 @@ class Solver:
         lever: float,
     ) -> NDArray[np.float64]:
         """``problem.error_state`` in numpy: ``psi_0 [n]`` from ``pose [3]``, ``model_state
-        [2]`` and the projection ``point [6] = (s, x, y, heading, curvature, speed)``."""
+        [n_m]`` and the projection ``point [6] = (s, x, y, heading, curvature, speed)``
+        (``steer`` read by the bicycle only)."""
         p = self.problem
         px, py, pth = (float(v) for v in np.asarray(pose, dtype=np.float64))
         xm = np.asarray(model_state, dtype=np.float64)
         s, xr, yr, h, kappa, vr = (float(v) for v in np.asarray(point, dtype=np.float64))
-        bicycle = self._pi[0] == _BICYCLE
-        vs = [float(xm[0]), float(xm[1])] + ([float(steer)] if bicycle else [])
+        family = self._pi[0]
+        if xm.shape != (self._nm,):
+            raise ValueError(f"error_state: model_state has shape {xm.shape}, need ({self._nm},)")
+        vs = [float(c) for c in xm] + ([float(steer)] if family == _BICYCLE else [])
         dx, dy = px - xr, py - yr
         d = -math.sin(h) * dx + math.cos(h) * dy
         th = math.pi - (math.pi - (pth - h)) % (2.0 * math.pi)
         v = vs[0]
         b = float(lever)
-        yaw = v * math.tan(vs[2]) / self._geometry[1] if bicycle else vs[1]
+        if family == _BICYCLE:
+            yaw = v * math.tan(vs[2]) / self._geometry[1]
+        else:
+            yaw = vs[2] if family == _SINGLE_TRACK else vs[1]
+        side = vs[1] + b * yaw if family == _SINGLE_TRACK else b * yaw
         if self._pi[1]:
-            along = v * math.cos(th) - b * yaw * math.sin(th)
+            along = v * math.cos(th) - side * math.sin(th)
             dth = yaw - kappa * (along / max(1.0 - kappa * d, _FLOOR))
         else:
             dth = yaw
-        dd = v * math.sin(th) + b * yaw * math.cos(th)
+        dd = v * math.sin(th) + side * math.cos(th)
         parts = [d, th, v - vr, dd, dth, float(accel), *vs]
         if self._pi[1]:
             parts.append(s)

@@ -396,7 +396,7 @@ class _Kinematics:
     yaw_rate: Callable[[jax.Array], jax.Array]  # vs -> omega
     needs_steer: bool
     # what a compiled backend (ilqr_numba) keys on: the family and its geometry numbers
-    family: str = "custom"  # "bicycle", "unicycle", or a family only JAX knows
+    family: str = "custom"  # "bicycle", "unicycle", "single-track", or one only JAX knows
     wheelbase: float = math.nan  # bicycle: L, m
     max_steer: float = math.nan  # bicycle: steering-angle limit, rad
     # index in vs of the body's lateral velocity v_y (single-track: it moves the tracked
