@@ -495,3 +495,59 @@ def test_stale_pose_stops_the_pure_pursuit(vehicle: str) -> None:
         B.SafetyConfig(resume_after=0.2, stale_pose_after=0.5)
     with pytest.raises(ValueError, match="resume_margin"):
         B.SafetyConfig(resume_margin=2.0)
+
+
+# ---------------------------------------------------------------------------- parameter files
+def test_parameter_file_updates_the_defaults_and_keeps_the_rest(tmp_path) -> None:
+    path = tmp_path / "pure-pursuit.toml"
+    path.write_text(
+        'controller = "pure-pursuit"\nvehicle = "gem"\n\n[params]\nmin_lookahead = 5\n\n'
+        "[params.speed]\nkp = 2.5\n"
+    )
+    p = B.load_params("pure-pursuit", "gem", path)
+    d = B.default_params("pure-pursuit", "gem")
+    assert p.min_lookahead == 5.0 and isinstance(p.min_lookahead, float)
+    assert p.speed.kp == 2.5 and p.speed.ki == d.speed.ki
+    assert p.k_lookahead == d.k_lookahead and p.geometry == d.geometry
+    path.write_text("[params]\nr_w = 2.0\n")  # controller and vehicle keys are optional
+    assert B.load_params("lqr", "warthog", path).r_w == 2.0
+    ctrl = B.make_baseline("lqr", "warthog", STRAIGHT["warthog"],
+                           params=B.load_params("lqr", "warthog", path))  # fmt: skip
+    assert ctrl.params.r_w == 2.0
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("[params]\nk_lookahed = 0.4\n", r"p\.toml \[params\]: unknown key 'k_lookahed'"),
+        ('[params]\nk_lookahead = "0.4"\n', r"p\.toml \[params\] k_lookahead: must be a number"),
+        ("[params]\nk_lookahead = true\n", r"p\.toml \[params\] k_lookahead: must be a number"),
+        ("[params]\nmin_lookahead = nan\n", r"p\.toml \[params\] min_lookahead: must be finite"),
+        ("[params]\nmax_lookahead = inf\n", r"p\.toml \[params\] max_lookahead: must be finite"),
+        ("[params]\nmin_lookahead = -1.0\n", r"p\.toml \[params\]: .*min_lookahead must be"),
+        ("[params]\nk_lookahead = -0.1\n", r"p\.toml \[params\]: .*k_lookahead must be"),
+        ("[params.speed]\nkp = -1.0\n", r"p\.toml \[params\.speed\]: GemSpeedLoop\.kp must"),
+        ("[params.speed]\nkq = 1.0\n", r"p\.toml \[params\.speed\]: unknown key 'kq'"),
+        ("[params.geometry]\nwheelbase = 3.0\n", r"p\.toml \[params\] geometry: comes from"),
+        ("[params]\nmin_lookahead = 9.0\nmax_lookahead = 8.0\n", r"p\.toml.*max_lookahead"),
+        ('controller = "stanley"\n[params]\nk = 1.0\n', r"p\.toml: controller = 'stanley'"),
+        ('vehicle = "warthog"\n[params]\n', r"p\.toml: vehicle = 'warthog'"),
+        ("[parms]\nk = 1.0\n", r"p\.toml: unknown table\(s\) or key\(s\) \['parms'\]"),
+        ("[mpc]\nhorizon = 30\n", r"p\.toml: this is an iLQR-MPC settings file"),
+        ("params = 3\n", r"p\.toml \[params\]: must be a table"),
+        ("[params\n", r"p\.toml: not valid TOML"),
+    ],
+)
+def test_bad_parameter_files_name_the_file_and_key(tmp_path, text: str, match: str) -> None:
+    path = tmp_path / "p.toml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        B.load_params("pure-pursuit", "gem", path)
+
+
+def test_parameter_file_errors_for_a_missing_file_or_controller(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"nope\.toml"):
+        B.load_params("stanley", "gem", tmp_path / "nope.toml")
+    (tmp_path / "s.toml").write_text("[params]\nk = 1.0\n")
+    with pytest.raises(ValueError, match="no control law"):
+        B.load_params("stanley", "warthog", tmp_path / "s.toml")

@@ -76,3 +76,30 @@ def test_mpc_toml_sets_the_online_adaptation(tmp_path: Path) -> None:
     toml.write_text('[mpc]\nadaptation = "yes"\n')
     with pytest.raises(ValueError, match=r"mpc.toml.*MPCConfig.adaptation must"):
         effective(vehicles.get("warthog"), toml)
+
+
+def test_a_baseline_parameter_file_is_named_for_what_it_is(tmp_path: Path) -> None:
+    toml = tmp_path / "stanley.toml"
+    toml.write_text('controller = "stanley"\nvehicle = "gem"\n\n[params]\nk = 1.0\n')
+    with pytest.raises(ValueError, match=r"stanley\.toml: this is a parameter file of the "
+                       r"stanley baseline.*--params"):  # fmt: skip
+        effective(vehicles.get("gem"), toml)
+    toml.write_text("[params]\nk = 1.0\n")
+    with pytest.raises(ValueError, match=r"stanley\.toml: .*classical baseline"):
+        effective(vehicles.get("gem"), toml)
+
+
+def test_controller_and_vehicle_keys_are_checked(tmp_path: Path) -> None:
+    toml = tmp_path / "nnilqr.toml"
+    toml.write_text('controller = "nnilqr"\nvehicle = "gem"\n[mpc]\nhorizon = 40\n')
+    assert effective(vehicles.get("gem"), toml).mpc.horizon == 40
+    with pytest.raises(ValueError, match=r"nnilqr\.toml: vehicle = 'gem'.*not the warthog"):
+        effective(vehicles.get("warthog"), toml)
+
+
+def test_docstring_example_matches_the_gem_defaults() -> None:
+    import nnilqr.control_config as cc
+
+    doc = cc.__doc__ or ""
+    gem = vehicles.get("gem").default_weights
+    assert "control = [" + ", ".join(f"{c:g}" for c in gem.control) + "]" in doc

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nnilqr.dynamics import MLPModel
 from nnilqr.mpc import MPC, MPCConfig, Observation
 from nnilqr.reference import Reference
 from nnilqr.sim import SimConfig, run
@@ -395,6 +396,94 @@ def test_a_coverage_of_another_model_is_refused_at_construction() -> None:
     problem = warthog_problem(lag_model, DT, CONFIG.window_points)
     with pytest.raises(ValueError, match="coverage has 3 channels"):
         MPC(problem, jnp.asarray(1.0), straight(), SPEC, CONFIG, coverage=cov)
+
+
+# ------------------------------------------------------------------ ensemble spread and risk
+def lag_member(bias: tuple[float, float] = (0.0, 0.0), hidden: int = 8) -> MLPModel:
+    """An MLP equal to ``lag_model`` (its linear skip is the lag; identity whitening, zero last
+    layer) with its output offset moved by ``bias`` m/s and rad/s (a member that disagrees)."""
+    from nnilqr.dynamics import Normalizer
+
+    rng = np.random.default_rng(0)
+    weights = (
+        (jnp.asarray(rng.normal(0, 0.5, (4, hidden))), jnp.zeros(hidden)),
+        (jnp.zeros((hidden, 2)), jnp.asarray(bias, dtype=jnp.float64)),
+    )
+    linear = np.vstack([-LAG * np.eye(2), LAG * np.eye(2)])  # x + LAG (u - x)
+    norm = Normalizer(
+        jnp.zeros(4), jnp.ones(4), jnp.zeros(2), jnp.ones(2), jnp.ones(2), jnp.asarray(linear)
+    )
+    return MLPModel(weights, norm, SPEC.state_names, SPEC.control_names, DT)
+
+
+def test_lag_member_is_the_lag_model() -> None:
+    x, u = np.array([1.0, 0.2]), np.array([2.0, -0.1])
+    np.testing.assert_allclose(lag_member().predict(x, u), lag_model(x, u, 1.0), rtol=1e-12)
+
+
+def test_the_ensemble_spread_is_logged_per_solved_step_and_k1_changes_nothing() -> None:
+    """Two members that disagree: a finite, positive ``spread`` on every solved step of a short
+    closed loop (NaN on the others); one member, or none: NaN, and the same commands."""
+    ref = straight(length=10.0)
+    problem = warthog_problem(lag_model, DT, CONFIG.window_points)  # one compile for the runs
+    logs = {}
+    for name, ens in (
+        ("none", None),
+        ("k1", [lag_member()]),
+        ("k2", [lag_member(), lag_member((0.2, 0.0))]),
+    ):
+        mpc = MPC(problem, jnp.asarray(1.0), ref, SPEC, CONFIG, ensemble=ens)
+        res = run(ToyPlant(), mpc, ref, ("v", "w"), config=exact_sim())
+        assert res.completed, res.reason
+        logs[name] = res.log
+    assert logs["none"]["spread"].isna().all() and logs["k1"]["spread"].isna().all()
+    solved = logs["k2"]["status"].isin(["converged", "max_iterations"])
+    assert solved.sum() > 10
+    spread = logs["k2"]["spread"]
+    assert np.all(np.isfinite(spread[solved])) and np.all(spread[solved] > 0)
+    assert spread[~solved].isna().all()
+    # two members 0.2 m/s apart in v, equal in w: sd (0.1, 0), whitened RMS 0.1 / sqrt(2)
+    np.testing.assert_allclose(spread[solved], 0.1 / math.sqrt(2), rtol=1e-9)
+    cols = ["u_v_cmd", "u_w_cmd"]
+    for name in ("k1", "k2"):  # risk_weight 0: the spread is recorded, never acted on
+        np.testing.assert_array_equal(logs[name][cols].to_numpy(), logs["none"][cols].to_numpy())
+
+
+def test_risk_weight_plans_slower_where_the_members_disagree() -> None:
+    ref = straight(speed=3.0)
+    problem = warthog_problem(lag_model, DT, CONFIG.window_points)
+    obs = Observation(0.0, np.array([5.0, 0.0, 0.0]), np.array([2.0, 0.0]))
+
+    def first(risk: float, ens: list | None) -> float:
+        cfg = dataclasses.replace(CONFIG, risk_weight=risk)
+        u, rec = MPC(problem, jnp.asarray(1.0), ref, SPEC, cfg, ensemble=ens).step(obs)
+        assert rec.status in ("converged", "max_iterations")
+        return float(u[0])
+
+    small = [lag_member(), lag_member((0.2, 0.0))]  # spread 0.07
+    large = [lag_member(), lag_member((2.0, 0.0))]  # spread 0.7
+    plain = first(0.0, None)
+    assert first(0.0, large) == plain  # off by default: nothing changes
+    assert first(5.0, [lag_member()]) == plain  # one member: no spread to act on
+    assert first(5.0, small) < plain
+    assert first(5.0, large) < first(5.0, small) - 0.1  # more spread, lower planned speed
+    for bad in (-1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="risk_weight"):
+            MPCConfig(risk_weight=bad)
+
+
+def test_an_ensemble_of_another_model_is_refused_at_construction() -> None:
+    m = lag_member()
+    three = MLPModel(
+        ((jnp.zeros((5, 4)), jnp.zeros(4)), (jnp.zeros((4, 2)), jnp.zeros(2))),
+        dataclasses.replace(
+            m.normalizer, in_mean=jnp.zeros(5), in_std=jnp.ones(5), linear=jnp.zeros((5, 2))
+        ),
+        SPEC.state_names, ("v_cmd", "w_cmd", "x"), DT,
+    )  # fmt: skip
+    problem = warthog_problem(lag_model, DT, CONFIG.window_points)
+    with pytest.raises(ValueError, match="ensemble maps 2 states x 3 commands"):
+        MPC(problem, jnp.asarray(1.0), straight(), SPEC, CONFIG, ensemble=[three, three])
 
 
 # ------------------------------------------------------------------ safe stop: resume, stale pose

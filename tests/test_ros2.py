@@ -9,6 +9,7 @@ machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) in a random ``ROS_DOMAIN_I
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import random
@@ -129,6 +130,27 @@ def test_no_odometry_gives_safe_stop_unlatched() -> None:
     np.testing.assert_allclose(ctl.observations[-1].pose, [1.0, 2.0, 0.3])
     np.testing.assert_allclose(ctl.observations[-1].model_state, [0.5, 0.1])
     assert ctl.observations[-1].t == pytest.approx(0.01)  # the state's time: the stamp
+
+
+def test_the_diagnostics_carry_the_plans_ood_score_and_ensemble_spread() -> None:
+    class Scored(ScriptedController):
+        def step(self, obs: Observation) -> tuple[np.ndarray, StepRecord]:
+            u, rec = super().step(obs)
+            return u, dataclasses.replace(rec, ood=0.4, spread=0.07)
+
+    loop = ControlLoop(Scored("warthog", np.array([1.0, 0.0])), LoopConfig())
+    _, rep = loop.tick(0.0)
+    assert math.isnan(rep.spread) and math.isnan(rep.ood)  # no plan yet
+    loop.on_odometry(0.01, 0.0, 0.0, 0.0, 0.5, 0.0)
+    plan = loop.solve(0.02)
+    assert plan is not None and plan.spread == 0.07 and plan.ood == 0.4
+    _, rep = loop.tick(0.03)
+    assert rep.spread == 0.07 and rep.ood == 0.4
+    # a controller whose records carry no spread (a baseline's): NaN
+    loop = ControlLoop(ScriptedController("warthog", np.array([1.0, 0.0])), LoopConfig())
+    loop.on_odometry(0.01, 0.0, 0.0, 0.0, 0.5, 0.0)
+    _, rep = _cycle(loop, 0.02)
+    assert math.isnan(rep.spread)
 
 
 def test_stale_odometry_latches_safe_stop_until_reset() -> None:

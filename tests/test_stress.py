@@ -175,3 +175,92 @@ def test_cli_help_list_and_bad_model() -> None:
         assert s.name in r.output
     r = runner.invoke(app, ["stress", "--model", "gem", "--out", "/tmp/nnilqr-stress-unused"])
     assert r.exit_code == 2
+
+
+def _tuned_dir(tmp_path):
+    from nnilqr import tune
+
+    folder = tmp_path / "tuned"
+    folder.mkdir()
+    (folder / "pure-pursuit.toml").write_text(
+        tune.config_toml("pure-pursuit", "gem", {"min_lookahead": 4.5, "k_lookahead": 0.4})
+    )
+    return folder
+
+
+def test_tuned_files_reach_the_built_controllers(tmp_path, monkeypatch) -> None:
+    from nnilqr import baselines, experiments
+
+    folder = _tuned_dir(tmp_path)
+    config = stress.StressConfig.quick(scenarios=("nominal-rtk",), params=folder, seeds=2)
+    settings, sources = stress.tuned(config)
+    assert sources == {"gem": {"pure-pursuit": str(folder / "pure-pursuit.toml"),
+                               "lqr": "defaults"}}  # fmt: skip
+    built = []
+    make = experiments.make_controller
+
+    def spy(*args, **kw):
+        built.append(make(*args, **kw))
+        return built[-1]
+
+    monkeypatch.setattr(experiments, "make_controller", spy)
+    for task in stress.plan(config)[:: config.seeds]:  # one seed per controller
+        row = stress.run_one(task, config, None, settings[(task.vehicle, task.controller)])
+        assert row["completed"], row
+    pp, lqr = built
+    assert pp.params.min_lookahead == 4.5 and pp.params.k_lookahead == 0.4
+    assert pp.params.max_lookahead == baselines.default_params("pure-pursuit", "gem").max_lookahead
+    assert lqr.params == baselines.default_params("lqr", "gem")
+    with pytest.raises(ValueError, match=r"StressConfig.params: .* is not a folder"):
+        stress.StressConfig.quick(params=tmp_path / "missing")
+
+
+def test_cli_params_folder_is_used_and_reported(tmp_path) -> None:
+    folder = _tuned_dir(tmp_path)
+    out = tmp_path / "out"
+    args = ["stress", "--quick", "--scenarios", "nominal-rtk", "--controllers", "pure-pursuit",
+            "--jobs", "1", "--params", str(folder), "--out", str(out)]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert f"gem pure-pursuit parameters: {folder / 'pure-pursuit.toml'}" in " ".join(
+        r.output.split()
+    )
+    back = json.loads((out / "stress.json").read_text())
+    assert back["params"] == {"gem": {"pure-pursuit": str(folder / "pure-pursuit.toml")}}
+    assert back["config"]["params"] == str(folder)
+    assert "Parameters: gem pure-pursuit:" in (out / "stress.md").read_text()
+    (folder / "pure-pursuit.toml").write_text("[params]\nmin_lookahead = -2.0\n")
+    r = CliRunner().invoke(app, [*args, "--force"])
+    assert r.exit_code != 0
+    assert "pure-pursuit.toml [params]" in r.output and "min_lookahead" in r.output
+
+
+def test_tuned_nnilqr_file_sets_the_mpc_of_the_suite(tmp_path, monkeypatch) -> None:
+    from nnilqr import experiments, tune
+
+    folder = tmp_path / "tuned"
+    folder.mkdir()
+    (folder / "nnilqr.toml").write_text(
+        tune.config_toml("nnilqr", "gem", {"horizon": 33, "cross_track": 2.75})
+    )
+    config = stress.StressConfig.quick(
+        scenarios=("nominal-rtk",), controllers=("nnilqr",), params=folder
+    )
+    settings, sources = stress.tuned(config)
+    assert sources == {"gem": {"nnilqr": str(folder / "nnilqr.toml")}}
+    seen = {}
+
+    class Built(Exception):
+        pass
+
+    def spy(*args, **kw):
+        seen.update(kw)
+        raise Built
+
+    monkeypatch.setattr(stress.dynamics, "load", lambda path: "a model")
+    monkeypatch.setattr(experiments, "make_controller", spy)
+    task = stress.plan(config)[0]
+    with pytest.raises(Built):
+        stress.run_one(task, config, tmp_path / "m.npz", settings[("gem", "nnilqr")])
+    assert seen["config"].horizon == 33 and seen["weights"].cross_track == 2.75
+    assert seen["formulation"] == "frenet" and seen["model"] == "a model"

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tomllib
 
 import pytest
 from typer.testing import CliRunner
 
-from nnilqr import baselines, control_config, tune, vehicles
+from nnilqr import baselines, control_config, experiments, sim, tune, vehicles
 from nnilqr.cli import app
 
 
@@ -78,6 +79,8 @@ def test_tiny_study_end_to_end(tmp_path) -> None:
     assert data["controller"] == "pure-pursuit"
     assert data["params"]["k_lookahead"] == pytest.approx(res["best"]["values"]["k_lookahead"])
     assert json.loads(paths["json"].read_text())["config"]["trials"] == 2
+    back = baselines.load_params("pure-pursuit", "gem", paths["toml"])
+    assert back == tune.build("pure-pursuit", "gem", res["best"]["values"])["params"]
     with pytest.raises(FileExistsError, match="--force"):
         tune.write(res, tmp_path)
 
@@ -85,3 +88,125 @@ def test_tiny_study_end_to_end(tmp_path) -> None:
 def test_cli_help() -> None:
     r = CliRunner().invoke(app, ["tune", "--help"])
     assert r.exit_code == 0 and "--trials" in r.output
+
+
+@pytest.mark.parametrize(
+    ("controller", "vehicle"),
+    [("pure-pursuit", "gem"), ("stanley", "gem"), ("lqr", "gem"), ("pure-pursuit", "warthog"),
+     ("lqr", "warthog")],
+)  # fmt: skip
+def test_baseline_file_round_trips_through_load_params(tmp_path, controller, vehicle) -> None:
+    space = tune.search_space(controller, vehicle)
+    values = {p.name: p.low + 0.37 * (p.high - p.low) for p in space}  # not the defaults
+    path = tmp_path / f"{controller}.toml"
+    path.write_text(tune.config_toml(controller, vehicle, values))
+    data = tomllib.loads(path.read_text())
+    assert data["controller"] == controller and data["vehicle"] == vehicle
+    built = tune.build(controller, vehicle, values)["params"]
+    assert baselines.load_params(controller, vehicle, path) == built
+    assert built != baselines.default_params(controller, vehicle)
+    with pytest.raises(ValueError, match=r"this is a parameter file of the"):
+        control_config.effective(vehicles.get(vehicle), path)
+
+
+def test_tuned_files_are_found_per_vehicle(tmp_path) -> None:
+    (tmp_path / "lqr.toml").write_text(tune.config_toml("lqr", "gem", {"q_e": 0.9}))
+    (tmp_path / "warthog").mkdir()
+    (tmp_path / "warthog" / "lqr.toml").write_text(tune.config_toml("lqr", "warthog", {"r_w": 2.0}))
+    (tmp_path / "nnilqr.toml").write_text(tune.config_toml("nnilqr", "gem", {"horizon": 40}))
+    assert experiments.tuned_file(tmp_path, "gem", "lqr") == tmp_path / "lqr.toml"
+    assert experiments.tuned_file(tmp_path, "warthog", "lqr") == tmp_path / "warthog" / "lqr.toml"
+    assert experiments.tuned_file(tmp_path, "gem", "stanley") is None
+    assert experiments.tuned_file(tmp_path, "warthog", "nnilqr") is None  # the gem's file
+    p, src = experiments.tuned_settings(tmp_path, "gem", "lqr")
+    assert p.q_e == 0.9 and src == str(tmp_path / "lqr.toml")
+    p, src = experiments.tuned_settings(tmp_path, "warthog", "lqr")
+    assert p.r_w == 2.0 and src.endswith("warthog/lqr.toml")
+    cc, _ = experiments.tuned_settings(tmp_path, "gem", "nnilqr")
+    assert cc.mpc.horizon == 40
+    assert experiments.tuned_settings(tmp_path, "gem", "ilqr-nominal") == (None, "defaults")
+    assert experiments.tuned_settings(None, "gem", "lqr") == (None, "defaults")
+    (tmp_path / "warthog" / "lqr.toml").write_text(tune.config_toml("lqr", "gem", {}))
+    with pytest.raises(ValueError, match=r"warthog/lqr\.toml: vehicle = 'gem'"):
+        experiments.tuned_settings(tmp_path, "warthog", "lqr")
+
+
+def test_paper_runs_a_baseline_on_its_tuned_file(tmp_path, monkeypatch) -> None:
+    tuned = tmp_path / "tuned"
+    tuned.mkdir()
+    (tuned / "pure-pursuit.toml").write_text(
+        tune.config_toml("pure-pursuit", "warthog", {"min_lookahead": 3.25, "max_lookahead": 9.0})
+    )
+    built = []
+    make = experiments.make_controller
+
+    def spy(*args, **kw):
+        ctrl = make(*args, **kw)
+        built.append(ctrl)
+        return ctrl
+
+    monkeypatch.setattr(experiments, "make_controller", spy)
+    monkeypatch.setattr(experiments, "_WORKER", experiments._WorkerState())
+    cfg = experiments.PaperConfig(
+        vehicles=("warthog",), controllers=("pure-pursuit", "lqr"), formulations=("frenet",),
+        jobs=1, progress=False, params=tuned,
+        sim=sim.SimConfig(time_limit_factor=0.05, time_limit_extra=3.0),
+    )  # fmt: skip
+    notes = []
+    for c in cfg.controllers:
+        settings, source = experiments.tuned_settings(cfg.params, "warthog", c)
+        notes.append(source)
+        spec = experiments.plan_runs(cfg, {"warthog": (c,)})[0]
+        ref = tune.load_track("s-curve:3", "warthog")
+        row, _, _ = experiments._run_job(spec, ref, None, cfg, tmp_path / "out", settings)
+        assert row["controller"] == c
+    assert notes == [str(tuned / "pure-pursuit.toml"), "defaults"]
+    pp, lqr = built
+    assert pp.params.min_lookahead == 3.25 and pp.params.max_lookahead == 9.0
+    assert lqr.params == baselines.default_params("lqr", "warthog")
+    with pytest.raises(ValueError, match=r"PaperConfig.params: .* is not a folder"):
+        experiments.PaperConfig(params=tmp_path / "missing")
+    # end to end, in a worker: the files used are notes of results.json and table.md
+    cfg = experiments.PaperConfig(
+        vehicles=("warthog",), controllers=("pure-pursuit",), formulations=("frenet",),
+        jobs=1, progress=False, params=tuned, tracks={"warthog": ("warthog-combination",)},
+        sim=sim.SimConfig(time_limit_factor=0.02, time_limit_extra=2.0),
+    )  # fmt: skip
+    res = experiments.paper(tmp_path / "paper", cfg)
+    note = f"warthog: pure-pursuit parameters: {tuned / 'pure-pursuit.toml'}"
+    assert note in res["notes"] and note in (tmp_path / "paper" / "table.md").read_text()
+    (tuned / "nnilqr.toml").write_text(tune.config_toml("nnilqr", "warthog", {"horizon": 30}))
+    both = dataclasses.replace(cfg, controllers=("nnilqr",), mpc_config=tuned / "nnilqr.toml")
+    with pytest.raises(ValueError, match=r"both --mpc-config .* and .*nnilqr\.toml"):
+        experiments.paper(tmp_path / "paper2", both)
+
+
+def test_track_cli_runs_a_baseline_on_its_tuned_file(tmp_path, monkeypatch) -> None:
+    folder = tmp_path / "tuned"
+    folder.mkdir()
+    (folder / "stanley.toml").write_text(tune.config_toml("stanley", "gem", {"k": 0.8}))
+    ref = tune.load_track("s-curve:3", "gem")
+    csv = tmp_path / "path.csv"
+    csv.write_text("x,y,v\n" + "".join(f"{x},{y},{v}\n" for x, y, v in
+                                       zip(ref.x, ref.y, ref.speed, strict=True)))  # fmt: skip
+    built = []
+    make = experiments.make_controller
+
+    def spy(*args, **kw):
+        built.append(make(*args, **kw))
+        return built[-1]
+
+    monkeypatch.setattr(experiments, "make_controller", spy)
+    runner = CliRunner()
+    args = ["track", "--vehicle", "gem", "--controller", "stanley", "--reference", str(csv)]
+    r = runner.invoke(app, [*args, "--params", str(folder), "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    assert built[0].params.k == 0.8
+    assert built[0].params.k_soft == baselines.default_params("stanley", "gem").k_soft
+    assert f"stanley parameters: {folder / 'stanley.toml'}" in " ".join(r.output.split())
+    r = runner.invoke(app, [*args, "--params", str(tmp_path), "--out", str(tmp_path / "r2")])
+    assert r.exit_code == 2 and "no stanley.toml" in r.output
+    r = runner.invoke(app, ["track", "--vehicle", "gem", "--controller", "ilqr-nominal",
+                            "--reference", str(csv), "--params", str(folder),
+                            "--out", str(tmp_path / "r3")])  # fmt: skip
+    assert r.exit_code == 2 and "--mpc-config" in r.output

@@ -54,6 +54,10 @@ all. The grids, the chosen values and the ranges seen are in each dataclass's do
 Under the VN-300-like GNSS offset, softer gains won nearly everywhere (several choices sit
 on a grid edge): tight gains chase the position noise.
 
+Parameter files: :func:`load_params` reads a baseline's parameters from TOML (``[params]``,
+the ``<controller>.toml`` that ``nnilqr tune`` writes), keeping these defaults for the keys
+left out.
+
 Shapes: pose ``[3]`` (x, y, heading); GEM model state ``[2]`` (v, steer_rate), Warthog ``[2]``
 (v, w); commands ``[m]``.
 """
@@ -64,7 +68,9 @@ import contextlib
 import dataclasses
 import math
 import time
+import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -1160,6 +1166,101 @@ def default_params(name: str, vehicle: str | VehicleDef) -> Any:
     return params
 
 
+#: nested parameter tables a parameter file may not set: they come from the vehicle definition
+_FROM_VEHICLE: tuple[str, ...] = ("geometry",)
+#: top-level keys of a baseline's parameter file besides ``[params]``
+_FILE_KEYS: tuple[str, ...] = ("controller", "vehicle", "params")
+
+
+def _apply_table(obj: Any, table: Any, path: Path, name: str) -> Any:
+    """``obj`` (a parameter dataclass) updated by TOML table ``[name]`` of file ``path``: its
+    fields, nested dataclasses as sub-tables, each a finite number; a ValueError names the
+    file, the table and the key."""
+    where = f"{path} [{name}]"
+    if not isinstance(table, dict):
+        raise ValueError(f"{where}: must be a table of parameters, got {table!r}")
+    fields = {f.name for f in dataclasses.fields(obj)}
+    known = sorted(fields - set(_FROM_VEHICLE))
+    updates: dict[str, Any] = {}
+    for key, value in table.items():
+        if key in _FROM_VEHICLE:
+            raise ValueError(
+                f"{where} {key}: comes from the vehicle definition (VehicleDef.geometry) and "
+                "cannot be set in a parameter file"
+            )
+        if key not in fields:
+            raise ValueError(f"{where}: unknown key {key!r}; known: {', '.join(known)}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            updates[key] = _apply_table(current, value, path, f"{name}.{key}")
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where} {key}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{where} {key}: must be finite, got {value!r}")
+        if isinstance(current, int) and not isinstance(current, bool):
+            if not float(value).is_integer():
+                raise ValueError(f"{where} {key}: must be an integer, got {value!r}")
+            value = int(value)
+        updates[key] = float(value) if isinstance(current, float) else value
+    try:
+        return dataclasses.replace(obj, **updates)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
+
+
+def load_params(name: str, vehicle: str | VehicleDef, path: str | Path) -> Any:
+    """Baseline ``name``'s parameter dataclass on ``vehicle`` from a TOML file: the tuned
+    defaults (:func:`default_params`) updated by the file's ``[params]`` table. This is the
+    ``<controller>.toml`` that ``nnilqr tune`` writes::
+
+        controller = "pure-pursuit"     # optional; when given, must be ``name``
+        vehicle = "gem"                 # optional; when given, must be the vehicle's name
+
+        [params]                        # any number field of the parameter dataclass
+        k_lookahead = 0.42              # (GemPurePursuitParams: s)
+        min_lookahead = 5.1             # m
+
+        [params.speed]                  # a nested loop as a sub-table (optional)
+        kp = 2.5
+
+    Keys left out keep their defaults; ``geometry`` comes from the vehicle and cannot be set.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: not valid TOML, an iLQR-MPC settings file (``mpc.toml``), a file for
+            another controller or vehicle, an unknown key, a value that is not a finite
+            number, or one the dataclass rejects (e.g. not positive) -- naming the file and
+            the key.
+    """
+    vdef = _check_name(name, vehicle)
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{name} parameter file not found: {p}")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{p}: not valid TOML ({err})") from None
+    if "params" not in data and ({"mpc", "weights", "formulation"} & set(data)):
+        raise ValueError(
+            f"{p}: this is an iLQR-MPC settings file (mpc.toml: [mpc], [weights]), not a "
+            f"parameter file of the {name} baseline ([params]); pass it as the MPC's settings "
+            "(--mpc-config)"
+        )
+    unknown = sorted(set(data) - set(_FILE_KEYS))
+    if unknown:
+        raise ValueError(
+            f"{p}: unknown table(s) or key(s) {unknown}; a baseline's parameter file has "
+            "controller, vehicle and [params]"
+        )
+    for key, want in (("controller", name), ("vehicle", vdef.name)):
+        if key in data and data[key] != want:
+            raise ValueError(
+                f"{p}: {key} = {data[key]!r}: the file is for {data[key]!r}, not {want!r}"
+            )
+    return _apply_table(default_params(name, vdef), data.get("params", {}), p, "params")
+
+
 def _check_name(name: str, vehicle: str | VehicleDef) -> VehicleDef:
     if name not in BASELINES:
         raise ValueError(f"unknown baseline {name!r}; choose one of {BASELINES}")
@@ -1228,6 +1329,7 @@ __all__ = [
     "WarthogPurePursuitParams",
     "default_params",
     "gem_error_model",
+    "load_params",
     "lqr_gain",
     "make_baseline",
     "solve_dare",

@@ -1277,6 +1277,17 @@ MpcConfigOpt = Annotated[
 ]
 
 
+ParamsDirOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--params",
+        help="Folder of tuned settings from `nnilqr tune --out`: CONTROLLER.toml, or "
+        "VEHICLE/CONTROLLER.toml when several vehicles were tuned. A controller without a "
+        "file keeps its defaults; the output says which file each controller used.",
+    ),
+]
+
+
 def _controller_config(
     vdef: Any,
     path: Path | None,
@@ -1357,6 +1368,15 @@ def track(
     plant: PlantOpt = None,
     terrain: TerrainOpt = None,
     mpc_config: MpcConfigOpt = None,
+    params: Annotated[
+        Path | None,
+        typer.Option(
+            "--params",
+            help="A baseline's tuned parameters: the CONTROLLER.toml `nnilqr tune` wrote, or "
+            "the folder holding it (default: the baseline's built-in defaults). For the iLQR "
+            "controllers use --mpc-config.",
+        ),
+    ] = None,
     formulation: Annotated[
         Formulation | None,
         typer.Option(
@@ -1388,6 +1408,9 @@ def track(
 
         nnilqr track --vehicle gem --controller stanley --reference gem-oval --out runs/stanley
 
+        nnilqr track --vehicle gem --controller stanley --params runs/tune/stanley.toml \
+            --reference gem-oval --out runs/stanley-tuned
+
         nnilqr track --vehicle vehicles/rc_car.toml --controller ilqr-nominal \
             --reference path.csv --mpc-config mpc.toml --out runs/rc
     """
@@ -1403,19 +1426,33 @@ def track(
         _check_files([model], "model file")
     if plant is not None:
         _check_files([plant], "plant file")
+    if params is not None and name in ("nnilqr", "ilqr-nominal"):
+        raise _fail(f"--params is for the baselines; {name} reads its settings from --mpc-config")
     with _user_errors():
-        from nnilqr import dynamics, experiments, tracks
+        from nnilqr import baselines, dynamics, experiments, tracks
 
         vdef = _vehicle(vehicle)
         cfg = _controller_config(vdef, mpc_config, formulation, horizon, iterations)
-        mdl = dynamics.load(model) if model is not None and name == "nnilqr" else None
+        tuned = None
+        if params is not None:
+            path = experiments.tuned_file(params, vdef, name) if params.is_dir() else params
+            if path is None:
+                raise ValueError(
+                    f"--params {params}: no {name}.toml for the {vdef.name} in it (nor in "
+                    f"{params / vdef.name})"
+                )
+            tuned = baselines.load_params(name, vdef, path)
+            _console().print(f"{name} parameters: {path}", soft_wrap=True)
+        # every member of an ensemble file: the MPC logs their predictive spread per step
+        members = dynamics.load_ensemble(model) if model is not None and name == "nnilqr" else ()
+        mdl = members[0] if members else None
         ref = tracks.load_reference(
             reference, vehicle=vdef, seed=seed, coords=coords, utm_zone=utm_zone
         )
         plant_obj, _ = _plant(vdef, plant, terrain)
         ctrl = experiments.make_controller(
             name, vdef, ref, model=mdl, formulation=cfg.formulation, config=cfg.mpc,
-            weights=cfg.weights,
+            weights=cfg.weights, params=tuned, ensemble=members,
         )  # fmt: skip
         form = cfg.formulation if name in experiments.ILQR_CONTROLLERS else "-"
         label = f"{Path(reference).name}: {experiments.run_label(name, form)}"
@@ -1458,6 +1495,7 @@ def paper(
         typer.Option("--vehicle", help="Vehicles to run (default both of the paper's)."),
     ] = None,
     mpc_config: MpcConfigOpt = None,
+    params: ParamsDirOpt = None,
     formulations: Annotated[
         list[Formulation] | None,
         typer.Option("--formulation", help="Formulations to run (default both)."),
@@ -1502,6 +1540,11 @@ def paper(
 
         nnilqr paper --vehicle warthog --controllers nnilqr,ilqr-real,lqr --out runs/real
 
+        nnilqr paper --vehicle gem --params runs/tune --out runs/tuned
+
+    --params reads `nnilqr tune`'s files: a baseline's CONTROLLER.toml, and nnilqr.toml for
+    the nnilqr controller (then leave out --mpc-config, which sets every iLQR controller).
+
     OUT is written whole or not at all (a temporary folder beside it, renamed at the end);
     Ctrl-C stops the workers and leaves OUT as it was.
     """
@@ -1519,6 +1562,8 @@ def paper(
         kw["vehicles"] = tuple(vehicles)
     if mpc_config is not None:
         kw["mpc_config"] = mpc_config
+    if params is not None:
+        kw["params"] = params
     if formulations:
         kw["formulations"] = tuple(f.value for f in formulations)
     if real_data is not None:
@@ -1701,6 +1746,7 @@ def stress_cmd(
     seeds: Annotated[
         int | None, typer.Option(min=2, help="Seeds per run (default 5; quick 2).")
     ] = None,
+    params: ParamsDirOpt = None,
     jobs: Annotated[
         int | None,
         typer.Option("--jobs", "-j", min=1, help="Worker processes (default: the CPU cores)."),
@@ -1724,6 +1770,8 @@ def stress_cmd(
         nnilqr stress --quick --out runs/stress-quick
 
         nnilqr stress --vehicle gem --model gem=runs/paper/gem/model.npz --seeds 5
+
+        nnilqr stress --vehicle gem --params runs/tune   # tuned files from `nnilqr tune`
     """
     from nnilqr import stress
 
@@ -1748,6 +1796,8 @@ def stress_cmd(
             kw["seeds"] = seeds
         if jobs is not None:
             kw["jobs"] = jobs
+        if params is not None:
+            kw["params"] = params
         config = (stress.StressConfig.quick if quick else stress.StressConfig)(**kw)
         families = list(dict.fromkeys(stress.scenario(s).family for s in config.scenarios))
         there = [p.name for p in stress.output_paths(out, families).values() if p.exists()]
@@ -1793,8 +1843,10 @@ def tune_cmd(
     horizon; pure pursuit: look-ahead gains; Stanley: gains; LQR: weights) on training tracks,
     the objective mean true ACE + 0.1 x mean MVE (a run that does not complete scores 10 m),
     and compare the defaults with the tuned set on disjoint evaluation tracks. Writes
-    OUT/CONTROLLER.toml (nnilqr: an mpc.toml that --mpc-config reads) and
-    OUT/CONTROLLER-tune.json (every trial, the evaluation, the wall time).
+    OUT/CONTROLLER.toml (nnilqr: an mpc.toml that --mpc-config reads; a baseline: its
+    parameter table that --params reads) and OUT/CONTROLLER-tune.json (every trial, the evaluation,
+    the wall time). `nnilqr stress --params OUT` and `nnilqr paper --params OUT` then run
+    every controller with a file in OUT on its tuned settings.
 
     Example:
 

@@ -3,6 +3,8 @@ formulation, cost weights and rate penalties.
 
 Layout (every key optional; what is left out keeps the vehicle's default)::
 
+    controller = "nnilqr"           # optional; when given, must be "nnilqr"
+    vehicle = "gem"                 # optional; when given, must be the vehicle's name
     formulation = "frenet"          # or "paper"
 
     [mpc]                           # any field of nnilqr.mpc.MPCConfig
@@ -16,8 +18,12 @@ Layout (every key optional; what is left out keeps the vehicle's default)::
                                     # (also accepted as [mpc.weights], as in a vehicle file)
     cross_track = 1.0               # 1/m^2
     heading = 2.0                   # 1/rad^2
-    control = [0.01, 0.01, 0.1]     # one per command, in the vehicle's command order
+    control = [0.05, 0.01, 0.1]     # one per command, in the vehicle's command order
+                                    # (GEM defaults: pedal, brake, steering rate)
     control_rate = [0.0, 0.0, 0.05] # per command; leave out for no rate penalty
+
+A classical baseline's parameter file (``controller = ...`` and ``[params]``, as ``nnilqr tune``
+writes it) is not read here: ``nnilqr.baselines.load_params`` reads it.
 
 The same values are the ROS 2 control node's parameters (``mpc.horizon``, ``weights.heading``,
 ...), so one file configures a simulation and the vehicle. :func:`effective` merges a file with a
@@ -37,6 +43,9 @@ from typing import Any
 from nnilqr.mpc import MPCConfig
 from nnilqr.vehicles.definition import VehicleDef
 from nnilqr.vehicles.tracking import FORMULATIONS, TrackingWeights
+
+#: the controller a settings file is for (its optional ``controller`` key)
+MPC_CONTROLLER = "nnilqr"
 
 #: units of the documented knobs, for ``nnilqr config show``
 UNITS: Mapping[str, str] = {
@@ -155,8 +164,8 @@ def effective(
 
     Raises:
         FileNotFoundError: the file does not exist.
-        ValueError: a TOML syntax error, an unknown key, or a bad value -- naming the file and
-            the key.
+        ValueError: a TOML syntax error, a baseline's parameter file, a file for another
+            vehicle, an unknown key, or a bad value -- naming the file and the key.
     """
     base = defaults(vehicle)
     where = "defaults"
@@ -180,6 +189,20 @@ def effective(
     if nested is not None:  # [mpc.weights], as in a vehicle file, is [weights]
         data["mpc"] = {k: v for k, v in data["mpc"].items() if k != "weights"}
         data.setdefault("weights", {}).update(nested)
+    if "params" in data or data.get("controller", MPC_CONTROLLER) != MPC_CONTROLLER:
+        what = data.get("controller", "a classical")
+        raise ValueError(
+            f"{where}: this is a parameter file of the {what} baseline (controller and "
+            "[params], read by nnilqr.baselines.load_params: pass it with --params), not an "
+            "iLQR-MPC settings file (formulation, [mpc], [weights])"
+        )
+    data.pop("controller", None)
+    if data.get("vehicle", vehicle.name) != vehicle.name:
+        raise ValueError(
+            f"{where}: vehicle = {data['vehicle']!r}: the file is for the {data['vehicle']}, "
+            f"not the {vehicle.name}"
+        )
+    data.pop("vehicle", None)
     unknown = sorted(set(data) - {"formulation", "mpc", "weights"})
     if unknown:
         raise ValueError(f"{where}: unknown table(s) or key(s) {unknown}; use formulation, "

@@ -26,6 +26,12 @@ Controllers (``PaperConfig.controllers``, ``nnilqr paper --controllers``):
 A controller a vehicle does not support (Stanley on a skid-steer robot, ``ilqr-real`` on a
 vehicle without a real log) is skipped for that vehicle with a note.
 
+Tuned settings (``PaperConfig.params``, ``nnilqr paper --params DIR``): a folder of ``nnilqr
+tune``'s outputs, one ``<controller>.toml`` per tuned controller (:func:`tuned_file`): a
+baseline's ``[params]`` (``baselines.load_params``) and ``nnilqr``'s ``mpc.toml``
+(``control_config.effective``, for the ``nnilqr`` controller only). A controller without a
+file keeps its defaults; which file each controller used is printed and is a ``notes`` entry.
+
 Output layout: ``<vehicle>/model.npz`` (and ``<vehicle>/model-real.npz``); per run
 ``<vehicle>/<track>/<formulation>/`` for ``nnilqr`` (the layout of earlier versions),
 ``<vehicle>/<track>/<controller>/`` for a baseline and ``<vehicle>/<track>/<controller>-
@@ -50,6 +56,7 @@ measured times, :data:`TIMING_FIELDS`).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -59,6 +66,7 @@ import signal
 import tempfile
 import threading
 import time
+import tomllib
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -70,7 +78,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from nnilqr import collect, dynamics, logs, plots, report, sim, tracks, vehicles
-from nnilqr.baselines import BASELINES, make_baseline, supports_baseline
+from nnilqr.baselines import BASELINES, load_params, make_baseline, supports_baseline
 from nnilqr.coverage import Coverage
 from nnilqr.mpc import MPC, Controller, MPCConfig
 from nnilqr.reference import Reference
@@ -93,6 +101,8 @@ REAL_LOG = "ilqr-real"
 ILQR_CONTROLLERS: tuple[str, ...] = (NNILQR, NOMINAL, REAL_LOG)
 #: every controller ``nnilqr paper`` knows, in report order
 CONTROLLERS: tuple[str, ...] = (NNILQR, *BASELINES, NOMINAL, REAL_LOG)
+#: the controllers ``nnilqr tune`` writes a ``<controller>.toml`` for (:func:`tuned_settings`)
+TUNABLE: tuple[str, ...] = (NNILQR, *BASELINES)
 
 
 def supports(controller: str, vehicle: str | VehicleDef) -> bool:
@@ -172,6 +182,9 @@ class PaperConfig:
         mpc_config: a controller settings file (``control_config``: horizon, weights, rate
             penalties) for the iLQR controllers, or None for each vehicle's defaults; its
             formulation is ignored (``formulations`` decides), ``iterations`` wins over it.
+        params: a folder of ``nnilqr tune``'s ``<controller>.toml`` files (module docstring,
+            "Tuned settings"; :func:`tuned_file`), or None: every controller keeps its
+            defaults. Its ``nnilqr.toml`` and ``mpc_config`` exclude each other.
     """
 
     vehicles: tuple[str, ...] = ("gem", "warthog")
@@ -187,6 +200,7 @@ class PaperConfig:
     jobs: int | None = None
     sim: sim.SimConfig = field(default_factory=sim.SimConfig)
     mpc_config: Path | None = None
+    params: Path | None = None
 
     def __post_init__(self) -> None:
         j = self.jobs
@@ -212,6 +226,8 @@ class PaperConfig:
             raise ValueError(f"PaperConfig.iterations must be >= 1, got {self.iterations}")
         if not isinstance(self.sim, sim.SimConfig):
             raise ValueError(f"PaperConfig.sim must be a sim.SimConfig, got {self.sim!r}")
+        if self.params is not None and not Path(self.params).is_dir():
+            raise ValueError(f"PaperConfig.params: {self.params} is not a folder")
 
     @classmethod
     def quick(cls, **over: Any) -> PaperConfig:
@@ -348,6 +364,7 @@ def make_mpc(
     controller: str = NNILQR,
     config: MPCConfig | None = None,
     weights: Any = None,
+    ensemble: Sequence[dynamics.MLPModel] | None = None,
 ) -> MPC:
     """The iLQR-MPC ``controller`` (one of :data:`ILQR_CONTROLLERS`) of ``vehicle`` tracking
     ``reference``.
@@ -361,6 +378,9 @@ def make_mpc(
             ``(vehicle, controller, formulation)``.
         config: the receding-horizon settings (default: the vehicle's horizon, ``iterations``).
         weights: cost weights (``TrackingWeights``; default the vehicle's).
+        ensemble: the model file's ensemble members (``dynamics.load_ensemble``, member 0 =
+            ``model``); with two or more the MPC records their predictive spread per step
+            (``MPC``'s ``ensemble``). Unused for ``ilqr-nominal``.
 
     Raises:
         ValueError: unknown controller, or a learned controller without a model.
@@ -387,7 +407,11 @@ def make_mpc(
     coverage = None
     if controller != NOMINAL and model is not None and "coverage" in model.metadata:
         coverage = Coverage.from_dict(model.metadata["coverage"])
-    return MPC(problem, params, reference, vdef.spec, config, name=controller, coverage=coverage)
+    members = None if controller == NOMINAL else ensemble
+    return MPC(
+        problem, params, reference, vdef.spec, config, name=controller, coverage=coverage,
+        ensemble=members,
+    )  # fmt: skip
 
 
 def make_controller(
@@ -401,10 +425,14 @@ def make_controller(
     cache: dict[tuple[str, ...], Any] | None = None,
     config: MPCConfig | None = None,
     weights: Any = None,
+    params: Any = None,
+    ensemble: Sequence[dynamics.MLPModel] | None = None,
 ) -> Controller:
     """Any controller of :data:`CONTROLLERS` for ``vehicle`` on ``reference``: an iLQR-MPC
-    (:func:`make_mpc`; ``model``, ``formulation``, ``config`` and ``weights`` apply) or a
-    baseline (``baselines.make_baseline`` with its tuned defaults; they are ignored).
+    (:func:`make_mpc`; ``model``, ``formulation``, ``config``, ``weights`` and ``ensemble``
+    apply) or a baseline (``baselines.make_baseline`` with ``params``, its parameter
+    dataclass, e.g. from ``baselines.load_params``; None: its tuned defaults; the MPC's
+    arguments are ignored).
 
     Raises:
         ValueError: unknown name, or a controller the vehicle does not support.
@@ -428,8 +456,57 @@ def make_controller(
             controller=name,
             config=config,
             weights=weights,
+            ensemble=ensemble,
         )
-    return make_baseline(name, vdef, reference)
+    return make_baseline(name, vdef, reference, params=params)
+
+
+def tuned_file(directory: str | Path, vehicle: str | VehicleDef, controller: str) -> Path | None:
+    """``nnilqr tune``'s file for ``controller`` on ``vehicle`` in ``directory``:
+    ``<directory>/<vehicle>/<controller>.toml`` if it exists, else ``<directory>/<controller>
+    .toml`` unless its ``vehicle`` key names another vehicle (that file is the other
+    vehicle's), else None (the controller keeps its defaults)."""
+    vdef = vehicles.get(vehicle)
+    folder = Path(directory)
+    own = folder / vdef.name / f"{controller}.toml"
+    if own.is_file():
+        return own
+    flat = folder / f"{controller}.toml"
+    if not flat.is_file():
+        return None
+    try:
+        named = tomllib.loads(flat.read_text()).get("vehicle", vdef.name)
+    except tomllib.TOMLDecodeError:
+        return flat  # the reader names the syntax error
+    return flat if named == vdef.name else None
+
+
+def tuned_settings(
+    directory: str | Path | None,
+    vehicle: str | VehicleDef,
+    controller: str,
+    overrides: dict[str, Any] | None = None,
+) -> tuple[Any, str]:
+    """The tuned settings of ``controller`` on ``vehicle`` from ``directory``
+    (:func:`tuned_file`) and where they came from: ``(settings, source)``, ``settings`` a
+    baseline's parameter dataclass (``baselines.load_params``), ``nnilqr``'s
+    ``control_config.ControllerConfig`` (updated by ``overrides``, flat keys such as
+    ``"mpc.iterations"``), or None (no file, or a controller ``nnilqr tune`` does not tune:
+    its defaults); ``source`` the file's path or ``"defaults"``.
+
+    Raises:
+        ValueError: a bad file (naming it and the key).
+    """
+    if directory is None or controller not in TUNABLE:
+        return None, "defaults"
+    path = tuned_file(directory, vehicle, controller)
+    if path is None:
+        return None, "defaults"
+    if controller == NNILQR:
+        from nnilqr.control_config import effective
+
+        return effective(vehicles.get(vehicle), path, overrides), str(path)
+    return load_params(controller, vehicle, path), str(path)
 
 
 def run_dir(out: Path, vehicle: str, track: str, controller: str, formulation: str) -> Path:
@@ -619,7 +696,7 @@ class _WorkerState:
     :func:`make_mpc`'s cache) and loaded models, by file."""
 
     problems: dict[tuple[str, ...], Any] = field(default_factory=dict)
-    models: dict[str, dynamics.MLPModel] = field(default_factory=dict)
+    models: dict[str, tuple[dynamics.MLPModel, ...]] = field(default_factory=dict)
 
 
 #: the worker's state; set in worker processes only (:func:`_worker_init`)
@@ -710,19 +787,26 @@ def _train_job(job: _TrainJob, config: PaperConfig) -> dict[str, Any]:
 
 
 def _run_job(
-    spec: RunSpec, reference: Reference, model_path: Path | None, config: PaperConfig, out: Path
+    spec: RunSpec,
+    reference: Reference,
+    model_path: Path | None,
+    config: PaperConfig,
+    out: Path,
+    tuned: Any = None,
 ) -> tuple[dict[str, Any], list[Path], sim.RunResult]:
     """Worker task: one closed-loop run with its log and figures (:func:`run_track`);
-    returns ``(results row, figures, result)``. The worker's problem cache serves every run of
-    the same vehicle, controller and formulation, so each worker compiles a solver once."""
+    returns ``(results row, figures, result)``. ``tuned``: the controller's settings from
+    :func:`tuned_settings`, or None. The worker's problem cache serves every run of the same
+    vehicle, controller and formulation, so each worker compiles a solver once."""
     state = _WORKER if _WORKER is not None else _WorkerState()
     t0, c0 = time.perf_counter(), time.process_time()
-    model = None
+    model, members = None, None
     if model_path is not None:
         key = str(model_path)
-        if key not in state.models:
-            state.models[key] = dynamics.load(model_path)
-        model = state.models[key]
+        if key not in state.models:  # every member: the MPC reports their spread (K > 1)
+            state.models[key] = dynamics.load_ensemble(model_path)
+        members = state.models[key]
+        model = members[0]
     mpc_config, weights = None, None
     if config.mpc_config is not None:
         from nnilqr.control_config import effective
@@ -730,16 +814,24 @@ def _run_job(
         cc = effective(vehicles.get(spec.vehicle), config.mpc_config,
                        {"mpc.iterations": config.iterations})  # fmt: skip
         mpc_config, weights = cc.mpc, cc.weights
+    params = None
+    if tuned is not None and spec.controller == NNILQR:
+        mpc_config = dataclasses.replace(tuned.mpc, iterations=config.iterations)
+        weights = tuned.weights
+    elif tuned is not None:
+        params = tuned
     ctrl = make_controller(
         spec.controller,
         spec.vehicle,
         reference,
         model=model,
+        ensemble=members,
         formulation=spec.formulation,
         iterations=config.iterations,
         cache=state.problems,
         config=mpc_config,
         weights=weights,
+        params=params,
     )
     result, figs = run_track(
         spec.vehicle,
@@ -876,6 +968,22 @@ def _paper_into(
                 model_path = out / vehicle / "model-real.npz"
                 train_jobs.append(_TrainJob(vehicle, REAL_LOG, model_path, path))
         chosen[vehicle] = tuple(runnable)
+    tuned: dict[tuple[str, str], Any] = {}
+    if config.params is not None:
+        for vehicle, names in chosen.items():
+            for name in names:
+                if name not in TUNABLE:
+                    continue
+                settings, source = tuned_settings(config.params, vehicle, name)
+                if settings is not None and name == NNILQR and config.mpc_config is not None:
+                    raise ValueError(
+                        f"paper: both --mpc-config {config.mpc_config} and {source} set the "
+                        f"{NNILQR} controller's settings on the {vehicle}: pass one of them"
+                    )
+                tuned[(vehicle, name)] = settings
+                note = f"{vehicle}: {name} parameters: {source}"
+                console.print(f"[yellow]note:[/] {note}", soft_wrap=True)
+                notes.append(note)
     specs = plan_runs(config, chosen)
     model_paths = {(j.vehicle, j.kind): j.path for j in train_jobs}
     # a baseline needs no model: ready at once; an iLQR run when its model is saved
@@ -939,6 +1047,7 @@ def _paper_into(
                             model_paths.get((spec.vehicle, spec.controller)),
                             config,
                             out,
+                            tuned.get((spec.vehicle, spec.controller)),
                         )
                 busy = [s.future for s in slots if s.future is not None]
                 if not busy:

@@ -28,6 +28,11 @@ Each step of :class:`MPC`:
    with the commands ramped at the same rate limits (:class:`SafeStopGuard`, shared with the
    baselines).
 
+Given the learned model's ensemble members (``MPC(..., ensemble=...)``), each solved step also
+records their predictive spread at (model state, command emitted) (:class:`EnsembleSpread`,
+numpy, ``StepRecord.spread``); ``MPCConfig.risk_weight`` lowers the reference speed where it is
+large.
+
 Whatever happens inside, every command it returns is finite and within the vehicle's bounds
 (a final :func:`~nnilqr.vehicles.base.sanitize_command` guards the guarantee).
 
@@ -40,7 +45,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
 from typing import Any, ClassVar, NamedTuple, Protocol
 
 import jax
@@ -51,6 +57,7 @@ from numpy.typing import ArrayLike, NDArray
 from nnilqr import ilqr, ilqr_numba
 from nnilqr.adaptation import AdaptationConfig, RLSAdapter
 from nnilqr.coverage import Coverage
+from nnilqr.dynamics import MLPModel, Normalizer
 from nnilqr.reference import PathError, Reference, progress_window
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
 from nnilqr.vehicles.tracking import TrackingProblem
@@ -111,6 +118,10 @@ class StepRecord:
         v_ref: reference speed at the projection, m/s.
         ood: out-of-distribution score of the current (model state, last command) against
             the model's training coverage (> 1: outside it; NaN without a coverage).
+        spread: the ensemble's predictive spread (:class:`EnsembleSpread`: the RMS over the
+            model's outputs of the members' standard deviation of the one-step prediction, in
+            member 0's whitened output units) at (current model state, the command emitted);
+            NaN without an ensemble of two or more members, and on steps that did not solve.
     """
 
     status: str
@@ -124,6 +135,7 @@ class StepRecord:
     heading_error: float
     v_ref: float
     ood: float = math.nan
+    spread: float = math.nan
 
 
 class StartupWait:
@@ -406,6 +418,14 @@ class MPCConfig:
             ``min(launch_speed, fastest)`` (:func:`launch_floor`); a reference that slows
             ahead (a stop at the end) is never raised. Default 1.0 m/s (0.5 did not get the
             GEM through its pedal dead band with RTK-class sensing); 0 turns it off.
+        risk_weight: >= 0, default 0 (off). With an ensemble (``MPC(..., ensemble=...)``, two
+            or more members) each solved step scales the reference speed of the projected
+            point and of the whole window by ``1 / (1 + risk_weight * spread)``, ``spread``
+            the :class:`EnsembleSpread` at (current model state, the warm start's command for
+            now: the previous plan's, or the last command before the first solve), before the
+            launch floor; so the MPC plans slower where the members disagree. The solver and
+            its compiled kernel are unchanged (only the reference it tracks); the recorded
+            ``v_ref`` stays the path's. Without an ensemble it does nothing.
     """
 
     horizon: int = 60
@@ -435,8 +455,13 @@ class MPCConfig:
     adaptation_prior_variance: float = 0.01
     adaptation_max_deviation: float = 5.0
     launch_speed: float = 1.0
+    risk_weight: float = 0.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.risk_weight) and self.risk_weight >= 0.0):
+            raise ValueError(
+                f"MPCConfig.risk_weight must be >= 0 and finite, got {self.risk_weight!r}"
+            )
         if not (math.isfinite(self.launch_speed) and self.launch_speed >= 0.0):
             raise ValueError(
                 f"MPCConfig.launch_speed must be >= 0 m/s and finite, got {self.launch_speed!r}"
@@ -594,6 +619,129 @@ U0 [N, m], mu0 [], lower [N, m], upper [N, m])``. Returns a :class:`StepOutput`.
 """
 
 
+class EnsembleSpread:
+    """The predictive spread of an ensemble of learned models at one (state, command) point,
+    in numpy: a few small matrix products for all members at once, no JAX dispatch.
+
+    Definition: with ``f_k`` the ``K`` members and ``s = out_std`` of member 0 (the standard
+    deviation of its training target per output: the model's whitened output unit),
+
+        ``sd_i = std_k f_k(x, u)_i``  (population standard deviation, ``ddof = 0``), and
+        ``spread(x, u) = sqrt(mean_i (sd_i / s_i)^2)``,
+
+    the RMS over the ``n`` outputs of the members' disagreement on the one-step prediction in
+    whitened output units: 0 when the members agree, about 1 when they disagree as much as the
+    training targets vary (for a model predicting increments, as much as a typical one-period
+    change). :meth:`per_channel` gives ``sd [n]`` in the state's units.
+
+    The members' forward pass (:meth:`predict`, tested equal to ``MLPModel.predict``) has each
+    member's input whitening folded into its first layer, and its output de-normalization,
+    linear skip and increment mask into its last layer and one affine map of ``(x, u)``; the
+    first layer and the affine map of all members are one matrix each.
+
+    Args:
+        members: ``K >= 2`` models with the same state and command names, activation and
+            layer shapes (as ``dynamics.load_ensemble`` returns them; member 0 is the model
+            the MPC plans on).
+
+    Raises:
+        ValueError: fewer than two members, or members that differ in names, activation or
+            layer shapes.
+    """
+
+    def __init__(self, members: Sequence[MLPModel]) -> None:
+        members = tuple(members)
+        if len(members) < 2:
+            raise ValueError(f"EnsembleSpread: needs at least 2 members, got {len(members)}")
+        m0 = members[0]
+        shapes = [np.shape(a) for layer in m0.weights for a in layer]
+        for k, mem in enumerate(members[1:], start=1):
+            same = (mem.state_names, mem.control_names, mem.activation) == (
+                m0.state_names,
+                m0.control_names,
+                m0.activation,
+            )
+            if not same or [np.shape(a) for layer in mem.weights for a in layer] != shapes:
+                raise ValueError(
+                    f"EnsembleSpread: member {k} differs from member 0 in names, activation or "
+                    "layer shapes"
+                )
+        K, n = len(members), m0.n
+        self.members = K
+        self.n, self.m = n, m0.m
+        self.state_names = m0.state_names
+        self.state_units = m0.state_units
+        self._act = _NUMPY_ACTIVATIONS[m0.activation]
+
+        def stack(get: Any) -> NDArray[np.float64]:
+            return np.stack([np.asarray(get(mem), dtype=np.float64) for mem in members])
+
+        Ws = [stack(lambda mem, i=i: mem.weights[i][0]) for i in range(len(m0.weights))]
+        bs = [stack(lambda mem, i=i: mem.weights[i][1]) for i in range(len(m0.weights))]
+        nm = {
+            f.name: stack(lambda mem, f=f.name: getattr(mem.normalizer, f))
+            for f in fields(Normalizer)
+        }
+        shift = nm["in_mean"] / nm["in_std"]  # [K, n+m]: z = xu / in_std - shift
+        o_std = nm["out_std"][:, None, :]  # [K, 1, n]
+        lin, b_out = nm["linear"], bs[-1]
+        if len(Ws) == 1:  # no hidden layer: the output layer reads z like the skip
+            lin = lin + Ws[0]
+        # the affine part of every member, y_aff = xu @ A + c: [n+m, K n] and [K n]
+        A = (lin / nm["in_std"][:, :, None]) * o_std
+        A[:, np.arange(n), np.arange(n)] += nm["delta_mask"]
+        c = (b_out - np.einsum("kd,kdn->kn", shift, lin)) * nm["out_std"] + nm["out_mean"]
+        self._A = np.ascontiguousarray(A.transpose(1, 0, 2).reshape(-1, K * n))
+        self._c = c.reshape(K * n)
+        self._W0 = self._b0 = None
+        self._hidden: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
+        if len(Ws) > 1:
+            h0 = Ws[0].shape[2]
+            W0 = Ws[0] / nm["in_std"][:, :, None]  # [K, n+m, h0]
+            b0 = bs[0] - np.einsum("kd,kdh->kh", shift, Ws[0])
+            self._W0 = np.ascontiguousarray(W0.transpose(1, 0, 2).reshape(-1, K * h0))
+            self._b0 = b0.reshape(K * h0)
+            self._h0 = h0
+            self._hidden = [(W, b[:, None, :]) for W, b in zip(Ws[1:-1], bs[1:-1], strict=True)]
+            self._W_out = Ws[-1] * o_std  # [K, h, n]
+        self._scale = 1.0 / nm["out_std"][0]  # member 0's whitened output unit
+
+    def predict(self, x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
+        """Every member's next state ``[K, n]`` at state ``x [n]`` and command ``u [m]``."""
+        xu = np.concatenate([np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64)])
+        y = (xu @ self._A + self._c).reshape(self.members, self.n)
+        if self._W0 is not None:
+            h = self._act(xu @ self._W0 + self._b0).reshape(self.members, 1, self._h0)
+            for W, b in self._hidden:
+                h = self._act(h @ W + b)
+            y = y + (h @ self._W_out)[:, 0, :]
+        return y
+
+    def per_channel(self, x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
+        """``sd [n]``: the members' standard deviation (``ddof = 0``) of each next-state output
+        at ``x [n]``, ``u [m]``, in the state's units (``state_units``); 0, to rounding,
+        where the members agree (computed on the differences from member 0's prediction, a
+        shift the deviation does not see, so no large mean cancels)."""
+        d = self.predict(x, u)
+        d = d - d[0]
+        d = d - np.add.reduce(d, axis=0) / self.members
+        return np.sqrt(np.add.reduce(d * d, axis=0) / self.members)
+
+    def __call__(self, x: ArrayLike, u: ArrayLike) -> float:
+        """The spread (class docstring) at ``x [n]``, ``u [m]``: a float >= 0 (NaN when the
+        point or a prediction is not finite)."""
+        w = self.per_channel(x, u) * self._scale
+        return float(np.sqrt(np.add.reduce(w * w) / self.n))
+
+
+#: the hidden activations of ``dynamics.ACTIVATIONS``, in numpy (:class:`EnsembleSpread`)
+_NUMPY_ACTIVATIONS: dict[str, Any] = {
+    "relu": lambda a: np.maximum(a, 0.0),
+    "tanh": np.tanh,
+    "softplus": lambda a: np.logaddexp(0.0, a),
+}
+
+
 class MPC:
     """iLQR model-predictive path tracking (module docstring).
 
@@ -605,6 +753,12 @@ class MPC:
         spec: the vehicle (bounds, dt, safe command and its rate limits).
         config: receding-horizon settings.
         name: the controller's name in reports.
+        coverage: the model's training coverage: the OOD score of each step (None: none).
+        ensemble: the learned model's ensemble members (``dynamics.load_ensemble``; member 0
+            is the model the solver plans on, ``model_params``): each solved step records
+            their predictive spread (``StepRecord.spread``, :class:`EnsembleSpread`) and
+            ``MPCConfig.risk_weight`` may act on it. None or a single member: no spread (NaN),
+            the MPC as without one.
     """
 
     def __init__(
@@ -616,6 +770,7 @@ class MPC:
         config: MPCConfig = MPCConfig(),
         name: str = "nnilqr",
         coverage: Coverage | None = None,
+        ensemble: Sequence[MLPModel] | None = None,
     ) -> None:
         if problem.horizon_points != config.window_points:
             raise ValueError(
@@ -659,6 +814,16 @@ class MPC:
                 f"MPC: the coverage has {coverage.d} channels, the model's (x, u) {n_cov}"
             )
         self.coverage = coverage
+        #: the ensemble's spread (None without two or more members: ``StepRecord.spread`` NaN)
+        self.ensemble: EnsembleSpread | None = None
+        if ensemble is not None and len(ensemble) > 1:
+            self.ensemble = EnsembleSpread(ensemble)
+            n_model = problem._kinematics.model_dim
+            if (self.ensemble.n, self.ensemble.m) != (n_model, problem.m):
+                raise ValueError(
+                    f"MPC: the ensemble maps {self.ensemble.n} states x {self.ensemble.m} "
+                    f"commands, the problem's model {n_model} x {problem.m}"
+                )
         self._settings = config.settings
         #: the backend that solves (``config.backend``, or "jax" when the compiled kernel does
         #: not know the problem; ``backend_note`` then says why)
@@ -897,6 +1062,12 @@ class MPC:
         if ood and self.config.ood_policy == "slow":  # the speed columns of point and window
             point[5] *= self.config.ood_slow_factor
             window[:, 5] *= self.config.ood_slow_factor
+        if self.config.risk_weight > 0.0 and self.ensemble is not None:  # config: risk_weight
+            u_now = self.plan[0] if self.started else self.u_last
+            risk = self.config.risk_weight * self.ensemble(xm, u_now)
+            if math.isfinite(risk):
+                point[5] /= 1.0 + risk
+                window[:, 5] /= 1.0 + risk
         if abs(v) < self.config.launch_speed:  # leaving rest (config: launch_speed)
             launch_floor(point, window, self.config.launch_speed)
         steer = 0.0 if obs.steer is None else float(obs.steer)
@@ -946,10 +1117,12 @@ class MPC:
         self.started = True
         u = self._emit(U[0])
         self.plan = _shift(U, 1)
+        spread = math.nan if self.ensemble is None else self.ensemble(xm, u)
         ms = (time.perf_counter() - t0) * 1e3
         return u, self._record(
-            status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms
-        )
+            status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms,
+            spread=spread,
+        )  # fmt: skip
 
 
 def launch_floor(point: NDArray[np.float64], window: NDArray[np.float64], speed: float) -> None:

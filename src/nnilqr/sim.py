@@ -25,7 +25,8 @@ true position ``s_true, cte_true, heading_err_true, v_ref`` and of the GNSS posi
 ``cte_meas, v_ref_meas``; the commands ``u_<name>``; the controller's record ``s_ctrl,
 cte_ctrl`` (its own projection of the estimated pose), ``status, iterations, cost, solve_ms,
 fallback, safe_stop, ood`` (the OOD score against the model's training coverage, NaN
-without one); and ``step_ms`` (estimator + controller).
+without one), ``spread`` (the ensemble's predictive spread, ``StepRecord.spread``: NaN without
+an ensemble and on steps that did not solve); and ``step_ms`` (estimator + controller).
 """
 
 from __future__ import annotations
@@ -391,6 +392,7 @@ def run(
                 "fallback": rec.fallback,
                 "safe_stop": rec.safe_stop,
                 "ood": rec.ood,
+                "spread": rec.spread,
                 "step_ms": step_ms,
             }
             for name, val in zip(spec.control_names, u, strict=True):

@@ -24,8 +24,12 @@ controller can see, so it cannot tell controllers apart (``nominal-vn300`` shows
 Controllers: ``nnilqr`` (the iLQR-MPC on the MLP trained on simulated joystick driving,
 ``experiments.make_controller``) and the classical baselines (pure pursuit, Stanley, LQR, each
 on the vehicles whose command interface it knows, with their tuned defaults), on the same
-plant, reference, sensors and seed. A seed seeds the plant, the sensors and the odometry noise
-of a run (``sim.run``); the reference is the paper's recorded one (seed 0).
+plant, reference, sensors and seed. ``StressConfig.params`` (``nnilqr stress --params DIR``)
+replaces the defaults by ``nnilqr tune``'s ``<controller>.toml`` files
+(``experiments.tuned_file``: ``DIR/<vehicle>/<controller>.toml`` or ``DIR/<controller>.toml``);
+a controller without a file keeps its defaults, and the results say which file each used.
+A seed seeds the plant, the sensors and the odometry noise of a run (``sim.run``); the
+reference is the paper's recorded one (seed 0).
 
 Per (vehicle, scenario, controller) the table gives the number of runs, completed runs and
 runs with a safe stop, and, over the COMPLETED runs only, the mean and 95 % Student-t interval
@@ -216,6 +220,8 @@ class StressConfig:
         epochs: training epochs for such a model.
         jobs: worker processes (None: the CPU cores).
         progress: show progress bars.
+        params: a folder of ``nnilqr tune``'s ``<controller>.toml`` files (module docstring),
+            or None: every controller keeps its defaults.
     """
 
     vehicles: tuple[str, ...] = ("gem", "warthog")
@@ -230,6 +236,7 @@ class StressConfig:
     epochs: int = 200
     jobs: int | None = None
     progress: bool = True
+    params: Path | None = None
 
     def __post_init__(self) -> None:
         if not self.vehicles:
@@ -259,6 +266,8 @@ class StressConfig:
         j = self.jobs
         if j is not None and (isinstance(j, bool) or not isinstance(j, int) or j < 1):
             raise ValueError(f"StressConfig.jobs must be an integer >= 1 or None, got {j!r}")
+        if self.params is not None and not Path(self.params).is_dir():
+            raise ValueError(f"StressConfig.params: {self.params} is not a folder")
 
     @classmethod
     def quick(cls, **over: Any) -> StressConfig:
@@ -338,8 +347,29 @@ def base_reference(vehicle: str, config: StressConfig) -> Reference:
     return refs[key]
 
 
-def run_one(task: RunTask, config: StressConfig, model_path: Path | None) -> dict[str, Any]:
-    """Worker task: one run; returns its row (the run's metrics, completion, safe stops)."""
+def tuned(config: StressConfig) -> tuple[dict[tuple[str, str], Any], dict[str, dict[str, str]]]:
+    """The settings of every (vehicle, controller) of the plan from ``config.params``
+    (``experiments.tuned_settings``): ``({(vehicle, controller): settings or None}, {vehicle:
+    {controller: file or "defaults"}})``.
+
+    Raises:
+        ValueError: a bad file (naming it and the key).
+    """
+    settings: dict[tuple[str, str], Any] = {}
+    sources: dict[str, dict[str, str]] = {}
+    for t in plan(config):
+        key = (t.vehicle, t.controller)
+        if key not in settings:
+            settings[key], source = experiments.tuned_settings(config.params, *key)
+            sources.setdefault(t.vehicle, {})[t.controller] = source
+    return settings, sources
+
+
+def run_one(
+    task: RunTask, config: StressConfig, model_path: Path | None, settings: Any = None
+) -> dict[str, Any]:
+    """Worker task: one run; returns its row (the run's metrics, completion, safe stops).
+    ``settings``: the controller's tuned settings (:func:`tuned`), or None for its defaults."""
     t0 = time.perf_counter()
     vdef = vehicles.get(task.vehicle)
     sc = scenario(task.scenario)
@@ -352,8 +382,13 @@ def run_one(task: RunTask, config: StressConfig, model_path: Path | None) -> dic
         if key not in _CACHE["models"]:
             _CACHE["models"][key] = dynamics.load(model_path)
         model = _CACHE["models"][key]
+    kw: dict[str, Any] = {}
+    if settings is not None and task.controller == experiments.NNILQR:
+        kw = dict(formulation=settings.formulation, config=settings.mpc, weights=settings.weights)
+    elif settings is not None:
+        kw = {"params": settings}
     ctrl = experiments.make_controller(
-        task.controller, vdef, ref, model=model, cache=_CACHE["problems"]
+        task.controller, vdef, ref, model=model, cache=_CACHE["problems"], **kw
     )
     plant = vdef.plant(terrain=sc.terrain)[0]
     result = sim.run(
@@ -502,15 +537,22 @@ def run_suite(
 
     Returns:
         ``{"config", "runs" (rows in plan order), "table" (:func:`summarize`), "verdicts",
+        "params" (per vehicle and controller, the settings file used or ``"defaults"``),
         "timings"}``.
 
     Raises:
+        ValueError: no run applies, or a bad settings file in ``config.params``.
         KeyboardInterrupt: on Ctrl-C, after the workers were stopped.
     """
     console = console or Console()
     tasks = plan(config)
     if not tasks:
         raise ValueError("stress: no scenario applies to the selected vehicles and controllers")
+    settings, sources = tuned(config)
+    if config.params is not None:
+        for v, used in sources.items():
+            for c, source in used.items():
+                console.print(f"{v} {c} parameters: {source}", soft_wrap=True)
     models: dict[str, Path] = {v: Path(p) for v, p in config.models.items()}
     need = sorted({t.vehicle for t in tasks if t.controller == experiments.NNILQR} - set(models))
     t0 = time.perf_counter()
@@ -530,8 +572,12 @@ def run_suite(
             t_runs = time.perf_counter()
             with experiments.interrupts_ignored():
                 futs = {
-                    pool.submit(run_one, t, config, models.get(t.vehicle)): t.index for t in tasks
-                }
+                    pool.submit(
+                        run_one, t, config, models.get(t.vehicle),
+                        settings[(t.vehicle, t.controller)],
+                    ): t.index
+                    for t in tasks
+                }  # fmt: skip
             rows = _gather(pool, futs, bar, "stress runs")
     except BaseException:
         experiments.stop_pool(pool)
@@ -548,6 +594,7 @@ def run_suite(
         "runs": runs,
         "table": table,
         "verdicts": verdicts(table),
+        "params": sources,
         "timings": {
             "wall_s": wall,
             "runs_wall_s": time.perf_counter() - t_runs,
@@ -625,6 +672,11 @@ def markdown(results: Mapping[str, Any]) -> str:
             f"nnilqr: {counts['win']} win(s), {counts['tie']} tie(s), {counts['loss']} loss(es) "
             f"in {len(results['verdicts'])} scenario(s).",
         ]
+    used = results.get("params", {})
+    if any(s != "defaults" for per in used.values() for s in per.values()):
+        lines += ["", "Parameters: " + "; ".join(
+            f"{v} {c}: {s}" for v, per in used.items() for c, s in per.items()
+        ) + "."]  # fmt: skip
     tim = results["timings"]
     lines += ["", f"{tim['runs']} runs, {tim['steps']} control steps, {tim['jobs']} worker(s), "
               f"{tim['wall_s']:.0f} s."]  # fmt: skip

@@ -25,9 +25,11 @@ Tracks: names of ``tracks.load_reference``, or ``s-curve:SECONDS`` for the short
 
 Outputs (:func:`write`): ``<controller>.toml`` (``nnilqr``: the ``mpc.toml`` layout that
 ``control_config.effective`` and ``nnilqr track --mpc-config`` read; a baseline: its
-parameter dataclass's fields under ``[params]``) and ``<controller>-tune.json`` (every trial,
-the best, the evaluation of the defaults and the tuned set on the evaluation tracks, the
-wall time).
+parameter dataclass's fields under ``[params]``, which ``baselines.load_params`` and the
+``--params`` option of ``nnilqr track``, ``stress`` and ``paper`` read) and
+``<controller>-tune.json`` (every trial, the best, the evaluation of the defaults and the
+tuned set on the evaluation tracks, the wall time). Both files name the controller and the
+vehicle (``controller``, ``vehicle``), so a file is never applied to another.
 """
 
 from __future__ import annotations
@@ -306,20 +308,21 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
 
 
 def config_toml(controller: str, vehicle: str, values: Mapping[str, float]) -> str:
-    """The tuned settings as TOML (module docstring, "Outputs")."""
+    """The tuned settings as TOML (module docstring, "Outputs"): ``controller`` and
+    ``vehicle`` keys, then ``[mpc]`` and ``[weights]`` (``nnilqr``, read by
+    ``control_config.effective``) or ``[params]`` (a baseline, read by
+    ``baselines.load_params``)."""
     settings = build(controller, vehicle, values)
+    data: dict[str, Any] = {"controller": controller, "vehicle": vehicles.get(vehicle).name}
     if controller == experiments.NNILQR:
         w: TrackingWeights = settings["weights"]
         weights = {k: float(getattr(w, k)) for k in WEIGHT_FIELDS}
         weights["control"] = [float(c) for c in w.control]
-        data: dict[str, Any] = {"mpc": {"horizon": settings["horizon"]}, "weights": weights}
+        data.update(mpc={"horizon": settings["horizon"]}, weights=weights)
     else:
         p = settings["params"]
-        data = {
-            "controller": controller,
-            "params": {f.name: getattr(p, f.name) for f in dataclasses.fields(p)
-                       if isinstance(getattr(p, f.name), float)},
-        }  # fmt: skip
+        data["params"] = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)
+                          if isinstance(getattr(p, f.name), float)}  # fmt: skip
     head = f"# {controller} on {vehicle}, tuned by `nnilqr tune` (nnilqr.tune)\n"
     return head + tomli_w.dumps(data)
 

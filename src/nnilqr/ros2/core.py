@@ -519,6 +519,8 @@ class Plan:
         solve_ms: wall time of the solve (estimator and controller step), ms.
         seq: number of the solve since the last reset (1, 2, ...).
         ood: the controller's OOD score of the state it solved from (NaN when it has none).
+        spread: the controller's ensemble spread of the solve (``StepRecord.spread``; NaN
+            without an ensemble or when the step did not solve).
     """
 
     t: float
@@ -531,6 +533,7 @@ class Plan:
     solve_ms: float
     seq: int
     ood: float = math.nan
+    spread: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -560,6 +563,9 @@ class TickReport:
             the previous tick), or whose own work took longer than a period.
         ood: OOD score of the latest plan's state against the model's training coverage
             (NaN without one or before the first plan).
+        spread: the ensemble's predictive spread of the latest plan (``StepRecord.spread``,
+            whitened output units; NaN without an ensemble, before the first plan, or when
+            that solve failed).
     """
 
     status: str
@@ -579,6 +585,7 @@ class TickReport:
     solve_overruns: int = 0
     late_ticks: int = 0
     ood: float = math.nan
+    spread: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -764,6 +771,7 @@ class ControlLoop:
                 solve_ms=ms,
                 seq=self.solves,
                 ood=float(getattr(rec, "ood", math.nan)),
+                spread=float(getattr(rec, "spread", math.nan)),
             )
             self._plan = plan
             return plan
@@ -810,6 +818,7 @@ class ControlLoop:
             solve_overruns=self.solve_overruns,
             late_ticks=self.late_ticks,
             ood=math.nan if plan is None else plan.ood,
+            spread=math.nan if plan is None else plan.spread,
         )
 
     def tick(self, now: float | None = None) -> tuple[NDArray[np.float64], TickReport]:
