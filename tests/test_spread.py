@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from nnilqr import dynamics, vehicles
 from nnilqr.dynamics import ACTIVATIONS, MLPModel, Normalizer
 from nnilqr.mpc import EnsembleSpread
 
@@ -135,3 +136,24 @@ def test_an_ensemble_model_file_gives_the_mpc_its_members(tmp_path) -> None:
             assert np.isnan(rec.spread)
     nominal = experiments.make_controller("ilqr-nominal", "warthog", ref, ensemble=members)
     assert nominal.ensemble is None  # the nominal model has no ensemble
+
+
+def test_the_ros2_node_plans_with_every_member_of_the_model_file(tmp_path) -> None:
+    """The node's MPC (``ros2.core.build_mpc`` and ``mpc_factory``) loads the whole ensemble:
+    the diagnostics' spread is then a number, and a K = 1 file keeps it NaN."""
+    from nnilqr import tracks
+    from nnilqr.ros2 import core
+
+    two = dynamics.save(random_mlp(0), tmp_path / "two.npz", members=[random_mlp(1)])
+    one = dynamics.save(random_mlp(0), tmp_path / "one.npz")
+    ref = tracks.load_reference("warthog-combination", vehicle="warthog")
+    config = core.controller_config(vehicles.get("warthog"))
+    for path, k in ((two, 2), (one, None)):
+        for mpc in (
+            core.build_mpc("warthog", path, ref),
+            core.mpc_factory("warthog", path, config)(ref),
+        ):
+            if k is None:
+                assert mpc.ensemble is None
+            else:
+                assert mpc.ensemble is not None and mpc.ensemble.members == k

@@ -257,10 +257,11 @@ def test_tuned_nnilqr_file_sets_the_mpc_of_the_suite(tmp_path, monkeypatch) -> N
         seen.update(kw)
         raise Built
 
-    monkeypatch.setattr(stress.dynamics, "load", lambda path: "a model")
+    monkeypatch.setattr(stress.dynamics, "load_ensemble", lambda path: ("a model", "another"))
     monkeypatch.setattr(experiments, "make_controller", spy)
     task = stress.plan(config)[0]
     with pytest.raises(Built):
         stress.run_one(task, config, tmp_path / "m.npz", settings[("gem", "nnilqr")])
     assert seen["config"].horizon == 33 and seen["weights"].cross_track == 2.75
     assert seen["formulation"] == "frenet" and seen["model"] == "a model"
+    assert seen["ensemble"] == ("a model", "another")  # every member: the step's spread

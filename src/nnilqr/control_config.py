@@ -64,6 +64,7 @@ UNITS: Mapping[str, str] = {
     "mpc.stale_pose_after": "s",
     "mpc.stale_pose_speed": "m/s",
     "mpc.launch_speed": "m/s",
+    "mpc.risk_weight": "per unit of spread (whitened)",
     "mpc.adaptation_max_deviation": "whitened units",
     "mpc.adaptation_prior_variance": "whitened units^2",
     "weights.cross_track": "1/m^2",

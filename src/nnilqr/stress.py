@@ -379,14 +379,17 @@ def run_one(
         if model_path is None:
             raise ValueError(f"stress: no model for {task.vehicle} (nnilqr needs one)")
         key = str(model_path)
-        if key not in _CACHE["models"]:
-            _CACHE["models"][key] = dynamics.load(model_path)
-        model = _CACHE["models"][key]
+        if key not in _CACHE["models"]:  # every member: the MPC plans on member 0
+            _CACHE["models"][key] = dynamics.load_ensemble(model_path)
+        members = _CACHE["models"][key]
+        model = members[0]
     kw: dict[str, Any] = {}
     if settings is not None and task.controller == experiments.NNILQR:
         kw = dict(formulation=settings.formulation, config=settings.mpc, weights=settings.weights)
     elif settings is not None:
         kw = {"params": settings}
+    if model is not None:
+        kw["ensemble"] = members
     ctrl = experiments.make_controller(
         task.controller, vdef, ref, model=model, cache=_CACHE["problems"], **kw
     )

@@ -168,7 +168,10 @@ def build_mpc(
     model = load_model(vehicle, model_path)
     cfg = config if config is not None else MPCConfig(horizon=default_horizon(vehicle))
     problem, params = build_problem(vehicle, model, cfg.window_points, formulation, weights)
-    return MPC(problem, params, reference, vehicle_spec(vehicle), cfg, coverage=_coverage(model))
+    return MPC(
+        problem, params, reference, vehicle_spec(vehicle), cfg, coverage=_coverage(model),
+        ensemble=dynamics.load_ensemble(model_path),
+    )  # fmt: skip
 
 
 def _coverage(model: dynamics.MLPModel) -> Coverage | None:
@@ -190,9 +193,12 @@ def mpc_factory(
     )
     spec = vehicle_spec(vehicle)
     coverage = _coverage(model)
+    members = dynamics.load_ensemble(model_path)  # K = 1: no spread (StepRecord.spread NaN)
 
     def make(reference: Reference) -> MPC:
-        return MPC(problem, params, reference, spec, config.mpc, coverage=coverage)
+        return MPC(
+            problem, params, reference, spec, config.mpc, coverage=coverage, ensemble=members
+        )
 
     return make
 
