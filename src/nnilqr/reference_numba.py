@@ -56,23 +56,17 @@ class PackedPath(NamedTuple):
     ``K`` grid points, ``K - 1`` polynomial pieces:
 
     - ``s, x, y [K]``: the arc-length grid and the polyline through the grid points, m;
-    - ``cx, cy [4, K - 1]``: the position spline per coordinate (highest power first);
-    - ``dcx, dcy [3, K - 1]``: its derivative (as ``CubicSpline.derivative`` gives it);
-    - ``ch [4, K - 1]``: the heading spline, trend removed (``heading = h(s) + trend s``);
-    - ``ck [4, K - 1]``: curvature; ``cv [4, K - 1]``: speed (PCHIP);
+    - ``c [5, 4, K - 1]``: the cubic pieces (highest power first) of x, y, the heading with its
+      trend removed (``heading = h(s) + trend s``), the curvature and the speed (PCHIP);
+    - ``d [2, 3, K - 1]``: the pieces of dx/ds, dy/ds (as ``CubicSpline.derivative`` gives);
     - ``scalars [5]``: ``(length, ds, turning, trend, closed)``, closed as 1.0 / 0.0.
     """
 
     s: NDArray[np.float64]
     x: NDArray[np.float64]
     y: NDArray[np.float64]
-    cx: NDArray[np.float64]
-    cy: NDArray[np.float64]
-    dcx: NDArray[np.float64]
-    dcy: NDArray[np.float64]
-    ch: NDArray[np.float64]
-    ck: NDArray[np.float64]
-    cv: NDArray[np.float64]
+    c: NDArray[np.float64]
+    d: NDArray[np.float64]
     scalars: NDArray[np.float64]
 
 
@@ -118,20 +112,14 @@ def pack(
                 "arc-length grid"
             )
 
-    def c(a: Any) -> NDArray[np.float64]:
-        return np.ascontiguousarray(a, dtype=np.float64)
-
+    c = np.stack([sxy.c[:, :, 0], sxy.c[:, :, 1], sh.c, sk.c, sv.c])
+    d = np.stack([dxy.c[:, :, 0], dxy.c[:, :, 1]])
     return PackedPath(
         s=grid,
-        x=c(x),
-        y=c(y),
-        cx=c(sxy.c[:, :, 0]),
-        cy=c(sxy.c[:, :, 1]),
-        dcx=c(dxy.c[:, :, 0]),
-        dcy=c(dxy.c[:, :, 1]),
-        ch=c(sh.c),
-        ck=c(sk.c),
-        cv=c(sv.c),
+        x=np.ascontiguousarray(x, dtype=np.float64),
+        y=np.ascontiguousarray(y, dtype=np.float64),
+        c=np.ascontiguousarray(c, dtype=np.float64),
+        d=np.ascontiguousarray(d, dtype=np.float64),
         scalars=np.array([length, ds, turning, float(trend), 1.0 if closed else 0.0]),
     )
 
@@ -152,11 +140,12 @@ def _interval(grid: NDArray[np.float64], s: float) -> int:
 
 
 @numba.njit(cache=True)
-def _poly(c: NDArray[np.float64], i: int, z: float) -> float:
-    """Piece ``i`` of coefficients ``c [k, pieces]`` (highest power first) at offset ``z``."""
-    r = c[0, i]
-    for j in range(1, c.shape[0]):
-        r = r * z + c[j, i]
+def _poly(c: NDArray[np.float64], q: int, i: int, z: float) -> float:
+    """Piece ``i`` of curve ``q`` of ``c [curves, k, pieces]`` (highest power first) at
+    offset ``z``."""
+    r = c[q, 0, i]
+    for j in range(1, c.shape[1]):
+        r = r * z + c[q, j, i]
     return r
 
 
@@ -179,11 +168,7 @@ def _wrap_angle(a: float) -> float:
 @numba.njit(cache=True)
 def _sample_into(
     grid: NDArray[np.float64],
-    cx: NDArray[np.float64],
-    cy: NDArray[np.float64],
-    ch: NDArray[np.float64],
-    ck: NDArray[np.float64],
-    cv: NDArray[np.float64],
+    c: NDArray[np.float64],
     scalars: NDArray[np.float64],
     s: float,
     out: NDArray[np.float64],
@@ -198,28 +183,19 @@ def _sample_into(
         sw = min(max(s, 0.0), length)
     i = _interval(grid, sw)
     z = sw - grid[i]
-    out[0] = _poly(cx, i, z)
-    out[1] = _poly(cy, i, z)
-    out[2] = _poly(ch, i, z) + trend * sw + turning * lap
-    out[3] = _poly(ck, i, z)
-    out[4] = _poly(cv, i, z)
+    for q in range(5):
+        out[q] = _poly(c, q, i, z)
+    out[2] += trend * sw + turning * lap
 
 
 @numba.njit(cache=True)
 def _sample_kernel(
-    grid: NDArray[np.float64],
-    cx: NDArray[np.float64],
-    cy: NDArray[np.float64],
-    ch: NDArray[np.float64],
-    ck: NDArray[np.float64],
-    cv: NDArray[np.float64],
-    scalars: NDArray[np.float64],
-    s: NDArray[np.float64],
+    grid: NDArray[np.float64], c: NDArray[np.float64], scalars: NDArray[np.float64], s: NDArray
 ) -> NDArray[np.float64]:
     out = np.empty((5, s.size))
     r = np.empty(5)
     for j in range(s.size):
-        _sample_into(grid, cx, cy, ch, ck, cv, scalars, s[j], r)
+        _sample_into(grid, c, scalars, s[j], r)
         for q in range(5):
             out[q, j] = r[q]
     return out
@@ -228,10 +204,8 @@ def _sample_kernel(
 @numba.njit(cache=True)
 def _foot_terms(
     grid: NDArray[np.float64],
-    cx: NDArray[np.float64],
-    cy: NDArray[np.float64],
-    dcx: NDArray[np.float64],
-    dcy: NDArray[np.float64],
+    c: NDArray[np.float64],
+    d: NDArray[np.float64],
     scalars: NDArray[np.float64],
     s: float,
     px: float,
@@ -241,10 +215,10 @@ def _foot_terms(
     sw = _wrap_s(s, scalars[0], scalars[4] != 0.0)
     i = _interval(grid, sw)
     z = sw - grid[i]
-    ex, ey = _poly(cx, i, z) - px, _poly(cy, i, z) - py
-    tx, ty = _poly(dcx, i, z), _poly(dcy, i, z)
-    ax = 2.0 * dcx[0, i] * z + dcx[1, i]  # P'' from the derivative's own pieces
-    ay = 2.0 * dcy[0, i] * z + dcy[1, i]
+    ex, ey = _poly(c, 0, i, z) - px, _poly(c, 1, i, z) - py
+    tx, ty = _poly(d, 0, i, z), _poly(d, 1, i, z)
+    ax = 2.0 * d[0, 0, i] * z + d[0, 1, i]  # P'' from the derivative's own pieces
+    ay = 2.0 * d[1, 0, i] * z + d[1, 1, i]
     return ex * tx + ey * ty, tx * tx + ty * ty + ex * ax + ey * ay, ex * ex + ey * ey
 
 
@@ -298,13 +272,8 @@ def _project_kernel(
     grid: NDArray[np.float64],
     grid_x: NDArray[np.float64],
     grid_y: NDArray[np.float64],
-    cx: NDArray[np.float64],
-    cy: NDArray[np.float64],
-    dcx: NDArray[np.float64],
-    dcy: NDArray[np.float64],
-    ch: NDArray[np.float64],
-    ck: NDArray[np.float64],
-    cv: NDArray[np.float64],
+    c: NDArray[np.float64],
+    d: NDArray[np.float64],
     scalars: NDArray[np.float64],
     px: float,
     py: float,
@@ -317,8 +286,8 @@ def _project_kernel(
     a, b = s0 - ds, s0 + ds
     if not closed:
         a, b = min(max(a, 0.0), length), min(max(b, 0.0), length)
-    ga, _, da = _foot_terms(grid, cx, cy, dcx, dcy, scalars, a, px, py)
-    gb, _, db = _foot_terms(grid, cx, cy, dcx, dcy, scalars, b, px, py)
+    ga, _, da = _foot_terms(grid, c, d, scalars, a, px, py)
+    gb, _, db = _foot_terms(grid, c, d, scalars, b, px, py)
     if ga <= 0.0 and gb >= 0.0 and b > a:
         lo, hi = a, b  # g(lo) <= 0 <= g(hi)
         if ga == 0.0:
@@ -331,7 +300,7 @@ def _project_kernel(
         for _ in range(200):
             if hi - lo <= _ROOT_TOL:
                 break
-            g, dg, _ = _foot_terms(grid, cx, cy, dcx, dcy, scalars, s, px, py)
+            g, dg, _ = _foot_terms(grid, c, d, scalars, s, px, py)
             if g == 0.0:
                 break
             if g < 0.0:
@@ -351,7 +320,7 @@ def _project_kernel(
                 step_prev = 0.5 * (hi - lo)
                 s = 0.5 * (lo + hi)
     else:  # no bracket: the nearest of the cell's ends and the grid point
-        _, _, d0 = _foot_terms(grid, cx, cy, dcx, dcy, scalars, s0, px, py)
+        _, _, d0 = _foot_terms(grid, c, d, scalars, s0, px, py)
         s = a
         best = da
         if d0 < best:
@@ -359,7 +328,7 @@ def _project_kernel(
         if db < best:
             s = b
     r = np.empty(5)
-    _sample_into(grid, cx, cy, ch, ck, cv, scalars, s, r)
+    _sample_into(grid, c, scalars, s, r)
     out = np.empty(8)
     out[0] = s
     out[1] = -(px - r[0]) * math.sin(r[2]) + (py - r[1]) * math.cos(r[2])
@@ -380,7 +349,7 @@ def sample(path: PackedPath, s: NDArray[np.float64]) -> NDArray[np.float64]:
     """The reference at finite arc lengths ``s [W]`` (m) -> ``[5, W]`` rows ``(x, y,
     heading, curvature, speed)`` (m, m, rad, 1/m, m/s), as ``Reference.sample``."""
     s = np.ascontiguousarray(s, dtype=np.float64)
-    return _sample_kernel(path.s, path.cx, path.cy, path.ch, path.ck, path.cv, path.scalars, s)
+    return _sample_kernel(path.s, path.c, path.scalars, s)
 
 
 def project(
@@ -390,6 +359,6 @@ def project(
     cross_track, heading_error, speed, curvature, x_ref, y_ref, heading_ref)``, the fields of
     ``reference.Projection`` in order. Inputs are checked by the caller (module docstring)."""
     return _project_kernel(
-        path.s, path.x, path.y, path.cx, path.cy, path.dcx, path.dcy, path.ch, path.ck, path.cv,
-        path.scalars, float(px), float(py), float(ph), float(s_prev), float(window),
+        path.s, path.x, path.y, path.c, path.d, path.scalars,
+        float(px), float(py), float(ph), float(s_prev), float(window),
     )  # fmt: skip
