@@ -383,6 +383,54 @@ def test_ctrl_c_ends_the_campaign_with_one_line(tmp_path: Path) -> None:
     assert not (out / "faults.json").exists()
 
 
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (Linux /proc)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs Linux /proc")
+def test_sigterm_to_the_parent_stops_its_workers_too(tmp_path: Path) -> None:
+    """SIGTERM to the command alone (a job runner's timeout, ``kill PID``): the workers are
+    stopped as for Ctrl-C, one line, exit 143, nothing written, no worker left running."""
+    out = tmp_path / "faults"
+    cmd = [sys.executable, "-m", "nnilqr.cli", "faults", "--quick", "--out", str(out)]
+    cmd += ["--vehicle", "gem", "--jobs", "2"]
+    env = dict(os.environ, COLUMNS="120")
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        start_new_session=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 120.0
+    while len(_workers(proc.pid)) < 2 and time.monotonic() < deadline:
+        time.sleep(0.5)
+    workers = [w for w in _workers(proc.pid) if "resource_tracker" not in _cmdline(w)]
+    assert workers, "the campaign started no worker"
+    time.sleep(5.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err, err
+    assert [line for line in err.splitlines() if line.strip()] == [
+        "terminated: fault campaign stopped, nothing written"
+    ]
+    assert not (out / "faults.json").exists()
+    deadline = time.monotonic() + 20.0
+    while any(map(_alive, workers)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [w for w in workers if _alive(w)], "workers still running after SIGTERM"
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
 def test_fixes_with_nan_positions_end_with_a_result_not_an_exception() -> None:
     """A receiver that reports valid fixes with NaN positions from the start: the run ends
     with its reason and NaN measured figures, it does not raise."""

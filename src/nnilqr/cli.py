@@ -30,6 +30,8 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
+import threading
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -179,19 +181,38 @@ def _user_errors() -> Iterator[None]:
 
 #: exit code after Ctrl-C (128 + SIGINT, the shell's convention)
 EXIT_INTERRUPTED = 130
+#: exit code after SIGTERM (128 + SIGTERM)
+EXIT_TERMINATED = 143
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that it takes the same way out."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated
 
 
 @contextlib.contextmanager
 def _interrupt_is_one_line(what: str) -> Iterator[None]:
-    """Ctrl-C inside: one line on stderr (``interrupted: <what>``), exit code 130, no
-    traceback (the workers ignore SIGINT; the command stops them)."""
+    """Ctrl-C or SIGTERM inside (a terminal, a job runner's timeout, systemd): the workers
+    are stopped as for Ctrl-C, then one line on stderr (``interrupted: <what>`` or
+    ``terminated: <what>``), exit code 130 or 143, no traceback (the workers ignore SIGINT;
+    the command stops them)."""
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, _raise_terminated) if main else None
     try:
         yield
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         from rich.console import Console
 
-        Console(stderr=True).print(f"[yellow]interrupted:[/] {what}", soft_wrap=True)
-        raise typer.Exit(EXIT_INTERRUPTED) from None
+        term = isinstance(exc, _Terminated)
+        word = "terminated" if term else "interrupted"
+        Console(stderr=True).print(f"[yellow]{word}:[/] {what}", soft_wrap=True)
+        raise typer.Exit(EXIT_TERMINATED if term else EXIT_INTERRUPTED) from None
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, old)
 
 
 def _check_files(paths: Sequence[Path], what: str = "data file") -> None:
@@ -241,6 +262,14 @@ def _pair_key(*ids: Any) -> Any:
     a = np.stack([np.asarray(i) for i in ids], axis=1)
     change = np.any(np.diff(a, axis=0) != 0, axis=1)
     return np.concatenate([[0], np.cumsum(change)]).astype(np.int64)
+
+
+def _rollout_fields(rollout_steps: int | None) -> dict[str, int]:
+    """FitConfig fields of ``--rollout-steps H``: ``rollout_steps`` (and with ``H = 1`` a
+    window at every row, the paper's one-step loss); none when the option is not given."""
+    if rollout_steps is None:
+        return {}
+    return {"rollout_steps": rollout_steps, **({"rollout_stride": 1} if rollout_steps == 1 else {})}
 
 
 def _auto_block(duration_s: float, default: float, blocks: int = 10) -> float:
@@ -487,6 +516,18 @@ FormatOpt = Annotated[
 ]
 
 
+RolloutStepsOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--rollout-steps",
+        help="Training loss over open-loop rollouts of H steps: the model rolled out from each "
+        "window's measured first state under the logged commands, loss = mean squared "
+        "whitened error over the H steps; windows never cross a segment or session border. "
+        "1 is the paper's one-step loss. Default: FitConfig's (10).",
+    ),
+]
+
+
 @app.command()
 def train(
     vehicle: VehicleOpt,
@@ -524,6 +565,7 @@ def train(
             "others give the predictive spread that validate reports.",
         ),
     ] = 1,
+    rollout_steps: RolloutStepsOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Print nothing.")] = False,
 ) -> None:
     """Learn the vehicle's dynamics (the paper's MLP) from driving logs.
@@ -554,6 +596,8 @@ def train(
         raise _fail(f"--epochs must be >= 1, got {epochs}")
     if ensemble < 1:
         raise _fail(f"--ensemble must be >= 1, got {ensemble}")
+    if rollout_steps is not None and rollout_steps < 1:
+        raise _fail(f"--rollout-steps must be >= 1, got {rollout_steps}")
     _check_out(out, ".npz", "--out", force)
     console = _console(quiet)
     t0 = time.perf_counter()
@@ -573,6 +617,7 @@ def train(
             epochs=epochs,
             seed=seed,
             block_seconds=_auto_block(len(train_ds) * ds.dt, FitConfig.block_seconds),
+            **_rollout_fields(rollout_steps),
         )
         units = dict(ds.units)
         members, summaries = fit_ensemble(
@@ -713,6 +758,15 @@ def validate_cmd(
     ] = 5,
     epochs: Annotated[int, typer.Option(help="With --by-session: maximum training epochs.")] = 100,
     seed: Annotated[int, typer.Option(help="With --by-session: training seed.")] = 0,
+    rollout_steps: Annotated[
+        int | None,
+        typer.Option(
+            "--rollout-steps",
+            help="With --by-session: each fold's training loss over open-loop rollouts of H "
+            "steps (as `train --rollout-steps`; 1 is the paper's one-step loss). Default: "
+            "FitConfig's (10).",
+        ),
+    ] = None,
     adapt: Annotated[
         bool,
         typer.Option(
@@ -763,6 +817,8 @@ def validate_cmd(
         _check_files([model], "model file")
     if chunks < 2:
         raise _fail(f"--chunks must be >= 2, got {chunks}")
+    if rollout_steps is not None and rollout_steps < 1:
+        raise _fail(f"--rollout-steps must be >= 1, got {rollout_steps}")
     with _user_errors():
         from nnilqr.dynamics import load_ensemble
         from nnilqr.logs import DatasetSpec
@@ -781,7 +837,7 @@ def validate_cmd(
         if by_session:
             _by_session(
                 ds, reports, data, labs, chunks, epochs, seed, console, quiet, json_out,
-                adapt_cfg,
+                adapt_cfg, rollout_steps,
             )  # fmt: skip
             return
         assert mdl is not None and model is not None
@@ -878,10 +934,12 @@ def _by_session(
     quiet: bool,
     json_out: Path | None,
     adapt_cfg: Any = None,
+    rollout_steps: int | None = None,
 ) -> None:
     """``validate --by-session``: leave-one-session-out on ``ds`` (one session alone is cut
     into ``chunks`` contiguous parts), with the held-out session's coverage (and with
-    ``adapt_cfg`` the online adaptation of each fold's model on its held-out session)."""
+    ``adapt_cfg`` the online adaptation of each fold's model on its held-out session); each
+    fold trains with ``rollout_steps`` (None: FitConfig's default)."""
     import dataclasses
 
     import numpy as np
@@ -900,7 +958,7 @@ def _by_session(
     ds = dataclasses.replace(ds, segment=_pair_key(ds.segment, ses), session=ses, sessions=sessions)
     units = dict(ds.units)
     block = _auto_block(len(ds) * ds.dt * (1 - 1 / len(sessions)), FitConfig.block_seconds)
-    cfg = FitConfig(epochs=epochs, seed=seed, block_seconds=block)
+    cfg = FitConfig(epochs=epochs, seed=seed, block_seconds=block, **_rollout_fields(rollout_steps))
     folds = leave_one_session_out(
         ds.x, ds.u, ds.x_next, ds.segment, ds.session, ds.sessions,
         state_names=ds.state_names, control_names=ds.control_names, dt=ds.dt,
