@@ -12,12 +12,14 @@ For the GEM and the Warthog (learned MLP, cached by ``bench_mpc.learned_model``)
    against the JAX functions on the recorded trajectories (max abs difference in the JSON; the
    run fails above 1e-8), and transcribed by multiple shooting (states and controls as
    variables, ``x_{t+1} = f(x_t, u_t)`` as equality constraints);
-3. each recorded problem is solved by: nnilqr box (the MPC's settings), nnilqr clamp (the
-   paper's bound handling), CasADi ``sqpmethod`` + ``qrqp`` (exact Hessian, ``max_iter`` 3),
-   IPOPT capped at 3 and at 20 iterations. Every solver starts from the same warm start (peers:
-   ``U0`` and its rollout). The cost each reaches is the cost of its controls *re-simulated*
-   through the JAX dynamics (multiple shooting's iterate can violate the dynamics; its own
-   objective and constraint violation are recorded too). Ratio = nnilqr time / peer time.
+3. each recorded problem is solved by: nnilqr box (the MPC's settings, ``ilqr.solve`` in JAX),
+   nnilqr numba box (the same solve by the compiled CPU kernel, the MPC's default backend,
+   ``ilqr_numba.solve``), nnilqr clamp (the paper's bound handling), CasADi ``sqpmethod`` +
+   ``qrqp`` (exact Hessian, ``max_iter`` 3), IPOPT capped at 3 and at 20 iterations. Every solver
+   starts from the same warm start (peers: ``U0`` and its rollout). The cost each reaches is the
+   cost of its controls *re-simulated* through the JAX dynamics (multiple shooting's iterate can
+   violate the dynamics; its own objective and constraint violation are recorded too). Ratio =
+   nnilqr time / peer time.
 
 Times are wall and process CPU per solve (median over repeats); the machine is shared, so the
 load average is recorded. Each (vehicle, N) case runs in a fresh spawned process (one process
@@ -66,7 +68,7 @@ from bench_mpc import (
     machine_info,
     sim_config_for_steps,
 )
-from nnilqr import dynamics, ilqr, sim, tracks
+from nnilqr import dynamics, ilqr, ilqr_numba, sim, tracks
 from nnilqr import mpc as mpc_module
 from nnilqr.vehicles import get as get_vehicle
 from nnilqr.vehicles.gem import GemParams
@@ -408,6 +410,18 @@ def compare(
                  "cost": resimulated_cost(problem, x0, sol.U, pr), "cost_start": J0,
                  "status": sol.status.name, "constraint_violation": 0.0}
             )  # fmt: skip
+        # the compiled CPU kernel (the MPC's default backend) on the same problem
+        run_nb = functools.partial(
+            ilqr_numba.solve, problem, np.asarray(x0), np.asarray(U0), pr, np.asarray(lo),
+            np.asarray(hi), box, mu0=float(c["mu0"]),
+        )  # fmt: skip
+        run_nb()  # compile or load from the disk cache
+        sol, w, cpu = _timed(run_nb, repeats)
+        rows.append(
+            {"step": c["step"], "solver": "nnilqr_numba_box", "wall_ms": w, "cpu_ms": cpu,
+             "cost": resimulated_cost(problem, x0, sol.U, pr), "cost_start": J0,
+             "status": sol.status.name, "constraint_violation": 0.0}
+        )  # fmt: skip
         X0 = np.asarray(_rollout_jit(problem)(jnp.asarray(x0), jnp.asarray(U0), pr))
         w0 = np.concatenate([X0.reshape(-1), np.clip(U0, lo, hi).reshape(-1)])
         lbx = np.concatenate([np.full(n * (N + 1), -np.inf), np.tile(lo, N)])

@@ -89,7 +89,8 @@ def test_bench_peers_smoke(tmp_path, model_cache):
     (check,) = doc["transcription"]
     assert check["max_abs_diff"] < 1e-8  # CasADi's gamma and cost are the JAX ones
     solvers = {s["solver"] for s in doc["summary"]}
-    assert {"nnilqr_box", "nnilqr_clamp", "casadi_sqp_qrqp_3it", "ipopt_3it"} <= solvers
+    assert {"nnilqr_box", "nnilqr_numba_box", "nnilqr_clamp", "casadi_sqp_qrqp_3it",
+            "ipopt_3it"} <= solvers  # fmt: skip
     for r in doc["rows"]:
         assert math.isfinite(r["cost"]) and r["cost"] >= 0
         assert r["wall_ms"] > 0
