@@ -421,6 +421,19 @@ def test_warthog_streams_zero_order_hold(tmp_path: Path) -> None:
         read_log(lone)
 
 
+def test_a_session_named_by_both_of_its_stream_files_is_refused(tmp_path: Path) -> None:
+    """Either stream file reads the whole session: naming both (or one twice) would weigh it
+    double and leak it across a validation split, so load_dataset refuses, naming both."""
+    odom, cmd, _, _ = write_streams(tmp_path)
+    names, controls, dt = WARTHOG.state_names, WARTHOG.control_names, WARTHOG.dt
+    one, _ = load_dataset([odom], "auto", names, controls, dt)
+    for paths in ([odom, cmd], [cmd, odom], [odom, odom]):
+        with pytest.raises(LogError, match=r"already read .* name each session once") as err:
+            load_dataset(paths, "auto", names, controls, dt)
+        assert str(paths[0]) in str(err.value) and paths[1].name in str(err.value)
+    assert len(one) > 0
+
+
 RELLIS_HEADER = "x,y,th,vel,w,v_cmd,w_cmd"
 
 

@@ -2362,6 +2362,27 @@ def to_dataset(
     )  # fmt: skip
 
 
+#: the meta keys of a log read from several files (a reader that finds a companion file)
+_COMPANION_KEYS = ("odom_file", "cmd_file")
+
+
+def _check_read_once(path: Path, meta: Mapping[str, Any], read_from: dict[Path, Path]) -> None:
+    """LogError when the log of ``path`` was read from a file an earlier path's log already
+    read (e.g. a command stream named beside the odometry file it is paired with): the same
+    session twice would weigh it double in training and leak it across a validation split.
+    Records the files of this log in ``read_from``."""
+    files = {path.resolve()} | {Path(meta[k]).resolve() for k in _COMPANION_KEYS if k in meta}
+    for f in sorted(files):
+        if f in read_from:
+            raise LogError(
+                f"{path}: its log reads {f.name}, which {read_from[f]} already read (format "
+                f"{meta.get('format', '?')!r} pairs the streams of one session from either "
+                "file): name each session once"
+            )
+    for f in files:
+        read_from[f] = path
+
+
 def load_dataset(
     paths: str | Path | Sequence[str | Path],
     format: str = "auto",
@@ -2413,9 +2434,11 @@ def load_dataset(
         prog = Progress(transient=True)
         prog.start()
         it = prog.track(paths, description="reading logs")
+    read_from: dict[Path, Path] = {}  # every file a log was read from -> the path named
     try:
         for p in it:
             log, rep = read_log(p, format, mapping=mapping, **options)
+            _check_read_once(Path(p), log.meta, read_from)
             sel = list(dict.fromkeys((*state_names, *control_names)))
             u = resample(log.select(sel), dt)
             ds = to_dataset(u, state_names, control_names)
