@@ -268,6 +268,56 @@ def test_adaptation_lowers_the_rollout_error_of_a_changed_plant_and_a_session_re
     assert table.row_count == model.n
 
 
+@pytest.mark.parametrize("parameters", ["bias", "last_layer"])
+def test_hindsight_parameters_are_the_ridge_fit_of_each_session(parameters) -> None:
+    """Oracle: the whole-session parameters equal RLS without forgetting run over the session
+    (the ridge solution); each session gets its own; a non-finite row is left out."""
+    model = random_model(21)
+    true = perturbed(model, 22)
+    x, u, y = samples(true, 300, 23)
+    y = np.array(y)
+    y[10] = np.nan
+    cfg = AdaptationConfig(forgetting=1.0, parameters=parameters, max_deviation=100.0)
+    ad = RLSAdapter(model.weights, model.normalizer, model.activation, cfg)
+    ses = np.repeat([0, 1], 150)
+    theta = val.hindsight_parameters(ad, x, u, y, ses)
+    assert theta.shape == (300, ad.p, ad.n)
+    for s in (0, 1):
+        ad.reset()
+        for k in np.flatnonzero(ses == s):
+            ad.update(x[k], u[k], y[k])
+        rows = ses == s
+        np.testing.assert_allclose(theta[rows], np.broadcast_to(ad.theta, theta[rows].shape))
+    assert not np.allclose(theta[0], theta[-1])
+
+
+def test_hindsight_bound_is_reported_and_a_bias_cannot_explain_a_gain_error() -> None:
+    """A plant whose skip term differs (a command-dependent error): the whole-session last
+    layer explains much of it, a whole-session bias little; both are in the result, its JSON
+    and the table."""
+    model = random_model(24)
+    nrm = dataclasses.replace(model.normalizer, delta_mask=jnp.zeros(2), out_std=jnp.full(2, 0.5))
+    model = dataclasses.replace(model, normalizer=nrm)
+    lin = model.normalizer.linear
+    true = dataclasses.replace(
+        model, normalizer=dataclasses.replace(nrm, linear=lin.at[2:].multiply(1.5))
+    )
+    x, u, y = drive(true, 1500, 25, noise=0.005)
+    seg = np.zeros(1500, np.int64)
+    got = {}
+    for par in ("bias", "all"):
+        cfg = AdaptationConfig(parameters=par, prior_variance=1.0, forgetting=1.0)
+        res = val.validate_adaptation(model, x, u, y, seg, config=cfg, horizons=(1.0,))
+        got[par] = res.hindsight_change("rollout_1s_rmse")
+        assert res.to_json()["outputs"]["x0"]["rollout_1s_rmse"]["hindsight"] is not None
+        assert len(val.adaptation_table([res]).columns) == 2 + 4 + 1
+    assert np.all(got["all"] < -30.0), got
+    assert np.all(got["bias"] > -10.0), got
+    off = val.validate_adaptation(model, x, u, y, seg, horizons=(1.0,), hindsight=False)
+    assert not off.hindsight and np.isnan(off.hindsight_change("rollout_1s_rmse")).all()
+    assert len(val.adaptation_table([off]).columns) == 2 + 3 + 1
+
+
 # --------------------------------------------------------------------------------------------
 # The MPC with adaptation on, in closed loop
 # --------------------------------------------------------------------------------------------

@@ -69,7 +69,10 @@ class AdaptationConfig:
     Attributes:
         forgetting: ``lambda`` in (0, 1]; memory of about ``1 / (1 - lambda)`` steps. Default
             0.995 (about 10 s at 20 Hz, 7 s at 30 Hz): long enough to average the odometry's
-            noise over several manoeuvres, short enough to follow a change of terrain.
+            noise over several manoeuvres, short enough to follow a change of terrain. A
+            faster one does not make the offset follow the state-dependent error: on the TAMU
+            stream sessions (README) 0.98 / 0.95 / 0.9 gain 9-15 / 7-9 / 5-6 % in ``v``
+            against 8-17 % at 0.995.
         prior_variance: the prior covariance ``P_0 = prior_variance * I`` of the parameters
             around the trained ones, whitened units (a smaller value adapts more slowly);
             also the bound of the covariance ``P``. Default 0.01: a prior worth about 100
@@ -80,12 +83,19 @@ class AdaptationConfig:
             skipped as a glitch (a jump of the odometry), not fitted.
         parameters: which parameters adapt: ``"bias"`` (default: the last layer's bias
             ``b_L`` only, an output offset), ``"last_layer"`` (``W_L`` and ``b_L``) or
-            ``"all"`` (``W_L``, ``b_L`` and the linear skip term). Measured on the real TAMU
-            Warthog stream sessions with a model trained on the paired joystick log (1 s
-            rollouts, README): the offset alone never made a rollout worse by more than 5 %,
-            while fitting ``W_L`` (64 weights per output) on a few seconds of noisy odometry
-            made some sessions' rollouts better and others far worse (unstable
-            rollouts with the default prior), so the offset is the default.
+            ``"all"`` (``W_L``, ``b_L`` and the linear skip term). Measured on the five real
+            TAMU Warthog stream sessions (34-66 % outside the training range) with a model
+            trained on the paired joystick log (1 s rollouts, README): the offset never makes
+            a rollout worse by more than 2 % and gains 8-17 % in ``v``, nothing in ``omega``;
+            even the best constant offset fitted on a whole session in hindsight gains only
+            7-15 % / 0-2 %, because the error there is a function of state and command
+            (acceleration and yaw-rate response far from the trained one), which an offset
+            cannot represent. The whole-session ``W_L`` would gain 32-47 % / 13-32 %, but
+            fitted online it is not safe: with ``prior_variance=3e-4, forgetting=0.999`` it
+            gains 28-40 % in ``v`` on four sessions while making ``omega`` 27 % worse on the
+            shortest one (the one-step fit on strongly autocorrelated residuals weakens the
+            fitted damping, and rollouts in a new regime run away). So the offset is the
+            default.
     """
 
     forgetting: float = 0.995

@@ -65,6 +65,7 @@ __all__ = [
     "adapted_parameters",
     "ensemble_spread",
     "fit_arx",
+    "hindsight_parameters",
     "leave_one_session_out",
     "loso_table",
     "persistence_predict",
@@ -591,6 +592,54 @@ def adapted_parameters(
     return out, stats
 
 
+def hindsight_parameters(
+    adapter: RLSAdapter,
+    x: ArrayLike,
+    u: ArrayLike,
+    x_next: ArrayLike,
+    session: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """The constant parameters of each session fitted on all of its steps (past and future).
+
+    The ridge solution ``argmin |Phi theta - R|^2 + |theta - theta_0|^2 / prior_variance`` of
+    the adapter's features and targets (what :class:`~nnilqr.adaptation.RLSAdapter` reaches
+    without forgetting), over the rows of the session that are finite and whose one-step
+    residual at the trained parameters is at most ``max_residual``. It sees the future, so it is
+    no forecast: it bounds what the adapted parameterization can explain of a log's error, and
+    tells an estimator that adapts too slowly or too noisily from parameters that cannot
+    represent the error at all.
+
+    Args:
+        adapter: the :class:`~nnilqr.adaptation.RLSAdapter` (its features, prior and bounds).
+        x: states ``[K, n]``; u: ``[K, m]``; x_next: ``[K, n]``.
+        session: optional ``[K]`` session id per row.
+
+    Returns:
+        ``theta [K, p, n]``: the parameters of each row's session.
+    """
+    x = np.asarray(x, np.float64)
+    u = np.asarray(u, np.float64)
+    y = np.asarray(x_next, np.float64)
+    K = x.shape[0]
+    ses = np.zeros(K, np.int64) if session is None else np.asarray(session, np.int64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        Phi = adapter.features(x, u)  # [K, p]
+        R = adapter.target(x, u, y)  # [K, n]
+        ok = np.isfinite(Phi).all(axis=1) & np.isfinite(R).all(axis=1)
+        ok &= np.max(np.abs(R - Phi @ adapter.theta0), axis=1) <= adapter.config.max_residual
+    L0 = np.eye(adapter.p) / adapter.config.prior_variance
+    out = np.empty((K, adapter.p, adapter.n))
+    for s in np.unique(ses):
+        rows = ses == s
+        F, T = Phi[rows & ok], R[rows & ok]
+        theta = np.linalg.solve(L0 + F.T @ F, L0 @ adapter.theta0 + F.T @ T)
+        if not np.isfinite(theta).all():  # as the adapter's guard: back to the trained ones
+            theta = adapter.theta0
+        dev = adapter.config.max_deviation
+        out[rows] = np.clip(theta, adapter.theta0 - dev, adapter.theta0 + dev)
+    return out
+
+
 @dataclass(frozen=True)
 class AdaptationResult:
     """Rollout RMSE with and without online adaptation on one log (or session).
@@ -604,6 +653,9 @@ class AdaptationResult:
         adapted: ``{metric: [n] RMSE}`` of the model adapted on the past of each start.
         stats: the adapter's counters (summed over the sessions of the log).
         config: the adaptation settings used.
+        hindsight: ``{metric: [n] RMSE}`` with the constant parameters fitted on the whole
+            session (:func:`hindsight_parameters`): not a forecast, the bound of what the
+            adapted parameters can explain (empty when not computed).
     """
 
     label: str
@@ -615,12 +667,21 @@ class AdaptationResult:
     adapted: dict[str, NDArray[np.float64]]
     stats: AdaptationStats
     config: AdaptationConfig
+    hindsight: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
     def change(self, metric: str) -> NDArray[np.float64]:
         """Relative RMSE change of adaptation, ``100 (adapted - fixed) / fixed`` % ``[n]``
         (negative: adaptation helps)."""
         with np.errstate(divide="ignore", invalid="ignore"):
             return 100.0 * (self.adapted[metric] - self.fixed[metric]) / self.fixed[metric]
+
+    def hindsight_change(self, metric: str) -> NDArray[np.float64]:
+        """Relative RMSE change with the whole-session parameters, % ``[n]`` (nan when not
+        computed)."""
+        if metric not in self.hindsight:
+            return np.full(len(self.output_names), np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return 100.0 * (self.hindsight[metric] - self.fixed[metric]) / self.fixed[metric]
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready: ``{label, outputs: {name: {metric: {fixed, adapted, change_percent}}},
@@ -637,6 +698,8 @@ class AdaptationResult:
                         "fixed": num(self.fixed[m][i]),
                         "adapted": num(self.adapted[m][i]),
                         "change_percent": num(self.change(m)[i]),
+                        "hindsight": num(self.hindsight[m][i]) if m in self.hindsight else None,
+                        "hindsight_change_percent": num(self.hindsight_change(m)[i]),
                     }
                     for m in self.fixed
                 }
@@ -662,6 +725,7 @@ def validate_adaptation(
     horizons: Sequence[float] = (1.0, 3.0),
     max_starts: int | None = 2000,
     label: str = "",
+    hindsight: bool = True,
 ) -> AdaptationResult:
     """Open-loop rollout RMSE of the trained model and of the model adapted online.
 
@@ -680,6 +744,8 @@ def validate_adaptation(
         horizons: rollout horizons, s.
         max_starts: at most this many starts per horizon, evenly spaced.
         label: the result's label.
+        hindsight: also roll out the whole-session parameters
+            (:func:`hindsight_parameters`, :attr:`AdaptationResult.hindsight`).
 
     Returns:
         the :class:`AdaptationResult`.
@@ -701,21 +767,30 @@ def validate_adaptation(
     stats = AdaptationStats(
         *(sum(getattr(s, f) for s in per) for f in AdaptationStats.__dataclass_fields__)
     )
+    theta_hind = hindsight_parameters(adapter, x, u, y, session) if hindsight else None
+    hind: dict[str, NDArray[np.float64]] = {}
     hidden = tuple(model.weights[:-1])
+
+    def rmse(err: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.sqrt(np.mean(err.reshape(-1, model.n) ** 2, axis=0))
+
     for key, H in steps.items():
         st = starts[key]
         if st.size == 0:
             fixed[key] = adapted[key] = np.full(model.n, np.nan)
+            if hindsight:
+                hind[key] = np.full(model.n, np.nan)
             continue
-        theta = theta_all[np.searchsorted(every, st)]
-        W, b, lin = (np.stack(a) for a in zip(*(adapter.split(t) for t in theta), strict=True))
         idx = st[:, None] + np.arange(H)[None, :]
         X0, U, Y = x[st], u[idx], y[idx]
-        err_f = np.asarray(_mlp_rollout(model, X0, U)) - Y
-        pred = _adapted_rollout(hidden, model.normalizer, W, b, lin, X0, U, model.activation)
-        err_a = np.asarray(pred) - Y
-        fixed[key] = np.sqrt(np.mean(err_f.reshape(-1, model.n) ** 2, axis=0))
-        adapted[key] = np.sqrt(np.mean(err_a.reshape(-1, model.n) ** 2, axis=0))
+        fixed[key] = rmse(np.asarray(_mlp_rollout(model, X0, U)) - Y)
+        thetas = [("adapted", theta_all[np.searchsorted(every, st)])]
+        if theta_hind is not None:
+            thetas.append(("hindsight", theta_hind[st]))
+        for what, theta in thetas:
+            W, b, lin = (np.stack(a) for a in zip(*(adapter.split(t) for t in theta), strict=True))
+            pred = _adapted_rollout(hidden, model.normalizer, W, b, lin, X0, U, model.activation)
+            (adapted if what == "adapted" else hind)[key] = rmse(np.asarray(pred) - Y)
     return AdaptationResult(
         label=label,
         output_names=model.state_names,
@@ -726,22 +801,25 @@ def validate_adaptation(
         adapted=adapted,
         stats=stats,
         config=config,
+        hindsight=hind,
     )
 
 
 def adaptation_table(results: Sequence[AdaptationResult], title: str = "online adaptation"):
     """A rich table: one row per log/session and output, rollout RMSE (units in the output
-    column) without and with adaptation at each horizon, and the change in percent."""
+    column) without and with adaptation at each horizon, the change in percent, and the change
+    with the whole-session parameters (hindsight, when computed)."""
     from rich.markup import escape
     from rich.table import Table
 
     t = Table(title=title)
     keys = list(results[0].fixed) if results else []
+    hind = bool(results) and all(r.hindsight for r in results)
     for col in ("session", "output"):
         t.add_column(col)
     for key in keys:
         h = key.removeprefix("rollout_").removesuffix("_rmse")
-        for col in ("fixed", "adapted", "change"):
+        for col in ("fixed", "adapted", "change", *(("hindsight",) if hind else ())):
             t.add_column(f"{h} {col}", justify="right")
     t.add_column("fits / skipped / fallbacks", justify="right")
     for r in results:
@@ -755,6 +833,9 @@ def adaptation_table(results: Sequence[AdaptationResult], title: str = "online a
                     "n/a" if not math.isfinite(a) else f"{a:.4f}",
                     "n/a" if not math.isfinite(c) else f"{c:+.1f} %",
                 ]
+                if hind:
+                    c = r.hindsight_change(key)[i]
+                    cells.append("n/a" if not math.isfinite(c) else f"{c:+.1f} %")
             s = r.stats
             counts = (
                 f"{s.updates} / {s.skipped_nonfinite + s.skipped_residual} / {s.fallbacks}"
@@ -764,7 +845,9 @@ def adaptation_table(results: Sequence[AdaptationResult], title: str = "online a
             t.add_row(r.label if i == 0 else "", name + unit, *cells, counts)
     t.caption = (
         "rollout RMSE of the trained model and of its last layer fitted online (recursive "
-        "least squares) on the log's past only; change < 0: adaptation helps"
+        "least squares) on the log's past only; change < 0: adaptation helps; hindsight: "
+        "the change with constant parameters fitted on the whole session (sees the future: "
+        "the bound of what the adapted parameters can explain)"
     )
     return t
 
