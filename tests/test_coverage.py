@@ -149,7 +149,7 @@ def test_real_warthog_ood_score_flags_the_windows_the_model_gets_wrong() -> None
     spec = vehicles.get("warthog").dataset_spec
     names = (spec.state_names, spec.control_names, spec.dt)
     tr, _ = load_dataset(REAL / "warthog_dynamics_data__2019-09-20_da1521c.csv", "auto", *names)
-    streams = sorted(REAL.glob("*warthog_odom_*.csv")) + sorted(REAL.glob("warthog_odom__*.csv"))
+    streams = sorted(REAL.glob("*warthog_odom_*.csv"))  # the five sessions, each once
     te, _ = load_dataset(streams, "auto", *names)
     sp = block_split(tr.segment, tr.dt, val_fraction=0.2, block_seconds=30, seed=0, t=tr.t)
     key = np.concatenate([[0], np.cumsum((np.diff(tr.segment) != 0) | (np.diff(sp.block) != 0))])
