@@ -525,9 +525,12 @@ def test_plain_mlp_and_rollout_windows():
     err = np.sqrt(np.mean((np.asarray(m2.predict(x, u)) - y) ** 2))
     err_arx = np.sqrt(np.mean((np.asarray(m2.arx.predict(x, u)) - y) ** 2))
     assert err == pytest.approx(err_arx, rel=1e-6)
-    # windows longer than every block are cut at the block's end, not refused
-    _m3, s3 = dyn.fit(x, u, y, seg, config=dataclasses.replace(cfg, rollout_steps=500), **kw)
+    # windows longer than every block (60 rows) are cut at the block's end, not refused
+    _m3, s3 = dyn.fit(x, u, y, seg, config=dataclasses.replace(cfg, rollout_steps=150), **kw)
     assert s3.epochs_run == 2 and np.isfinite(s3.best_val_loss)
+    # longer than every segment (200 rows): refused, naming the parameter and the lengths
+    with pytest.raises(ValueError, match=r"rollout_steps = 500 .*200, 200, 200"):
+        dyn.fit(x, u, y, seg, config=dataclasses.replace(cfg, rollout_steps=500), **kw)
 
 
 @settings(max_examples=40, deadline=None)
@@ -567,7 +570,8 @@ def test_multistep_training_on_many_short_segments_improves_on_arx():
     seg = np.repeat(np.arange(3000), rng.integers(2, 9, 3000))[:3000]  # runs of 2..8 rows
     cut = np.flatnonzero(np.diff(seg) != 0) + 1
     assert np.median(np.diff(np.r_[0, cut, 3000])) <= 5
-    cfg = dyn.FitConfig(epochs=30, batch_size=64, patience=10, rollout_steps=10, seed=2)
+    # a window as long as the longest run (8): most runs are shorter than it
+    cfg = dyn.FitConfig(epochs=30, batch_size=64, patience=10, rollout_steps=8, seed=2)
     kw = dict(state_names=("a", "b"), control_names=("c", "d"), dt=DT, progress=False)
     model, summary = dyn.fit(x[:2400], u[:2400], y[:2400], seg[:2400], config=cfg, **kw)
     assert summary.best_epoch > 1, summary.val_loss

@@ -11,7 +11,9 @@ Contract (all shapes in the docstrings):
   split only; the network predicts the whitened target (the next state, or with
   ``predict_delta`` the increment ``x_{t+1} - x_t``) and the output is de-normalized.
 - :func:`fit` trains with optax (AdamW, minibatches, warmup + cosine learning-rate schedule)
-  and stops early on a validation split made of whole time blocks of contiguous segments,
+  on the error of ``FitConfig.rollout_steps``-step open-loop rollouts (:func:`rollout_loss` on
+  the windows of :func:`rollout_windows`; one step is the paper's loss) and stops early, on
+  the same loss, on a validation split made of whole time blocks of contiguous segments,
   never of random rows (:func:`block_split`). It also fits the linear ARX baseline on the same
   training rows and stores it, with the split, in the model's metadata, so a saved model can be
   validated against its baselines on new data without the training data.
@@ -68,6 +70,8 @@ __all__ = [
     "mlp_apply",
     "mlp_jacobian",
     "mlp_step",
+    "rollout_loss",
+    "rollout_windows",
     "save",
 ]
 
@@ -532,14 +536,20 @@ class FitConfig:
             extrapolates there), so training stopped at the ARX start, although the held-out
             1 s / 3 s rollouts kept improving.
         rollout_steps: ``H``, the training loss is the error of open-loop rollouts (the model
-            fed its own predictions, driven by the logged commands) on windows of up to ``H``
-            consecutive rows of one segment; 1 is the paper's one-step loss. A segment shorter
-            than ``H`` (or its tail) gives a shorter window, so every pair is used (the
-            Warthog TAMU log's exact pairs come in runs of median 3). The loss is the mean over
-            the real steps of all windows and the outputs of the squared error in units of the
-            spread of the one-step target. Default 10 (0.5 s at 20 Hz): on the held-out TAMU
-            Warthog blocks it lowered the 1 s / 3 s rollout RMSE of the one-step-trained MLP
-            by about a third and made it beat the ARX baseline (benchmarks/bench_train.py).
+            fed its own predictions from the measured first state, driven by the logged
+            commands) on windows of up to ``H`` consecutive rows of one segment and one
+            early-stopping block (:func:`rollout_windows`, never across a segment or session
+            boundary); 1 is the paper's one-step loss. A segment shorter than ``H`` (or its
+            tail) gives a shorter window, so every pair is used (the Warthog TAMU log's exact
+            pairs come in runs of median 3); ``H`` longer than every segment is refused. The
+            loss is the mean over the real steps of all windows and the outputs of the squared
+            error in units of the spread of the one-step target (:func:`rollout_loss`); early
+            stopping measures the same loss on the validation blocks' windows. Default 10
+            (0.5 s at 20 Hz): on the held-out TAMU Warthog blocks it lowered the 1 s / 3 s
+            rollout RMSE of the one-step-trained MLP by about a third and made it beat the ARX
+            baseline (benchmarks/bench_train.py); leave-one-session-out on the Warthog streams
+            and the GEM log it scored best, by a rule fixed in advance, against H = 1 and
+            H = 1 s (README).
         rollout_stride: with ``H > 1``, a window starts every ``rollout_stride`` rows of a
             segment (capped at ``H``, so no row is left out).
         seed: seed of initialization, split and minibatch order; same seed, same model.
@@ -732,7 +742,9 @@ class TrainSummary:
     Attributes:
         epochs_run: epochs actually run.
         best_epoch: epoch (1-based) of the kept weights (lowest validation loss).
-        best_val_loss: validation MSE of the whitened target at ``best_epoch``.
+        best_val_loss: validation loss at ``best_epoch``: :func:`rollout_loss` on the
+            windows of the validation blocks (with ``rollout_steps = 1`` the MSE of the
+            whitened target).
         stopped_early: True when patience ran out before ``config.epochs``.
         n_train: training rows; n_val: validation rows.
         train_loss: mean training loss per epoch ``[epochs_run]``.
@@ -843,6 +855,112 @@ def _windows(
     return np.minimum(rows, last[:, None]).astype(np.int64), mask
 
 
+def rollout_windows(
+    segment: ArrayLike,
+    block: ArrayLike | None,
+    H: int,
+    stride: int,
+) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """The training windows of the multi-step loss: up to ``H`` consecutive rows of one run
+    of equal ``(segment, block)`` ids, a window starting every ``min(stride, H)`` rows of a
+    run, so no window crosses a segment (or session) boundary or an early-stopping block and
+    every row is the first real step of some window when ``stride = 1`` (a real step of some
+    window for any stride). A run shorter than ``H`` (or its tail) gives a shorter window;
+    windows are padded to ``H`` by repeating their last row (``mask`` False there). ``H``
+    longer than the blocks but not than every segment is accepted: the windows end with
+    their block.
+
+    Args:
+        segment: segment id of every row ``[K]`` (int; a segment is a stretch of equal
+            consecutive ids whose pairs chain: ``x_next`` of one row is ``x`` of the next).
+        block: early-stopping block id of every row ``[K]`` (see :class:`Split`), or None.
+        H: window length, ``FitConfig.rollout_steps`` (>= 1).
+        stride: rows between window starts, ``FitConfig.rollout_stride`` (>= 1).
+
+    Returns:
+        ``(rows [W, H], mask [W, H])``: row indices and which of them are real steps.
+
+    Raises:
+        ValueError: ``H`` or ``stride`` below 1, or ``H`` longer than every run (no window could
+            hold ``H`` steps): the message names ``rollout_steps`` and the segment lengths.
+    """
+    seg = np.asarray(segment)
+    if seg.ndim != 1 or seg.shape[0] == 0:
+        raise ValueError(f"rollout_windows: segment must be a non-empty [K] array, got {seg.shape}")
+    for name, v in (("rollout_steps", H), ("rollout_stride", stride)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+            raise ValueError(f"FitConfig.{name} must be a positive integer, got {v!r}")
+    change = np.diff(seg) != 0
+    if block is not None:
+        blk = np.asarray(block)
+        if blk.shape != seg.shape:
+            raise ValueError(f"rollout_windows: block {blk.shape} must be [K] = {seg.shape}")
+        change = change | (np.diff(blk) != 0)
+    seg_len = np.diff(np.r_[0, np.flatnonzero(np.diff(seg) != 0) + 1, seg.shape[0]])
+    if H > seg_len.max():
+        longest = np.sort(seg_len)[::-1]
+        shown = ", ".join(str(int(v)) for v in longest[:8])
+        more = f", ... ({longest.size} segments)" if longest.size > 8 else ""
+        raise ValueError(
+            f"FitConfig.rollout_steps = {H} is longer than every segment of consecutive pairs "
+            f"(segment lengths in rows, longest first: {shown}{more}); lower rollout_steps to "
+            f"at most {int(longest[0])}"
+        )
+    run_key = np.concatenate([[0], np.cumsum(change)]).astype(np.int64)
+    return _windows(run_key, H, min(stride, H))
+
+
+def rollout_loss(
+    weights: Sequence[tuple[Any, Any]],
+    normalizer: Normalizer,
+    x: ArrayLike,
+    u: ArrayLike,
+    x_next: ArrayLike,
+    rows: ArrayLike,
+    mask: ArrayLike,
+    *,
+    activation: str = "relu",
+) -> jax.Array:
+    """The training loss of :func:`fit`: open-loop rollouts on windows of consecutive rows.
+
+    Each window ``rows[w] = (r_0, ..., r_{H-1})`` is rolled out from its measured first state
+    under the logged commands, ``xhat_0 = x[r_0]``, ``xhat_{k+1} = f(xhat_k, u[r_k])``
+    (``jax.lax.scan``), and compared with the measured ``x_next[r_k]``::
+
+        loss = sum_{w,k} mask[w,k] * sum_i ((xhat_{k+1} - x_next[r_k])_i / out_std_i)^2
+               / (n * sum_{w,k} mask[w,k])
+
+    the mean over the real steps of all windows and the ``n`` outputs of the squared error in
+    units of ``normalizer.out_std`` (the spread of the one-step target). With ``H = 1`` it is
+    the paper's one-step loss, the mean squared error of the whitened target (the increment
+    ``x_{t+1} - x_t``, or ``x_{t+1}``, minus its mean, over its standard deviation).
+
+    Args:
+        weights, normalizer, activation: the model, as for :func:`mlp_apply`.
+        x: states ``[K, n]``; u: commands ``[K, m]``; x_next: next states ``[K, n]``.
+        rows: windows ``[W, H]`` of row indices (from :func:`rollout_windows`).
+        mask: ``[W, H]``, 1 on the real steps, 0 on the padding.
+
+    Returns:
+        the scalar loss.
+    """
+    xj, uj, yj = jnp.asarray(x), jnp.asarray(u), jnp.asarray(x_next)
+    rows = jnp.asarray(rows)
+    mask = jnp.asarray(mask, dtype=xj.dtype)
+    n = xj.shape[1]
+
+    def roll(r):
+        def step(xx, k):
+            xn = mlp_apply(weights, normalizer, xx, uj[k], activation=activation)
+            return xn, xn
+
+        return jax.lax.scan(step, xj[r[0]], r)[1]
+
+    pred = jax.vmap(roll)(rows)
+    err2 = jnp.sum(((pred - yj[rows]) / normalizer.out_std) ** 2, axis=-1)  # [W, H]
+    return jnp.sum(mask * err2) / (n * jnp.maximum(jnp.sum(mask), 1.0))
+
+
 def _make_normalizer(
     x: NDArray[np.float64], u: NDArray[np.float64], y: NDArray[np.float64], predict_delta: bool
 ) -> Normalizer:
@@ -951,10 +1069,7 @@ def fit(
     activation = cfg.activation
 
     H = cfg.rollout_steps
-    # windows of up to H consecutive rows of one (segment, block) run, every row covered;
-    # runs shorter than H give shorter (masked) rollouts; H = 1: every row
-    run_key = np.concatenate([[0], np.cumsum((np.diff(seg) != 0) | (np.diff(split.block) != 0))])
-    rows_all, mask_all = _windows(run_key, H, min(cfg.rollout_stride, H))
+    rows_all, mask_all = rollout_windows(seg, split.block, H, cfg.rollout_stride)
     in_tr, in_va = tr[rows_all[:, 0]], va[rows_all[:, 0]]
     if in_tr.sum() < 2 or in_va.sum() < 1:
         raise ValueError(
@@ -964,25 +1079,12 @@ def fit(
     xj, uj, yj = jnp.asarray(x), jnp.asarray(u), jnp.asarray(y)
     Wtr, Mtr = jnp.asarray(rows_all[in_tr]), jnp.asarray(mask_all[in_tr], dtype=xj.dtype)
     Wva, Mva = jnp.asarray(rows_all[in_va]), jnp.asarray(mask_all[in_va], dtype=xj.dtype)
-    scale = norm.out_std  # errors in units of the (one-step) target's spread
 
     def loss(params, rows, mask):
-        """Mean squared whitened error over the real steps (``mask [b, H]``) of open-loop
-        rollouts from the windows ``rows [b, H]``."""
-
+        """:func:`rollout_loss` of the weights ``(layers, linear)`` on windows ``rows [b, H]``."""
         w, lin = params
         nm = dataclasses.replace(norm, linear=lin)
-
-        def roll(r):
-            def step(xx, k):
-                xn = mlp_apply(w, nm, xx, uj[k], activation=activation)
-                return xn, xn
-
-            return jax.lax.scan(step, xj[r[0]], r)[1]
-
-        pred = jax.vmap(roll)(rows)
-        err2 = jnp.sum(((pred - yj[rows]) / scale) ** 2, axis=-1)  # [b, H]
-        return jnp.sum(mask * err2) / (n * jnp.maximum(jnp.sum(mask), 1.0))
+        return rollout_loss(w, nm, xj, uj, yj, rows, mask, activation=activation)
 
     n_win = int(Wtr.shape[0])
     steps_per_window = float(np.mean(mask_all[in_tr].sum(axis=1)))
