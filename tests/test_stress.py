@@ -132,6 +132,15 @@ def test_verdicts_need_a_large_gap_with_intervals_apart() -> None:
     assert stress.verdicts(stress.summarize(base + wide))[0]["verdict"] == "tie"
     worse = [_row("nnilqr", s, 0.33 + 0.001 * s) for s in range(5)]
     assert stress.verdicts(stress.summarize(base + worse))[0]["verdict"] == "loss"
+    # no baseline completed every seed, nnilqr did: a win by completion, said as such
+    (v,) = stress.verdicts(stress.summarize([*base[:4], _row("lqr", 4, 9.0, False), *win]))
+    assert (v["verdict"], v["best_baseline"], v["note"]) == (
+        "win",
+        None,
+        "no baseline completed every seed",
+    )
+    # nnilqr alone (no baseline ran): nothing to compare with
+    assert stress.verdicts(stress.summarize(win))[0]["verdict"] == "no baseline"
     failed = [_row("nnilqr", 0, 0.1, completed=False), *win[1:]]
     assert stress.verdicts(stress.summarize(base + failed))[0]["verdict"] == "did not complete"
 

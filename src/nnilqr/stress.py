@@ -37,7 +37,8 @@ over seeds of the true and GPS-measured ACE, the MCE, the MVE and the median sol
 controller that did not complete every seed is marked as such (``done k/n``) and one that
 completed none has no figures ("did not complete"). Per (vehicle, scenario) the verdict
 compares ``nnilqr``'s true ACE with the best baseline that completed every seed:
-``win`` (>= 30 % lower, intervals apart), ``loss`` (> 5 % higher), else ``tie``.
+``win`` (>= 30 % lower, intervals apart; or nnilqr completed every seed where no baseline
+that ran did), ``loss`` (> 5 % higher), else ``tie``.
 
 Parallelism: a spawned process pool (``experiments``' worker environment, single-threaded
 XLA, SIGINT ignored in workers); a worker keeps its compiled solvers; the rows do not depend
@@ -475,8 +476,9 @@ def summarize(runs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 def verdicts(table: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Per (vehicle, scenario) with an ``nnilqr`` row: its true ACE and MVE against the best
     baseline that completed every seed (lowest mean true ACE), and the verdict (module
-    docstring); ``"no baseline"`` when none completed, ``"did not complete"`` when nnilqr
-    did not complete every seed."""
+    docstring); ``"win"`` with a ``note`` when nnilqr completed every seed and no baseline
+    that ran did, ``"no baseline"`` when none ran, ``"did not complete"`` when nnilqr did not
+    complete every seed."""
     out = []
     keys = list(dict.fromkeys((r["vehicle"], r["scenario"]) for r in table))
     for v, sc in keys:
@@ -484,13 +486,19 @@ def verdicts(table: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         ours = next((r for r in rows if r["controller"] == experiments.NNILQR), None)
         if ours is None:
             continue
-        base = [r for r in rows if r["controller"] != experiments.NNILQR and r["status"] == "ok"]
+        ran = [r for r in rows if r["controller"] != experiments.NNILQR]
+        base = [r for r in ran if r["status"] == "ok"]
         best = min(base, key=lambda r: r["ace"], default=None)
         best_mve = min((r["mve"] for r in base), default=math.nan)
         row: dict[str, Any] = {"vehicle": v, "scenario": sc, "best_baseline": None}
         row.update(ace=ours["ace"], mve=ours["mve"], best_mve=best_mve)
         if ours["status"] != "ok":
             row.update(verdict="did not complete", ace_change=math.nan, best_ace=math.nan)
+        elif best is None and ran:  # every baseline that ran failed a seed; nnilqr none
+            row.update(
+                verdict="win", ace_change=math.nan, best_ace=math.nan,
+                note="no baseline completed every seed",
+            )  # fmt: skip
         elif best is None:
             row.update(verdict="no baseline", ace_change=math.nan, best_ace=math.nan)
         else:
@@ -665,7 +673,8 @@ def markdown(results: Mapping[str, Any]) -> str:
             ch = "-" if not math.isfinite(v["ace_change"]) else f"{v['ace_change']:+.0%}"
             lines.append(
                 f"| {v['vehicle']} | {v['scenario']} | {v['best_baseline'] or '-'} | "
-                f"{_num(v['ace'])} | {_num(v['best_ace'])} | {ch} | {v['verdict']} | "
+                f"{_num(v['ace'])} | {_num(v['best_ace'])} | {ch} | {v['verdict']}"
+                f"{' (' + v['note'] + ')' if v.get('note') else ''} | "
                 f"{_num(v['mve'])} | {_num(v['best_mve'])} | {'yes' if v['mve_ok'] else 'no'} |"
             )
         counts = {k: sum(v["verdict"] == k for v in results["verdicts"]) for k in ("win", "tie")}
