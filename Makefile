@@ -35,7 +35,11 @@ format: $(STAMP)  ## apply ruff's fixes and formatting
 	$(BIN)/ruff check --fix src tests benchmarks
 	$(BIN)/ruff format src tests benchmarks
 
-bench: $(STAMP)  ## run every benchmark (prints tables, writes benchmarks/results/*.json)
+$(VENV)/.installed-bench: $(STAMP)  # the peers the benchmarks compare with (CasADi)
+	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
+	@touch $@
+
+bench: $(VENV)/.installed-bench  ## run every benchmark (prints tables, writes benchmarks/results/*.json)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 clean:  ## remove the virtual environment and caches

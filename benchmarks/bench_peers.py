@@ -530,8 +530,11 @@ def main(argv: list[str] | None = None) -> dict:
     doc: dict[str, Any] = {"benchmark": "bench_peers", "smoke": args.smoke, "machine": machine}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if ca is None:
-        msg = "casadi is not importable: pip install -e '.[bench]' (casadi>=3.6,<3.8); skipped"
-        console.print(f"[yellow]{msg}[/]")
+        msg = (
+            "casadi is not importable: pip install -e '.[bench]' (casadi>=3.6,<3.8; make bench "
+            "installs it); skipped"
+        )
+        console.print(msg, style="yellow", markup=False)
         doc.update(skipped=msg, summary=[], rows=[])
         args.out.write_text(json.dumps(doc, indent=2) + "\n")
         return doc
