@@ -736,15 +736,20 @@ def interrupts_ignored() -> Iterator[None]:
 def stop_pool(pool: ProcessPoolExecutor) -> None:
     """Stop a pool's workers at once, running tasks included (after Ctrl-C or a failure)."""
     procs = list((getattr(pool, "_processes", None) or {}).values())
+    # the executor's management thread, taken before shutdown forgets it (shutdown drops its
+    # reference even without waiting, so a second shutdown would not join it)
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in procs:
         if proc.is_alive():
             proc.terminate()
     for proc in procs:
         proc.join(timeout=5)
-    # let the executor's management thread see its workers gone and close its wake-up pipe
-    # now: left to the interpreter's exit hook, it writes to that pipe after it was closed and
-    # prints an "Exception ignored" traceback after the one-line Ctrl-C message
+    # let the management thread see its workers gone and close its wake-up pipe now: still
+    # running at the interpreter's exit, it races the exit hook, which then writes to the
+    # closed pipe and prints an "Exception ignored" traceback after the one-line message
+    if manager is not None and manager.is_alive():
+        manager.join(timeout=10)
     pool.shutdown(wait=True, cancel_futures=True)
 
 
