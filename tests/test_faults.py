@@ -349,13 +349,11 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs Linux /proc")
-def test_ctrl_c_ends_the_campaign_with_one_line(tmp_path: Path) -> None:
-    """SIGINT to the whole process group (as a terminal's Ctrl-C): one line, exit 130, no
-    traceback from the parent or a worker, nothing written."""
-    out = tmp_path / "faults"
-    # as from a terminal: SIGINT at its default, whatever this test process inherited (a test
-    # runner's worker may ignore it, and an ignored SIGINT stays ignored in its children)
+def _start_campaign(out: Path) -> tuple[subprocess.Popen, list[int]]:
+    """``nnilqr faults --quick`` on two workers in its own session, once its workers run:
+    ``(process, worker pids)``. SIGINT at its default, as from a terminal, whatever this test
+    process inherited (a test runner's worker may ignore it, and an ignored SIGINT stays
+    ignored in its children)."""
     start = (
         "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
         "sys.argv[0] = 'nnilqr'; runpy.run_module('nnilqr.cli', run_name='__main__')"
@@ -370,9 +368,19 @@ def test_ctrl_c_ends_the_campaign_with_one_line(tmp_path: Path) -> None:
     deadline = time.monotonic() + 120.0
     while len(_workers(proc.pid)) < 2 and time.monotonic() < deadline:
         time.sleep(0.5)  # the parent imports, then spawns the workers inside the campaign
+    workers = [w for w in _workers(proc.pid) if "resource_tracker" not in _cmdline(w)]
     # the workers import and run; the parent has left the window in which it spawns them
     # with SIGINT ignored (a Ctrl-C inside it is lost: experiments.interrupts_ignored)
     time.sleep(5.0)
+    return proc, workers
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs Linux /proc")
+def test_ctrl_c_ends_the_campaign_with_one_line(tmp_path: Path) -> None:
+    """SIGINT to the whole process group (as a terminal's Ctrl-C): one line, exit 130, no
+    traceback from the parent or a worker, nothing written."""
+    out = tmp_path / "faults"
+    proc, _ = _start_campaign(out)
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
@@ -397,19 +405,8 @@ def test_sigterm_to_the_parent_stops_its_workers_too(tmp_path: Path) -> None:
     """SIGTERM to the command alone (a job runner's timeout, ``kill PID``): the workers are
     stopped as for Ctrl-C, one line, exit 143, nothing written, no worker left running."""
     out = tmp_path / "faults"
-    cmd = [sys.executable, "-m", "nnilqr.cli", "faults", "--quick", "--out", str(out)]
-    cmd += ["--vehicle", "gem", "--jobs", "2"]
-    env = dict(os.environ, COLUMNS="120")
-    proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-        start_new_session=True,
-    )  # fmt: skip
-    deadline = time.monotonic() + 120.0
-    while len(_workers(proc.pid)) < 2 and time.monotonic() < deadline:
-        time.sleep(0.5)
-    workers = [w for w in _workers(proc.pid) if "resource_tracker" not in _cmdline(w)]
+    proc, workers = _start_campaign(out)
     assert workers, "the campaign started no worker"
-    time.sleep(5.0)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
