@@ -571,6 +571,11 @@ def test_bounds_respected_and_box_not_worse_than_clamp(N, x0, center, width, per
     rng = np.random.default_rng(seed)
     lo = np.asarray(center) - 0.5 * np.asarray(width)
     hi = np.asarray(center) + 0.5 * np.asarray(width)
+    # XLA:CPU flushes subnormal numbers to zero, so a bound that the subtraction above leaves
+    # subnormal (|b| < 2.2e-308, e.g. lo = 1.1e-308) cannot be honoured to the bit; no real
+    # bound is one: such bounds are snapped to 0 here
+    tiny = np.finfo(np.float64).tiny
+    lo, hi = (np.where(np.abs(b) < tiny, 0.0, b) for b in (lo, hi))
     if per_step:
         jitter = rng.uniform(0, 0.3, size=(N, 2))
         lo, hi = lo - jitter, hi + jitter
