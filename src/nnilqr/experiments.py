@@ -243,7 +243,7 @@ class PaperConfig:
     @property
     def workers(self) -> int:
         """``jobs``, or the number of CPU cores when it is None."""
-        return self.jobs if self.jobs is not None else max(os.cpu_count() or 1, 1)
+        return worker_count(self.jobs)
 
     def controllers_for(self, vehicle: str) -> tuple[str, ...]:
         """The selected controllers that ``vehicle`` supports, in selection order."""
@@ -697,6 +697,11 @@ class _WorkerState:
 
     problems: dict[tuple[str, ...], Any] = field(default_factory=dict)
     models: dict[str, tuple[dynamics.MLPModel, ...]] = field(default_factory=dict)
+
+
+def worker_count(jobs: int | None) -> int:
+    """Worker processes of a pool: ``jobs``, or the number of CPU cores when it is None."""
+    return jobs if jobs is not None else max(os.cpu_count() or 1, 1)
 
 
 #: the worker's state; set in worker processes only (:func:`_worker_init`)

@@ -147,7 +147,7 @@ class CampaignConfig:
     @property
     def workers(self) -> int:
         """``jobs``, or the number of CPU cores when it is None."""
-        return self.jobs if self.jobs is not None else max(os.cpu_count() or 1, 1)
+        return experiments.worker_count(self.jobs)
 
 
 @dataclass(frozen=True)
