@@ -480,11 +480,11 @@ def _repeat_derivatives(R, X, U, F, lq, pi, pf, ref, w, mlp, act, mw, Dx):  # pr
 
 @numba.njit(cache=True)
 def _repeat_backward(
-    R, F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, gu, dv, ws
+    R, F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, pf, kn, Kn, gu, dv, ws
 ):  # pragma: no cover
     for _ in range(R):
         ilqr_numba._backward(
-            F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, gu, dv, ws
+            F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, pf, kn, Kn, gu, dv, ws
         )
 
 
@@ -502,7 +502,7 @@ def _kernel_stages(kernel: ilqr_numba.Solver, args: tuple, inner: int) -> dict[s
     mlp = kernel.model(args[8])
     w, pi = kernel._default_weights, kernel._pi
     lever, mu0 = float(args[6]), float(args[10])
-    pf = np.array([*kernel._geometry, lever])
+    pf = np.array([*kernel._geometry, lever, *kernel._pedals])
     sol = kernel._run(x0, U0, lo, hi, mu0, ref, w, lever, mlp)
     mw, Dx, _, Fd, F, lq, _, _, _, _, kn, Kn, gu, dv, ws = ilqr_numba._workspace(N, n, m, mlp[0])
     X = np.empty((N + 1, n))
@@ -525,7 +525,7 @@ def _kernel_stages(kernel: ilqr_numba.Solver, args: tuple, inner: int) -> dict[s
             inner),
         "  pass: backward incl. box QP (N steps)": (
             lambda: _repeat_backward(inner, F, lq, X[N], U, lo, hi, k0, mu, box, *qp, w, pi,
-                                     kn, Kn, gu, dv, ws),
+                                     pf, kn, Kn, gu, dv, ws),
             inner),
     }  # fmt: skip
     out: dict[str, Any] = {}

@@ -126,6 +126,16 @@ def _clip_slope(x: float, lo: float, hi: float) -> float:
 
 
 @_jit
+def _max_slope(x: float) -> float:
+    """``d max(x, 0) / dx`` as JAX takes it: half at the tie ``x = 0``."""
+    if x > 0.0:
+        return 1.0
+    if x < 0.0:
+        return 0.0
+    return 0.5
+
+
+@_jit
 def _floor_slope(z: float, floor: float) -> float:
     """Derivative of ``jnp.maximum(z, floor)`` in ``z``."""
     return 1.0 if z > floor else (0.5 if z == floor else 0.0)
@@ -363,12 +373,25 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
     """``xn = gamma(x [n], u [m])`` (vehicles/tracking.py), the MLP's activation slopes kept in
     ``Dt``; or (``jac``) ``F = [f_x f_u] [n, n+m]`` at a point already stepped, ``xn`` then
     being its next state ``gamma(x, u)`` (read, not written) and ``Dt`` its slopes.
-    ``pi = (family, frenet, smooth)``, ``pf = (dt, L, max_steer, lever)``."""
-    z, ha, hb, gb, y, Jm, xm, G = mw
+    ``pi = (family, frenet, smooth, i_u, activation, pedals, throttle, brake)``, ``pf = (dt,
+    L, max_steer, lever, idle, throttle_max, brake_min, brake_max, overlap_weight)``: with
+    ``pedals`` the model sees ``tracking.Pedals.project(u)``, its control columns chained
+    through the projection."""
+    z, ha, hb, gb, y, Jm, xm, G, uq = mw[:9]
     n, m = x.shape[0], u.shape[0]
     nz = n + m
     family, frenet, smooth = pi[0], pi[1], pi[2]
     dt, L, ms, b = pf[0], pf[1], pf[2], pf[3]
+    pedals = pi[5] != 0
+    it, ib = pi[6], pi[7]
+    for c in range(m):
+        uq[c] = u[c]
+    if pedals:  # the net pedal a: throttle above idle minus brake, as fractions of their spans
+        span_t, span_b = pf[5] - pf[4], pf[7] - pf[6]
+        above = u[it] - pf[4]
+        a = _maximum(above, 0.0) / span_t - (u[ib] - pf[6]) / span_b
+        uq[it] = pf[4] + _maximum(a, 0.0) * span_t
+        uq[ib] = pf[6] + _maximum(-a, 0.0) * span_b
     nm = xm.shape[0]  # the model's states: x[6 : 6 + nm]
     nv = 2 if family == _UNICYCLE else 3
     i_s = 6 + nv
@@ -382,7 +405,7 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
     else:
         for j in range(nm):
             xm[j] = x[6 + j]
-        _mlp(xm, u, mlp, act, z, ha, hb, Dt, y)
+        _mlp(xm, uq, mlp, act, z, ha, hb, Dt, y)
         v_n, s2 = y[0], y[1]
         s3 = y[2] if nm == 3 else 0.0
     # rows of G: 0 v_n, 1 second model output, 2 yaw, 3 yaw_n, 4 phi_n, 5 accel, 6..11
@@ -397,6 +420,14 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
                 G[row, 6 + c] = Jm[j, c]
             for c in range(m):
                 G[row, n + c] = Jm[j, nm + c]
+            if pedals:  # d model / d (throttle, brake) through the projection (JAX's ties)
+                pos, neg = _max_slope(a), _max_slope(-a)
+                ha_ = _max_slope(above)
+                jt, jb = Jm[j, nm + it], Jm[j, nm + ib]
+                da_t, da_b = ha_ / span_t, -1.0 / span_b  # d a / d throttle, d a / d brake
+                g_a = jt * pos * span_t - jb * neg * span_b  # d model / d a
+                G[row, n + it] = g_a * da_t
+                G[row, n + ib] = g_a * da_b
     if family == _BICYCLE:
         pd, phi = x[7], x[8]
         raw = phi + pd * dt
@@ -546,8 +577,38 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
 
 
 @_jit
-def _cost(x, u, w, smooth, i_u):
-    """``e'Ae + u'Bu [+ du'B_rate du]``; ``w = (q, q_terminal, r, r_rate)``."""
+def _overlap(u, pi, pf, g, H):
+    """``tracking.Pedals.overlap_cost(u)`` (``pf[8]`` its weight, 0 without pedals), its
+    gradient over (throttle, brake) into ``g [2]`` and its Hessian into ``H [2, 2]`` (exact:
+    the projection is piecewise linear, JAX's half slopes at its ties)."""
+    g[0], g[1] = 0.0, 0.0
+    H[0, 0], H[0, 1], H[1, 0], H[1, 1] = 0.0, 0.0, 0.0, 0.0
+    if pi[5] == 0:
+        return 0.0
+    it, ib = pi[6], pi[7]
+    idle, span_t, bmin, span_b, c = pf[4], pf[5] - pf[4], pf[6], pf[7] - pf[6], pf[8]
+    above = u[it] - idle
+    a = _maximum(above, 0.0) / span_t - (u[ib] - bmin) / span_b
+    rp = u[it] - (idle + _maximum(a, 0.0) * span_t)
+    rb = u[ib] - (bmin + _maximum(-a, 0.0) * span_b)
+    pos, neg = _max_slope(a), _max_slope(-a)
+    da_t, da_b = _max_slope(above) / span_t, -1.0 / span_b
+    # J = I - d project / d (throttle, brake)
+    j00, j01 = 1.0 - pos * span_t * da_t, -pos * span_t * da_b
+    j10, j11 = neg * span_b * da_t, 1.0 + neg * span_b * da_b
+    g[0] = 2.0 * c * (j00 * rp + j10 * rb)
+    g[1] = 2.0 * c * (j01 * rp + j11 * rb)
+    H[0, 0] = 2.0 * c * (j00 * j00 + j10 * j10)
+    H[0, 1] = 2.0 * c * (j00 * j01 + j10 * j11)
+    H[1, 0] = H[0, 1]
+    H[1, 1] = 2.0 * c * (j01 * j01 + j11 * j11)
+    return c * (rp * rp + rb * rb)
+
+
+@_jit
+def _cost(x, u, w, smooth, i_u, pi, pf, og, oH):
+    """``e'Ae + u'Bu [+ du'B_rate du] [+ pedal overlap]``; ``w = (q, q_terminal, r, r_rate)``;
+    ``og [2]``, ``oH [2, 2]`` scratch for :func:`_overlap`."""
     q, r, rr = w[0], w[2], w[3]
     c = 0.0
     for i in range(6):
@@ -563,6 +624,8 @@ def _cost(x, u, w, smooth, i_u):
             du = u[j] - x[i_u + j]
             cr += rr[j] * du * du
         c = c + cr
+    if pi[5] != 0:
+        c = c + _overlap(u, pi, pf, og, oH)
     return c
 
 
@@ -596,7 +659,7 @@ def _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fdummy, Dx):
     X[0, :] = x0
     J = 0.0
     for t in range(N):
-        J += _cost(X[t], U[t], w, smooth, i_u)
+        J += _cost(X[t], U[t], w, smooth, i_u, pi, pf, mw[9], mw[10])
         _gamma(X[t], U[t], X[t + 1], Fdummy, False, pi, pf, ref, mlp, act, mw, Dx[t])
     return J + _terminal(X[N], w)
 
@@ -618,7 +681,7 @@ def _rollout(x0, X, U, k, K, alpha, lo, hi, Xn, Un, pi, pf, ref, w, mlp, act, mw
             for i in range(n):
                 fb += K[t, j, i] * dx[i]
             Un[t, j] = _clip(U[t, j] + alpha * k[t, j] + fb, lo[t, j], hi[t, j])
-        J += _cost(Xn[t], Un[t], w, smooth, i_u)
+        J += _cost(Xn[t], Un[t], w, smooth, i_u, pi, pf, mw[9], mw[10])
         _gamma(Xn[t], Un[t], Xn[t + 1], Fd, False, pi, pf, ref, mlp, act, mw, Dn[t])
     return J + _terminal(Xn[N], w)
 
@@ -805,13 +868,18 @@ def _derivatives(X, U, F, lq, pi, pf, ref, w, mlp, act, mw, Dx):
                 du = U[t, j] - X[t, i_u + j]
                 lq[t, n + j] += 2.0 * rr[j] * du
                 lq[t, i_u + j] = -2.0 * rr[j] * du
+        if pi[5] != 0:  # the pedal overlap's gradient
+            og = mw[9]
+            _overlap(U[t], pi, pf, og, mw[10])
+            lq[t, n + pi[6]] += og[0]
+            lq[t, n + pi[7]] += og[1]
         if ok and not (_all_finite(F[t]) and _all_finite(lq[t])):
             ok = False
     return ok
 
 
 @_jit
-def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, gu, dv, ws):
+def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, pf, kn, Kn, gu, dv, ws):
     """``ilqr.backward_pass`` into ``kn [N, m]``, ``Kn [N, m, n]``, ``gu [N, m]``,
     ``dv = (dV1, dV2)``; returns ``ok``."""
     N, n, nz = F.shape
@@ -819,7 +887,7 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
     smooth, i_u = pi[2], pi[3]
     qT, r, rr = w[1], w[2], w[3]
     (Vxx, Vx, lam, A, Q, qv, lamF, Mu, Quu, Qux, Kt, kt, M1, free, inv, H, Hm, qu, gw, dxw,
-     xsw, xnw, du_lo, du_hi, kinit, cols, ncol, quk_w) = ws  # fmt: skip
+     xsw, xnw, du_lo, du_hi, kinit, cols, ncol, quk_w, og, oH) = ws  # fmt: skip
     # terminal: V_xx = 2 diag(q_T) on the errors, V_x = lambda = its gradient
     for i in range(n):
         for j in range(n):
@@ -890,6 +958,13 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, kn, Kn, g
                 Q[i_u + j, i_u + j] += 2.0 * rr[j]
                 Q[n + j, i_u + j] += -2.0 * rr[j]
                 Q[i_u + j, n + j] += -2.0 * rr[j]
+        if pi[5] != 0:  # the pedal overlap's Hessian
+            _overlap(U[t], pi, pf, og, oH)
+            it, ib = n + pi[6], n + pi[7]
+            Q[it, it] += oH[0, 0]
+            Q[it, ib] += oH[0, 1]
+            Q[ib, it] += oH[1, 0]
+            Q[ib, ib] += oH[1, 1]
         for j in range(m):  # Mu = f_u' F
             Mj = Mu[j]
             for c in range(nz):
@@ -1009,7 +1084,8 @@ def _workspace(N, n, m, sizes):
     for i in range(1, sizes.shape[0] - 1):
         hsum += sizes[i]
     mw = (np.empty(nin), np.empty(hmax), np.empty(hmax), np.empty((2 * nm, hmax)), np.empty(nm),
-          np.empty((nm, nin)), np.empty(nm), np.zeros((15, nz)))  # fmt: skip
+          np.empty((nm, nin)), np.empty(nm), np.zeros((15, nz)), np.empty(m), np.empty(2),
+          np.empty((2, 2)))  # fmt: skip
     Dx = np.empty((N, hsum))  # the MLP's activation slopes along X, and along a trial Xn
     Dn = np.empty((N, hsum))
     Fd = np.empty((n, nz))
@@ -1028,7 +1104,8 @@ def _workspace(N, n, m, sizes):
           np.empty((m, n)), np.empty(m), np.empty((m, n)), np.empty(m, np.bool_),
           np.empty((m, m)), np.empty((m, m)), np.empty((m, m)), np.empty(m), np.empty(m),
           np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m),
-          np.empty((n, nz), np.int64), np.empty(n, np.int64), np.empty(m))  # fmt: skip
+          np.empty((n, nz), np.int64), np.empty(n, np.int64), np.empty(m), np.empty(2),
+          np.empty((2, 2)))  # fmt: skip
     return mw, Dx, Dn, Fd, F, lq, dxr, Xn, Un, Uold, kn, Kn, gu, dv, ws
 
 
@@ -1089,7 +1166,7 @@ def _solve_kernel(
                 delta = max(mu_factor, delta * mu_factor)
                 mu = max(mu_min, mu * delta)
             ok = _backward(F, lq, X[N], U, lower, upper, kff, mu, box, qp_it, qp_tol, w, pi,
-                           kn, Kn, gu, dv, ws)  # fmt: skip
+                           pf, kn, Kn, gu, dv, ws)  # fmt: skip
             tries += 1
             if ok or not (mu <= mu_max):
                 break
@@ -1307,9 +1384,11 @@ class Solver:
         self._nm = _MODEL_DIM[kin.family]
         nv = 2 if kin.family == "unicycle" else 3
         i_u = 6 + nv + (1 if frenet else 0)
+        pedals = problem.pedals
         self._pi = np.array(
             [_FAMILY_CODE[kin.family], int(frenet), int(smooth), i_u,
-             _ACTIVATION_CODE[kin.model_step.activation]],
+             _ACTIVATION_CODE[kin.model_step.activation], int(pedals is not None),
+             0 if pedals is None else pedals.throttle, 0 if pedals is None else pedals.brake],
             dtype=np.int64,
         )  # fmt: skip
         self._geometry = (
@@ -1317,6 +1396,10 @@ class Solver:
             float(kin.wheelbase) if bicycle else 1.0,
             float(kin.max_steer) if bicycle else 1.0,
         )
+        self._pedals = (0.0, 1.0, 0.0, 1.0, 0.0) if pedals is None else (
+            pedals.idle, pedals.throttle_max, pedals.brake_min, pedals.brake_max,
+            pedals.overlap_weight,
+        )  # fmt: skip
         self._dt = float(problem.dt)
         self._model_leaves: list[Any] | None = None  # the packed parameters' arrays, kept
         self._model_copies: list[tuple[int, NDArray]] = []  # copies of the mutable ones
@@ -1398,7 +1481,7 @@ class Solver:
         N, m = U0.shape
         n = x0.shape[0]
         I = self.settings.max_iterations
-        pf = np.array([*self._geometry, lever], dtype=np.float64)
+        pf = np.array([*self._geometry, lever, *self._pedals], dtype=np.float64)
         X = np.empty((N + 1, n))
         U = np.empty((N, m))
         K = np.empty((N, m, n))

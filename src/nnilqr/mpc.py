@@ -1113,6 +1113,8 @@ class MPC:
             self.mu = float(self._settings.mu_init)
             return self._fallback(proj, t0, status.name.lower())
         U = np.asarray(out.U)
+        if self.problem.pedals is not None:  # what the model saw: one pedal at a time
+            U = self.problem.pedals.project_numpy(U)
         self.failures = 0
         self.started = True
         u = self._emit(U[0])

@@ -52,6 +52,7 @@ from nnilqr.vehicles.plants import (
 )
 from nnilqr.vehicles.tracking import (
     ModelStep,
+    Pedals,
     TrackingProblem,
     TrackingWeights,
     bicycle_problem,
@@ -341,8 +342,14 @@ def single_track_nominal(vehicle: Vehicle) -> ModelStep:
 # ---------------------------------------------------------------------------------- problems
 def problem_builder(vehicle: Vehicle) -> Callable[..., TrackingProblem]:
     """``problem(model_step, horizon_points, formulation, weights) -> TrackingProblem`` with
-    the vehicle's names, bounds, geometry and default weights."""
+    the vehicle's names, bounds, geometry and default weights; a pedal family's throttle and
+    brake (its first two commands) are never pressed together (``tracking.Pedals``, the
+    throttle released at its lower bound)."""
     spec, name = vehicle.spec, vehicle.family.name
+    pedals = None
+    if vehicle.family.command_interface.startswith("pedals"):  # (throttle, brake, steering)
+        names = spec.control_names
+        pedals = Pedals.of(names, spec.lower, spec.upper, throttle=names[0], brake=names[1])
 
     def problem(
         model_step: ModelStep,
@@ -359,16 +366,17 @@ def problem_builder(vehicle: Vehicle) -> Callable[..., TrackingProblem]:
             horizon_points=horizon_points,
             formulation=formulation,
         )
-        if name == "unicycle":
+        if name == "unicycle":  # a twist: no pedals
             return unicycle_problem(model_step, **common)
         if name == "kinematic-bicycle":
             return bicycle_problem(
                 model_step,
                 wheelbase=vehicle.geometry["wheelbase"],
                 max_steer=vehicle.geometry["max_steer"],
+                pedals=pedals,
                 **common,
             )
-        return single_track_problem(model_step, **common)
+        return single_track_problem(model_step, pedals=pedals, **common)
 
     return problem
 

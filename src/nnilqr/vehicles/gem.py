@@ -73,7 +73,13 @@ from nnilqr.vehicles.calibration import (
     replay_windows,
 )
 from nnilqr.vehicles.definition import VehicleDef
-from nnilqr.vehicles.tracking import ModelStep, TrackingProblem, TrackingWeights, bicycle_problem
+from nnilqr.vehicles.tracking import (
+    ModelStep,
+    Pedals,
+    TrackingProblem,
+    TrackingWeights,
+    bicycle_problem,
+)
 
 _DEG = math.pi / 180.0
 
@@ -1052,6 +1058,9 @@ DEFAULT_FREE: tuple[str, ...] = ("drive gains", "deadband", "coast", "lag", "bra
 
 # ---------------------------------------------------------------------------- nominal model
 _P0 = GemParams()
+#: the drive-by-wire's throttle and brake, never pressed together: the throttle released reads
+#: ``pedal_idle`` (vehicles/tracking.py, "Pedals")
+PEDALS = Pedals.of(SPEC.control_names, SPEC.lower, SPEC.upper, idle=_P0.pedal_idle)
 _G = 9.81
 
 
@@ -1185,6 +1194,7 @@ def _problem(
         dt=SPEC.dt,
         horizon_points=horizon_points,
         formulation=formulation,
+        pedals=PEDALS,
     )
 
 

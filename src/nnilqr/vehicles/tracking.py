@@ -110,7 +110,8 @@ exact text become available, compare it with ``_propagate`` below (the only plac
 
 Cost
 ----
-``cost = e^T A e + u^T B u [+ (u - u_prev)^T B_rate (u - u_prev)]`` with ``e = psi[:6]``
+``cost = e^T A e + u^T B u [+ (u - u_prev)^T B_rate (u - u_prev)] [+ pedals.overlap_cost(u)]``
+with ``e = psi[:6]``
 (``theta_e`` wrapped again), i.e. ``psi^T A psi`` with ``A`` diagonal and zero on the vehicle
 states ``(v, phi_dot, phi)`` / ``(v, w)`` (the paper's "last three entries zero"), on ``s`` and
 on ``u_prev``; terminal ``terminal_scale * e^T A e``. The weights are in ``params`` (a sweep
@@ -120,6 +121,21 @@ untuned starting values, documented on :class:`TrackingWeights`. Note the paper'
 pulls the commands towards zero, hence a small steady-state speed bias (throttle or ``v_cmd``
 is needed to hold speed); keep ``B`` small, and prefer ``control_rate`` for smoothness.
 
+Pedals
+------
+A car's throttle and brake are two commands, but the learned model only ever saw them one at a
+time (a driver, and the simulated joystick, either presses the pedal or releases it to its
+idle value and brakes). Off that line the model extrapolates, and an optimizer that may press
+both finds plans the model rates well and the vehicle does not do (measured on the GEM: the
+plan held throttle 0.4 and brake 0.27, the model predicted constant speed, and the solver sat
+there while the cross-track error grew to 0.47 m). With :class:`Pedals` given, the propagation
+feeds the model ``pedals.project(u)``: the net pedal ``a = max(p - idle, 0) / (p_hi - idle) -
+(b - b_lo) / (b_hi - b_lo)`` in ``[-1, 1]``, pressed as throttle when ``a > 0`` and as brake
+when ``a < 0``, the other pedal released. The projection is idempotent, keeps the bounds, and
+the MPC emits the projected command, so the vehicle is driven exactly as the model predicted.
+The problem's throttle lower bound is the idle value (below it the throttle would have no
+effect on the model, a dead zone a gradient cannot leave).
+
 This module imports nothing of ``nnilqr``; the vehicle definitions call :func:`bicycle_problem`
 (steered cars) or :func:`unicycle_problem` (skid-steer robots, anything driven by a twist) with
 their specification's names, bounds and geometry.
@@ -127,6 +143,7 @@ their specification's names, bounds and geometry.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -142,6 +159,7 @@ __all__ = [
     "FORMULATIONS",
     "FRENET_MIN_DENOMINATOR",
     "PathPoint",
+    "Pedals",
     "TrackingProblem",
     "TrackingWeights",
     "bicycle_problem",
@@ -378,6 +396,111 @@ def _check_window(s: Any, kappa: Any, speed: Any, K: int) -> None:
         )
 
 
+@dataclass(frozen=True)
+class Pedals:
+    """A throttle and a brake that are never pressed together (module docstring, "Pedals").
+
+    Attributes:
+        throttle: index of the throttle command in ``u``.
+        brake: index of the brake command in ``u``.
+        idle: the throttle's released value (the drive-by-wire's reading with the foot off;
+            the GEM's 0.209), within the throttle's bounds.
+        throttle_max: the throttle's upper bound (> idle).
+        brake_min: the brake's released value (its lower bound).
+        brake_max: the brake's upper bound (> brake_min).
+        overlap_weight: cost per squared unit of the plan's distance from its projection,
+            ``|u - project(u)|^2`` on the two pedals (>= 0). The model cannot tell plans on
+            the same net pedal apart; this term can, so the planned pedals are unique (and
+            stay near the pedal line) instead of drifting along a flat direction that only
+            the small command cost holds. Default 1.0 (commands in [0, 1]).
+    """
+
+    throttle: int
+    brake: int
+    idle: float
+    throttle_max: float
+    brake_min: float
+    brake_max: float
+    overlap_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.throttle == self.brake or min(self.throttle, self.brake) < 0:
+            raise ValueError(
+                f"Pedals: throttle and brake must be two command indices, got "
+                f"{self.throttle} and {self.brake}"
+            )
+        vals = (self.idle, self.throttle_max, self.brake_min, self.brake_max)
+        if not all(math.isfinite(float(v)) for v in vals):
+            raise ValueError(f"Pedals: idle and bounds must be finite, got {vals}")
+        if not (math.isfinite(float(self.overlap_weight)) and self.overlap_weight >= 0):
+            raise ValueError(f"Pedals: overlap_weight must be >= 0, got {self.overlap_weight}")
+        if not self.throttle_max > self.idle:
+            raise ValueError(
+                f"Pedals: throttle_max ({self.throttle_max}) must exceed idle ({self.idle})"
+            )
+        if not self.brake_max > self.brake_min:
+            raise ValueError(
+                f"Pedals: brake_max ({self.brake_max}) must exceed brake_min ({self.brake_min})"
+            )
+
+    @classmethod
+    def of(
+        cls,
+        control_names: Sequence[str],
+        lower: ArrayLike,
+        upper: ArrayLike,
+        idle: float | None = None,
+        throttle: str = "throttle",
+        brake: str = "brake",
+    ) -> Pedals:
+        """The pedals named ``throttle`` and ``brake`` in ``control_names`` with the bounds
+        ``lower [m]``, ``upper [m]``; ``idle`` None: the throttle's lower bound.
+
+        Raises:
+            ValueError: a name missing, or an idle outside the throttle's bounds.
+        """
+        names = tuple(control_names)
+        for name in (throttle, brake):
+            if name not in names:
+                raise ValueError(f"Pedals: no command {name!r} among {names}")
+        lo = np.asarray(lower, dtype=np.float64)
+        hi = np.asarray(upper, dtype=np.float64)
+        t, b = names.index(throttle), names.index(brake)
+        idle = float(lo[t]) if idle is None else float(idle)
+        if not lo[t] <= idle < hi[t]:
+            raise ValueError(
+                f"Pedals: idle {idle} must lie in the {throttle} bounds [{lo[t]}, {hi[t]})"
+            )
+        return cls(t, b, idle, float(hi[t]), float(lo[b]), float(hi[b]))
+
+    def project(self, u: Any) -> jax.Array:
+        """``u [m]`` with its two pedals replaced by the net pedal's (module docstring)."""
+        u = jnp.asarray(u)
+        span_t = self.throttle_max - self.idle
+        span_b = self.brake_max - self.brake_min
+        a = jnp.maximum(u[self.throttle] - self.idle, 0.0) / span_t
+        a = a - (u[self.brake] - self.brake_min) / span_b
+        u = u.at[self.throttle].set(self.idle + jnp.maximum(a, 0.0) * span_t)
+        return u.at[self.brake].set(self.brake_min + jnp.maximum(-a, 0.0) * span_b)
+
+    def overlap_cost(self, u: Any) -> jax.Array:
+        """``overlap_weight |u - project(u)|^2`` over the two pedals of ``u [m]``, scalar."""
+        u = jnp.asarray(u)
+        d = u - self.project(u)
+        return self.overlap_weight * (d[self.throttle] ** 2 + d[self.brake] ** 2)
+
+    def project_numpy(self, U: ArrayLike) -> NDArray[np.float64]:
+        """:meth:`project` of every row of ``U [..., m]`` in numpy (a copy)."""
+        U = np.array(U, dtype=np.float64)
+        span_t = self.throttle_max - self.idle
+        span_b = self.brake_max - self.brake_min
+        a = np.maximum(U[..., self.throttle] - self.idle, 0.0) / span_t
+        a = a - (U[..., self.brake] - self.brake_min) / span_b
+        U[..., self.throttle] = self.idle + np.maximum(a, 0.0) * span_t
+        U[..., self.brake] = self.brake_min + np.maximum(-a, 0.0) * span_b
+        return U
+
+
 # --------------------------------------------------------------------------------------------
 # Vehicle geometry: how the learned model's states move the vehicle
 # --------------------------------------------------------------------------------------------
@@ -562,7 +685,7 @@ def _propagate(
 
 
 def _costs(
-    smooth: bool, i_u: int, m: int
+    smooth: bool, i_u: int, m: int, pedals: Pedals | None = None
 ) -> tuple[Callable[..., jax.Array], Callable[..., jax.Array]]:
     def errors(x: jax.Array) -> jax.Array:
         return jnp.concatenate([x[:1], wrap_angle(x[1:2]), x[2:6]])
@@ -577,6 +700,8 @@ def _costs(
         if smooth:
             du = u - x[i_u : i_u + m]
             c = c + jnp.sum(params["r_rate"] * du * du)
+        if pedals is not None:
+            c = c + pedals.overlap_cost(u)
         return c
 
     def terminal_cost(x: jax.Array, params: Any) -> jax.Array:
@@ -616,6 +741,9 @@ class TrackingProblem:
         dt: control period, s.
         horizon_points: ``K``, rows of the reference window that ``make_params`` takes.
         weights: the default cost weights (copied into ``params``).
+        pedals: the throttle and brake the propagation projects to one net pedal (module
+            docstring, "Pedals"), or None: the commands reach the model as they are. The MPC
+            emits ``pedals.project_numpy(u)``.
     """
 
     vehicle: str
@@ -633,6 +761,7 @@ class TrackingProblem:
     horizon_points: int
     weights: TrackingWeights
     _kinematics: _Kinematics = field(repr=False)
+    pedals: Pedals | None = None
 
     def index(self, name: str) -> int:
         """Position of the entry ``name`` in ``psi``; ValueError naming the known ones."""
@@ -887,6 +1016,7 @@ def _build(
     formulation: str,
     weights: TrackingWeights,
     bounds: Any,
+    pedals: Pedals | None = None,
 ) -> TrackingProblem:
     vehicle = kin.vehicle
     if formulation not in FORMULATIONS:
@@ -904,13 +1034,18 @@ def _build(
     m = len(kin.control_names)
     _check_weights_fit(weights, m, vehicle)
     lo, hi = _check_bounds(bounds, m, vehicle)
+    if pedals is not None:  # the throttle is planned from its released value up
+        kin = _with_pedals(kin, _check_pedals(pedals, lo, hi, vehicle))
+        lo = lo.copy()
+        lo[pedals.throttle] = pedals.idle
+        lo.setflags(write=False)
     frenet = formulation == "frenet"
     smooth = weights.smooth
     names = ERROR_NAMES + kin.state_names + (("s",) if frenet else ())
     i_u = len(names)
     if smooth:
         names = names + tuple(f"u_prev_{c}" for c in kin.control_names)
-    cost, terminal_cost = _costs(smooth, i_u, m)
+    cost, terminal_cost = _costs(smooth, i_u, m, pedals)
     return TrackingProblem(
         vehicle=vehicle,
         formulation=formulation,
@@ -927,7 +1062,38 @@ def _build(
         horizon_points=int(horizon_points),
         weights=weights,
         _kinematics=kin,
+        pedals=pedals,
     )
+
+
+def _check_pedals(pedals: Any, lo: NDArray, hi: NDArray, vehicle: str) -> Pedals:
+    if not isinstance(pedals, Pedals):
+        raise ValueError(f"{vehicle}: pedals must be a Pedals, got {type(pedals).__name__}")
+    m = lo.shape[0]
+    t, b = pedals.throttle, pedals.brake
+    if max(t, b) >= m:
+        raise ValueError(f"{vehicle}: pedals index {max(t, b)} outside the {m} commands")
+    if not (lo[t] <= pedals.idle and pedals.throttle_max <= hi[t]):
+        raise ValueError(
+            f"{vehicle}: pedals idle {pedals.idle} .. throttle_max {pedals.throttle_max} must "
+            f"lie within the throttle bounds [{lo[t]}, {hi[t]}]"
+        )
+    if not (lo[b] <= pedals.brake_min and pedals.brake_max <= hi[b]):
+        raise ValueError(
+            f"{vehicle}: pedals brake {pedals.brake_min} .. {pedals.brake_max} must lie within "
+            f"the brake bounds [{lo[b]}, {hi[b]}]"
+        )
+    return pedals
+
+
+def _with_pedals(kin: _Kinematics, pedals: Pedals) -> _Kinematics:
+    """``kin`` whose step feeds the model the projected pedals."""
+    inner = kin.step
+
+    def step(vs: jax.Array, u: jax.Array, model_params: Any) -> jax.Array:
+        return inner(vs, pedals.project(u), model_params)
+
+    return dataclasses.replace(kin, step=step)
 
 
 def _check_common(
@@ -955,14 +1121,15 @@ def bicycle_problem(
     dt: float,
     horizon_points: int,
     formulation: str = "frenet",
+    pedals: Pedals | None = None,
 ) -> TrackingProblem:
     """The error-state tracking problem of a steered car (kinematic bicycle geometry) whose
     learned model gives ``(v, phi_dot)``, speed and steering-angle rate (the GEM's).
 
     Args:
         model_step: learned ``(v, phi_dot)`` step, ``(xm [2], u [m], model_params) -> [2]``.
-        vehicle, control_names, bounds, weights, dt, horizon_points, formulation: as in
-            :func:`unicycle_problem`.
+        vehicle, control_names, bounds, weights, dt, horizon_points, formulation, pedals: as
+            in :func:`unicycle_problem`.
         wheelbase: ``L``, m (> 0).
         max_steer: road-wheel angle limit for ``phi``, rad (> 0).
 
@@ -977,7 +1144,7 @@ def bicycle_problem(
     L = _check_positive("wheelbase", wheelbase, vehicle)
     max_steer = _check_positive("max_steer", max_steer, vehicle)
     kin = _bicycle_kinematics(vehicle, model_step, names, L, dt, max_steer)
-    return _build(kin, dt, horizon_points, formulation, weights, bounds)
+    return _build(kin, dt, horizon_points, formulation, weights, bounds, pedals)
 
 
 def unicycle_problem(
@@ -990,6 +1157,7 @@ def unicycle_problem(
     dt: float,
     horizon_points: int,
     formulation: str = "frenet",
+    pedals: Pedals | None = None,
 ) -> TrackingProblem:
     """The error-state tracking problem of a vehicle whose learned model gives ``(v, w)``,
     speed and yaw rate directly (unicycle geometry: a skid-steer robot, or any vehicle behind a
@@ -1007,6 +1175,7 @@ def unicycle_problem(
         dt: control period, s (> 0).
         horizon_points: ``K``, rows of the reference window passed to ``make_params``.
         formulation: ``"frenet"`` (default) or ``"paper"``.
+        pedals: a throttle and brake never pressed together (:class:`Pedals`), or None.
 
     Returns:
         the :class:`TrackingProblem` (``n`` = 8 paper, 9 frenet, plus ``m`` with a rate
@@ -1017,7 +1186,7 @@ def unicycle_problem(
     """
     dt, names = _check_common(model_step, vehicle, dt, control_names)
     kin = _unicycle_kinematics(vehicle, model_step, names)
-    return _build(kin, dt, horizon_points, formulation, weights, bounds)
+    return _build(kin, dt, horizon_points, formulation, weights, bounds, pedals)
 
 
 def single_track_problem(
@@ -1030,6 +1199,7 @@ def single_track_problem(
     dt: float,
     horizon_points: int,
     formulation: str = "frenet",
+    pedals: Pedals | None = None,
 ) -> TrackingProblem:
     """The error-state tracking problem of a car with lateral slip (dynamic single track)
     whose learned model gives ``(v, vy, w)``: body-frame longitudinal and lateral velocity of
@@ -1042,8 +1212,8 @@ def single_track_problem(
 
     Args:
         model_step: learned ``(v, vy, w)`` step, ``(xm [3], u [m], model_params) -> [3]``.
-        vehicle, control_names, bounds, weights, dt, horizon_points, formulation: as in
-            :func:`unicycle_problem` (the commands e.g. throttle, brake, steering angle).
+        vehicle, control_names, bounds, weights, dt, horizon_points, formulation, pedals: as
+            in :func:`unicycle_problem` (the commands e.g. throttle, brake, steering angle).
 
     Returns:
         the :class:`TrackingProblem` (``n`` = 9 paper, 10 frenet, plus ``m`` with a rate
@@ -1054,4 +1224,4 @@ def single_track_problem(
     """
     dt, names = _check_common(model_step, vehicle, dt, control_names)
     kin = _single_track_kinematics(vehicle, model_step, names)
-    return _build(kin, dt, horizon_points, formulation, weights, bounds)
+    return _build(kin, dt, horizon_points, formulation, weights, bounds, pedals)
