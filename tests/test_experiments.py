@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from nnilqr import experiments, report, sim
+from nnilqr import experiments, logs, report, sim
 from nnilqr.vehicles import gem as gem_vehicle
 from nnilqr.vehicles import get as get_vehicle
 from nnilqr.vehicles import warthog as warthog_vehicle
@@ -485,3 +485,19 @@ def test_jobs_is_validated(jobs: object) -> None:
         experiments.PaperConfig(jobs=jobs)  # type: ignore[arg-type]
     assert experiments.PaperConfig(jobs=3).workers == 3
     assert experiments.PaperConfig().workers == (os.cpu_count() or 1)
+
+
+def test_models_trained_on_simulated_driving_carry_their_coverage() -> None:
+    """`paper`, `stress` and `tune` train here: the model file keeps the training coverage,
+    so the MPC scores every step (StepRecord.ood) and the stress table reports the share of
+    steps outside it."""
+    from nnilqr.coverage import Coverage
+
+    model, _, log = experiments.train_on_simulated_driving("warthog", 0.3, 0, 2, progress=False)
+    cov = Coverage.from_dict(model.metadata["coverage"])
+    assert cov.names == (*model.state_names, *model.control_names)
+    ds = logs.to_dataset(log, model.state_names, model.control_names)
+    scores = cov.score(ds.x, ds.u)
+    assert np.mean(scores <= 1.0) > 0.9  # the training data lies inside its own coverage
+    far = cov.score(ds.x[:5] + 50.0, ds.u[:5])
+    assert np.all(far > 1.0)

@@ -145,6 +145,16 @@ def test_verdicts_need_a_large_gap_with_intervals_apart() -> None:
     assert stress.verdicts(stress.summarize(base + failed))[0]["verdict"] == "did not complete"
 
 
+def test_ood_share_counts_scored_steps_above_the_threshold() -> None:
+    import pandas as pd
+
+    log = pd.DataFrame({"ood": [math.nan, 0.5, 1.5, 2.0, 0.9]})
+    assert stress.ood_share(log) == pytest.approx(2 / 4)
+    assert stress.ood_share(log, threshold=1.8) == pytest.approx(1 / 4)
+    assert math.isnan(stress.ood_share(pd.DataFrame({"ood": [math.nan] * 3})))
+    assert math.isnan(stress.ood_share(pd.DataFrame({"x": [1.0]})))
+
+
 def test_quick_suite_end_to_end(tmp_path) -> None:
     config = stress.StressConfig.quick(jobs=2, progress=False)
     res = stress.run_suite(config)
@@ -155,6 +165,7 @@ def test_quick_suite_end_to_end(tmp_path) -> None:
     for r in res["runs"]:
         assert r["completed"], r
         assert r["bad_commands"] == 0
+        assert math.isnan(r["ood"])  # baselines have no learned model to score
     nominal = [r for r in res["runs"] if r["scenario"] == "nominal-rtk"]
     fast = [r for r in res["runs"] if r["scenario"] == "speed-1.5x"]
     assert min(r["max_ref_speed"] for r in fast) > max(r["max_ref_speed"] for r in nominal)

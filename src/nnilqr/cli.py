@@ -383,14 +383,9 @@ def _command_line() -> list[str]:
 
 def _coverage_of(ds: Any) -> Any:
     """The training coverage (ranges and GMM density) of a Dataset's (x, u)."""
-    from nnilqr.coverage import fit_coverage
+    from nnilqr.coverage import dataset_coverage
 
-    units = dict(ds.units)
-    names = [*ds.state_names, *ds.control_names]
-    return fit_coverage(
-        ds.x, ds.u, names=names, units=[units.get(c, "") for c in names], method="gmm",
-        chunks=max(2, min(20, len(ds) // 50)),
-    )  # fmt: skip
+    return dataset_coverage(ds)
 
 
 #: share of a log outside the training coverage above which validate warns

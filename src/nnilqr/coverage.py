@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["METHODS", "Coverage", "fit_coverage"]
+__all__ = ["METHODS", "Coverage", "dataset_coverage", "fit_coverage"]
 
 METHODS = ("knn", "gmm")
 """Density models of :func:`fit_coverage`."""
@@ -410,4 +410,17 @@ def fit_coverage(
         q_low=np.quantile(Z, 0.01, axis=0), q_high=np.quantile(Z, 0.99, axis=0),
         mean=mean, std=std, method=method, params=params, k=k, offset=offset, scale=scale,
         quantile=quantile, n_train=K,
+    )  # fmt: skip
+
+
+def dataset_coverage(ds: Any) -> Coverage:
+    """The training coverage a model file stores: :func:`fit_coverage` of a data set's
+    ``x [K, n]``, ``u [K, m]`` (``logs.Dataset``: names from ``state_names`` and
+    ``control_names``, units from ``units``) with the GMM density, calibrated on up to 20
+    held-out chunks."""
+    units = dict(ds.units)
+    names = [*ds.state_names, *ds.control_names]
+    return fit_coverage(
+        ds.x, ds.u, names=names, units=[units.get(c, "") for c in names], method="gmm",
+        chunks=max(2, min(20, len(ds) // 50)),
     )  # fmt: skip

@@ -79,7 +79,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from nnilqr import collect, dynamics, logs, plots, report, sim, tracks, vehicles
 from nnilqr.baselines import BASELINES, load_params, make_baseline, supports_baseline
-from nnilqr.coverage import Coverage
+from nnilqr.coverage import Coverage, dataset_coverage
 from nnilqr.mpc import MPC, Controller, MPCConfig
 from nnilqr.reference import Reference
 from nnilqr.vehicles.definition import VehicleDef
@@ -261,7 +261,9 @@ def train_on_simulated_driving(
     progress: bool = True,
     timings: dict[str, float] | None = None,
 ) -> tuple[dynamics.MLPModel, dynamics.TrainSummary, logs.Log]:
-    """Drive the vehicle's plant with a simulated joystick for ``minutes`` and fit the MLP.
+    """Drive the vehicle's plant with a simulated joystick for ``minutes`` and fit the MLP
+    (its training coverage, ``coverage.dataset_coverage``, in the model's ``coverage``
+    metadata: the MPC scores every step against it).
 
     Args:
         timings: when given, receives the wall seconds of the two phases, ``"collect_s"``
@@ -294,6 +296,7 @@ def train_on_simulated_driving(
         provenance={"source": log.source},
         progress=progress,
     )
+    model = model.replace_metadata(coverage=dataset_coverage(ds).to_dict())
     if timings is not None:
         timings["collect_s"] = t1 - t0
         timings["train_s"] = time.perf_counter() - t1
@@ -327,7 +330,7 @@ def train_on_real_log(
     The log is read, cleaned and paired by ``logs.load_dataset`` in the vehicle's layout
     (``VehicleDef.log_format``, detected when ``"auto"``; its cleaning report says what was
     removed) and fitted with the same ``dynamics.FitConfig`` as the simulated data, but for the
-    epochs and seed.
+    epochs and seed; its training coverage goes into the model's ``coverage`` metadata.
 
     Returns:
         ``(model, training summary, the dataset, the cleaning reports)``.
@@ -350,6 +353,7 @@ def train_on_real_log(
         provenance={"source": str(path), "format": vdef.log_format, "pairs": len(ds)},
         progress=progress,
     )
+    model = model.replace_metadata(coverage=dataset_coverage(ds).to_dict())
     return model, summary, ds, reports
 
 

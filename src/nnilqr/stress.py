@@ -33,8 +33,10 @@ reference is the paper's recorded one (seed 0).
 
 Per (vehicle, scenario, controller) the table gives the number of runs, completed runs and
 runs with a safe stop, and, over the COMPLETED runs only, the mean and 95 % Student-t interval
-over seeds of the true and GPS-measured ACE, the MCE, the MVE and the median solve time; a
-controller that did not complete every seed is marked as such (``done k/n``) and one that
+over seeds of the true and GPS-measured ACE, the MCE, the MVE, the median solve time and the
+OOD share (the learned model's steps outside its training coverage, :func:`ood_share`; a
+model file without a coverage, and a baseline, have none); a controller that did not
+complete every seed is marked as such (``done k/n``) and one that
 completed none has no figures ("did not complete"). Per (vehicle, scenario) the verdict
 compares ``nnilqr``'s true ACE with the best baseline that completed every seed:
 ``win`` (>= 30 % lower, intervals apart; or nnilqr completed every seed where no baseline
@@ -410,11 +412,25 @@ def run_one(
         mce=float(m["mce"]),
         mve=float(m["mve"]),
         solve_ms=float(m["solve_ms_p50"]),
+        ood=ood_share(result.log, getattr(getattr(ctrl, "config", None), "ood_threshold", 1.0)),
         steps=int(m["steps"]),
         max_ref_speed=float(np.max(ref.speed)),
         wall_s=time.perf_counter() - t0,
     )
     return row
+
+
+def ood_share(log: Any, threshold: float = 1.0) -> float:
+    """Share of a run log's scored steps whose OOD score (its ``ood`` column: the model's
+    training coverage against the state and command) exceeds ``threshold``; NaN when no step
+    was scored (a baseline, or a model file without a coverage)."""
+    if "ood" not in log:
+        return math.nan
+    score = np.asarray(log["ood"], dtype=np.float64)
+    scored = np.isfinite(score)
+    if not scored.any():
+        return math.nan
+    return float(np.mean(score[scored] > threshold))
 
 
 def _train(vehicle: str, config: StressConfig, path: Path) -> str:
@@ -427,7 +443,7 @@ def _train(vehicle: str, config: StressConfig, path: Path) -> str:
 
 
 #: metrics summarized over seeds (key in a run row -> column stem)
-METRICS: tuple[str, ...] = ("ace", "ace_measured", "mce", "mve", "solve_ms")
+METRICS: tuple[str, ...] = ("ace", "ace_measured", "mce", "mve", "solve_ms", "ood")
 
 
 def interval(values: Sequence[float]) -> tuple[float, float, float]:
@@ -637,7 +653,7 @@ def _ci(row: Mapping[str, Any], key: str) -> str:
 
 TABLE_COLUMNS: tuple[str, ...] = (
     "vehicle", "scenario", "controller", "status", "completed", "safe_stops", "ACE true",
-    "ACE GPS", "MCE", "MVE", "solve ms",
+    "ACE GPS", "MCE", "MVE", "solve ms", "OOD share",
 )  # fmt: skip
 
 
@@ -656,6 +672,7 @@ def markdown(results: Mapping[str, Any]) -> str:
             r["vehicle"], r["scenario"], r["controller"], r["status"],
             f"{r['completed']}/{r['runs']}", str(r["safe_stops"]), _ci(r, "ace"),
             _ci(r, "ace_measured"), _ci(r, "mce"), _ci(r, "mve"), _ci(r, "solve_ms"),
+            _ci(r, "ood"),
         ]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     if results["verdicts"]:

@@ -1164,17 +1164,18 @@ DEFAULT_WEIGHTS = TrackingWeights(control=(0.05, 0.01, 0.1))
 """Cost weights: ``B`` = 0.05 on the pedal, 0.01 on the brake, 0.1 (s/rad)^2 on the
 steering-rate command; ``A`` the ``TrackingWeights`` defaults.
 
-Why the pedal costs five times the brake: the MLP learns from joystick driving, where the
-pedal and the brake are never pressed together, so its prediction for both at once is an
-extrapolation, and on the trained GEM model it is wrong (at 7 m/s, pedal 0.65 with brake 0.8
-predicts -6 m/s^2; the plant decelerates at 1.2 m/s^2, at 2.0 on the brake alone). With a
-pedal weight of 0.01 the MPC used that combination to brake, and ran up to 3-4 m/s too fast
-where the reference slows (MVE 3.2-4.0 m/s on the five paper tracks against 0.8-1.0 for the
-baselines). Measured on those tracks (frenet, seed 0, the ``nnilqr paper`` model): pedal
-weight 0.03 / 0.05 / 0.1 gave MVE up to 0.90 / 0.35 / 1.13 m/s, and 0.3 kept the car at rest
-(the pedal's dead band hides small pedal commands from the model's gradient); with 0.05 the
-true ACE changed by -0.01 to +0.01 m, the true MCE on gem-combination rose from 0.45 to 0.57 m
-(the baselines': 0.54-0.71)."""
+Why the pedal costs five times the brake (chosen before :data:`PEDALS` fed the model one net
+pedal, which now keeps it off that combination altogether): the MLP learns from joystick
+driving, where the pedal and the brake are never pressed together, so its prediction for both
+at once is an extrapolation, and on the trained GEM model it is wrong (at 7 m/s, pedal 0.65
+with brake 0.8 predicts -6 m/s^2; the plant decelerates at 1.2 m/s^2, at 2.0 on the brake
+alone). With a pedal weight of 0.01 the MPC used that combination to brake, and ran up to 3-4
+m/s too fast where the reference slows (MVE 3.2-4.0 m/s on the five paper tracks against
+0.8-1.0 for the baselines). Measured on those tracks (frenet, seed 0, the ``nnilqr paper``
+model): pedal weight 0.03 / 0.05 / 0.1 gave MVE up to 0.90 / 0.35 / 1.13 m/s, and 0.3 kept the
+car at rest (the pedal's dead band hides small pedal commands from the model's gradient); with
+0.05 the true ACE changed by -0.01 to +0.01 m, the true MCE on gem-combination rose from 0.45
+to 0.57 m (the baselines': 0.54-0.71)."""
 
 
 def _problem(
