@@ -84,6 +84,7 @@ VARIANTS = [
     ("single-track", "paper", True, True),
 ]
 PEDAL_IDLE = 0.2
+BRAKE_START = 0.3  # braking begins past a dead band
 _PROBLEMS: dict[tuple, object] = {}
 
 
@@ -107,7 +108,9 @@ def make_problem(
             formulation=formulation,
         )
         if pedals:
-            common["pedals"] = Pedals.of(CONTROLS[family], *BOUNDS[family], idle=PEDAL_IDLE)
+            common["pedals"] = Pedals.of(
+                CONTROLS[family], *BOUNDS[family], idle=PEDAL_IDLE, brake_start=BRAKE_START
+            )
         step = dynamics.MLPStep(activation)
         if family == "bicycle":
             p = bicycle_problem(step, wheelbase=2.5, max_steer=0.61, **common)

@@ -4,9 +4,11 @@ The learned model only saw one pedal at a time, so the tracking problems of peda
 it ``Pedals.project(u)``. Properties (hypothesis): the projection keeps the bounds, never
 presses both pedals, keeps the net pedal, is idempotent, and its JAX and numpy forms agree; the
 overlap cost is zero on the pedal line and positive off it, and its derivatives match central
-differences. The GEM's problem is blind to moves along the net pedal (the model sees only the
-projection) and plans the throttle from its idle value; in a closed loop the MPC never emits
-both pedals. Bad definitions raise naming the parameter.
+differences. The command sent (``Pedals.command``) brakes past the dead band and reads back
+(``Pedals.planned``) as the plan's projection. The GEM's problem is blind to moves along the
+net pedal (the model sees only the command) and plans the throttle from its idle value; in a
+closed loop the MPC never emits both pedals, nor a brake inside the dead band. Bad
+definitions raise naming the parameter.
 """
 
 from __future__ import annotations
@@ -50,6 +52,29 @@ def test_projection_keeps_bounds_one_pedal_the_net_pedal_and_is_idempotent(
         assert math.isclose(net(GEM, q), net(GEM, u), abs_tol=1e-12)
     np.testing.assert_allclose(GEM.project_numpy(q), q, rtol=0, atol=1e-15)
     np.testing.assert_allclose(np.asarray(GEM.project(jnp.asarray(u))), q, rtol=0, atol=1e-15)
+
+
+@settings(max_examples=200, deadline=None)
+@given(throttle=st.floats(0.209, 1.0), brake=_unit, steer=st.floats(-1.0, 1.0))
+def test_the_command_sent_brakes_past_the_dead_band_and_inverts_on_the_pedal_line(
+    throttle, brake, steer
+) -> None:
+    u = np.array([throttle, brake, steer])
+    c = GEM.command_numpy(u)
+    assert GEM.idle <= c[0] <= GEM.throttle_max and GEM.brake_min <= c[1] <= GEM.brake_max
+    assert c[0] == GEM.idle or c[1] == GEM.brake_min  # never both pressed
+    assert c[1] == GEM.brake_min or c[1] >= GEM.brake_start  # never inside the dead band
+    assert c[2] == steer
+    a = net(GEM, u)
+    if a > 1e-9:
+        assert c[0] > GEM.idle
+    elif a < -1e-9:
+        assert c[1] >= GEM.brake_start
+    np.testing.assert_allclose(np.asarray(GEM.command(jnp.asarray(u))), c, rtol=0, atol=1e-15)
+    if abs(a) > 1e-9:  # (at the switch the brake sits at brake_start: no braking yet)
+        # the sent command read back as a plan is the plan's projection, and sends the same
+        np.testing.assert_allclose(GEM.planned(c), GEM.project_numpy(u), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(GEM.command_numpy(GEM.planned(c)), c, rtol=0, atol=1e-12)
 
 
 @settings(max_examples=100, deadline=None)
@@ -111,6 +136,8 @@ def test_bad_pedal_definitions_name_the_parameter() -> None:
         Pedals(0, 1, 0.0, 1.0, 0.0, 1.0, overlap_weight=-1.0)
     with pytest.raises(ValueError, match="finite"):
         Pedals(0, 1, math.nan, 1.0, 0.0, 1.0)
+    with pytest.raises(ValueError, match="brake_start"):
+        Pedals(0, 1, 0.0, 1.0, 0.0, 1.0, brake_start=1.0)
 
 
 def test_the_gem_mpc_never_presses_both_pedals_in_a_closed_loop() -> None:
@@ -128,5 +155,7 @@ def test_the_gem_mpc_never_presses_both_pedals_in_a_closed_loop() -> None:
     assert len(solved) > 50
     pressed = (solved.u_throttle > GEM.idle + 1e-9) & (solved.u_brake > 1e-9)
     assert not pressed.any(), f"{int(pressed.sum())} commands press both pedals"
+    dead = (solved.u_brake > 1e-9) & (solved.u_brake < GEM.brake_start - 1e-9)
+    assert not dead.any(), f"{int(dead.sum())} brake commands inside the dead band"
     assert (solved.u_throttle > GEM.idle + 0.05).any()  # it does drive, and
     assert np.abs(log.cte_true).max() < 1.0

@@ -63,7 +63,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nnilqr import ilqr
 from nnilqr.dynamics import MLPStep
-from nnilqr.vehicles.tracking import FRENET_MIN_DENOMINATOR, TrackingProblem
+from nnilqr.vehicles.tracking import FRENET_MIN_DENOMINATOR, PEDAL_SNAP, TrackingProblem
 
 __all__ = ["FAMILIES", "Solver", "check_problem", "pack_model", "solve"]
 
@@ -83,6 +83,7 @@ _CONVERGED = int(ilqr.Status.CONVERGED)
 _LSFAIL = int(ilqr.Status.LINE_SEARCH_FAILED)
 _MAXIT = int(ilqr.Status.MAX_ITERATIONS)
 _FLOOR = float(FRENET_MIN_DENOMINATOR)
+_PEDAL_SNAP = float(PEDAL_SNAP)
 _NORMALIZER_FIELDS = ("in_mean", "in_std", "out_mean", "out_std", "delta_mask", "linear")
 
 _jit = numba.njit(cache=True, error_model="numpy")
@@ -126,13 +127,20 @@ def _clip_slope(x: float, lo: float, hi: float) -> float:
 
 
 @_jit
-def _max_slope(x: float) -> float:
-    """``d max(x, 0) / dx`` as JAX takes it: half at the tie ``x = 0``."""
-    if x > 0.0:
-        return 1.0
-    if x < 0.0:
-        return 0.0
-    return 0.5
+def _up(x: float) -> float:
+    """``tracking._up``: ``max(x, 0)``, its slope 1 at 0 (:func:`_up_slope`); NaN gives 0."""
+    return x if x >= 0.0 else 0.0
+
+
+@_jit
+def _up_slope(x: float) -> float:
+    return 1.0 if x >= 0.0 else 0.0
+
+
+@_jit
+def _down(x: float) -> float:
+    """``tracking._down``: ``max(-x, 0)``, its slope 0 at 0."""
+    return -x if x < 0.0 else 0.0
 
 
 @_jit
@@ -374,9 +382,9 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
     ``Dt``; or (``jac``) ``F = [f_x f_u] [n, n+m]`` at a point already stepped, ``xn`` then
     being its next state ``gamma(x, u)`` (read, not written) and ``Dt`` its slopes.
     ``pi = (family, frenet, smooth, i_u, activation, pedals, throttle, brake)``, ``pf = (dt,
-    L, max_steer, lever, idle, throttle_max, brake_min, brake_max, overlap_weight)``: with
-    ``pedals`` the model sees ``tracking.Pedals.project(u)``, its control columns chained
-    through the projection."""
+    L, max_steer, lever, idle, throttle_max, brake_min, brake_max, overlap_weight,
+    brake_start)``: with ``pedals`` the model sees ``tracking.Pedals.command(u)``, its control
+    columns chained through it."""
     z, ha, hb, gb, y, Jm, xm, G, uq = mw[:9]
     n, m = x.shape[0], u.shape[0]
     nz = n + m
@@ -387,11 +395,14 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
     for c in range(m):
         uq[c] = u[c]
     if pedals:  # the net pedal a: throttle above idle minus brake, as fractions of their spans
-        span_t, span_b = pf[5] - pf[4], pf[7] - pf[6]
+        span_t, span_b, span_o = pf[5] - pf[4], pf[7] - pf[6], pf[7] - pf[9]
         above = u[it] - pf[4]
-        a = _maximum(above, 0.0) / span_t - (u[ib] - pf[6]) / span_b
-        uq[it] = pf[4] + _maximum(a, 0.0) * span_t
-        uq[ib] = pf[6] + _maximum(-a, 0.0) * span_b
+        a = _up(above) / span_t - (u[ib] - pf[6]) / span_b
+        if abs(a) < _PEDAL_SNAP:  # both released near the switch (tracking.Pedals.command)
+            a = 0.0
+        uq[it] = pf[4] + _up(a) * span_t
+        # braking from brake_start on (past the dead band), as tracking.Pedals.command
+        uq[ib] = pf[9] + _down(a) * span_o if a < 0.0 else pf[6]
     nm = xm.shape[0]  # the model's states: x[6 : 6 + nm]
     nv = 2 if family == _UNICYCLE else 3
     i_s = 6 + nv
@@ -420,12 +431,13 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
                 G[row, 6 + c] = Jm[j, c]
             for c in range(m):
                 G[row, n + c] = Jm[j, nm + c]
-            if pedals:  # d model / d (throttle, brake) through the projection (JAX's ties)
-                pos, neg = _max_slope(a), _max_slope(-a)
-                ha_ = _max_slope(above)
+            if pedals:  # d model / d (throttle, brake) through Pedals.command (one-sided)
+                pos = _up_slope(a)
+                neg = 1.0 if a < 0.0 else 0.0  # jnp.where: the branch taken
+                ha_ = _up_slope(above)
                 jt, jb = Jm[j, nm + it], Jm[j, nm + ib]
                 da_t, da_b = ha_ / span_t, -1.0 / span_b  # d a / d throttle, d a / d brake
-                g_a = jt * pos * span_t - jb * neg * span_b  # d model / d a
+                g_a = jt * pos * span_t - jb * neg * span_o  # d model / d a
                 G[row, n + it] = g_a * da_t
                 G[row, n + ib] = g_a * da_b
     if family == _BICYCLE:
@@ -580,7 +592,7 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
 def _overlap(u, pi, pf, g, H):
     """``tracking.Pedals.overlap_cost(u)`` (``pf[8]`` its weight, 0 without pedals), its
     gradient over (throttle, brake) into ``g [2]`` and its Hessian into ``H [2, 2]`` (exact:
-    the projection is piecewise linear, JAX's half slopes at its ties)."""
+    the projection is piecewise linear; one-sided slopes at its kinks, as in JAX)."""
     g[0], g[1] = 0.0, 0.0
     H[0, 0], H[0, 1], H[1, 0], H[1, 1] = 0.0, 0.0, 0.0, 0.0
     if pi[5] == 0:
@@ -588,11 +600,11 @@ def _overlap(u, pi, pf, g, H):
     it, ib = pi[6], pi[7]
     idle, span_t, bmin, span_b, c = pf[4], pf[5] - pf[4], pf[6], pf[7] - pf[6], pf[8]
     above = u[it] - idle
-    a = _maximum(above, 0.0) / span_t - (u[ib] - bmin) / span_b
-    rp = u[it] - (idle + _maximum(a, 0.0) * span_t)
-    rb = u[ib] - (bmin + _maximum(-a, 0.0) * span_b)
-    pos, neg = _max_slope(a), _max_slope(-a)
-    da_t, da_b = _max_slope(above) / span_t, -1.0 / span_b
+    a = _up(above) / span_t - (u[ib] - bmin) / span_b
+    rp = u[it] - (idle + _up(a) * span_t)
+    rb = u[ib] - (bmin + _down(a) * span_b)
+    pos, neg = _up_slope(a), (1.0 if a < 0.0 else 0.0)
+    da_t, da_b = _up_slope(above) / span_t, -1.0 / span_b
     # J = I - d project / d (throttle, brake)
     j00, j01 = 1.0 - pos * span_t * da_t, -pos * span_t * da_b
     j10, j11 = neg * span_b * da_t, 1.0 + neg * span_b * da_b
@@ -1396,9 +1408,10 @@ class Solver:
             float(kin.wheelbase) if bicycle else 1.0,
             float(kin.max_steer) if bicycle else 1.0,
         )
-        self._pedals = (0.0, 1.0, 0.0, 1.0, 0.0) if pedals is None else (
+        self._pedals = (0.0, 1.0, 0.0, 1.0, 0.0, 0.0) if pedals is None else (
             pedals.idle, pedals.throttle_max, pedals.brake_min, pedals.brake_max,
             pedals.overlap_weight,
+            pedals.brake_min if pedals.brake_start is None else float(pedals.brake_start),
         )  # fmt: skip
         self._dt = float(problem.dt)
         self._model_leaves: list[Any] | None = None  # the packed parameters' arrays, kept

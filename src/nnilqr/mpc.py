@@ -929,6 +929,18 @@ class MPC:
         else:
             self.guard.stopping, self.guard.cause = False, ""
 
+    def _sent(self, u: ArrayLike) -> NDArray[np.float64]:
+        """The command ``[m]`` the vehicle is sent for the planned ``u [m]``: with pedals,
+        ``Pedals.command`` (what the model saw), else ``u``."""
+        pedals = self.problem.pedals
+        return np.asarray(u, float) if pedals is None else pedals.command_numpy(u)
+
+    def _planned_last(self) -> NDArray[np.float64]:
+        """The last sent command as the problem's ``u_prev`` (with pedals, in plan
+        coordinates: ``Pedals.planned``)."""
+        pedals = self.problem.pedals
+        return self.u_last if pedals is None else pedals.planned(self.u_last)
+
     def _emit(self, u: ArrayLike) -> NDArray[np.float64]:
         u = self.guard.limit(np.clip(np.asarray(u, float), self.lower, self.upper), self.u_last)
         u_safe, _ = sanitize_command(np.clip(u, self.lower, self.upper), self.spec)
@@ -966,7 +978,7 @@ class MPC:
         if self.failures >= self.config.max_failures:
             return self._safe_stop(proj, t0)
         if self.started:  # plan[0] is the command for now; keep the rest for later
-            u = self._emit(self.plan[0])
+            u = self._emit(self._sent(self.plan[0]))
             self.plan = _shift(self.plan, 1)
             stop = False
         else:  # no plan yet: ease toward the safe command, without latching the stop
@@ -1063,7 +1075,7 @@ class MPC:
             point[5] *= self.config.ood_slow_factor
             window[:, 5] *= self.config.ood_slow_factor
         if self.config.risk_weight > 0.0 and self.ensemble is not None:  # config: risk_weight
-            u_now = self.plan[0] if self.started else self.u_last
+            u_now = self._sent(self.plan[0]) if self.started else self.u_last
             risk = self.config.risk_weight * self.ensemble(xm, u_now)
             if math.isfinite(risk):
                 point[5] /= 1.0 + risk
@@ -1072,13 +1084,14 @@ class MPC:
             launch_floor(point, window, self.config.launch_speed)
         steer = 0.0 if obs.steer is None else float(obs.steer)
         U0 = self.plan
+        u_prev = self._planned_last()
         repeats = 1 if self.started else self.config.cold_start_solves
         out = None
         iterations = 0
         for _ in range(repeats):
             if self._numba is not None:  # the compiled CPU kernel (ilqr_numba)
                 out = self._numba.step(
-                    pose, xm, point, steer, self._accel, self.u_last, float(obs.lever), window,
+                    pose, xm, point, steer, self._accel, u_prev, float(obs.lever), window,
                     self.model_params, U0, self.mu, self.lower, self.upper,
                 )  # fmt: skip
             else:
@@ -1091,7 +1104,7 @@ class MPC:
                         point,
                         steer,
                         self._accel,
-                        self.u_last,
+                        u_prev,
                         float(obs.lever),
                         window,
                         self.model_params,
@@ -1113,11 +1126,11 @@ class MPC:
             self.mu = float(self._settings.mu_init)
             return self._fallback(proj, t0, status.name.lower())
         U = np.asarray(out.U)
-        if self.problem.pedals is not None:  # what the model saw: one pedal at a time
+        if self.problem.pedals is not None:  # plans stay on the pedal line (one pedal)
             U = self.problem.pedals.project_numpy(U)
         self.failures = 0
         self.started = True
-        u = self._emit(U[0])
+        u = self._emit(self._sent(U[0]))
         self.plan = _shift(U, 1)
         spread = math.nan if self.ensemble is None else self.ensemble(xm, u)
         ms = (time.perf_counter() - t0) * 1e3

@@ -6,7 +6,9 @@ Search spaces (:func:`search_space`), each parameter log-uniform in ``[default /
 default x 4]`` around the shipped default:
 
 - ``nnilqr``: the cost weights of ``TrackingWeights`` (``A``: cross-track, heading, speed and
-  their rates; ``B``: one per command) and the horizon (integer, ``[default / 2, default x
+  their rates; ``B``: one per command; ``B_rate``, the command-rate penalty that keeps the
+  commands smooth: one per command, from :data:`RATE_OFF`, off, to :data:`RATE_MAX` where
+  the vehicle's defaults have none) and the horizon (integer, ``[default / 2, default x
   3 / 2]`` steps);
 - a baseline (``baselines.default_params``): every top-level positive float field of its
   parameter dataclass (pure pursuit: its look-ahead gains; Stanley: its gains; LQR: its
@@ -63,6 +65,10 @@ SPREAD = 4.0
 WEIGHT_FIELDS: tuple[str, ...] = (
     "cross_track", "heading", "speed", "cross_track_rate", "heading_rate", "speed_rate",
 )  # fmt: skip
+#: the command-rate weights' search range (``TrackingWeights.control_rate``) for a vehicle whose
+#: defaults have no rate penalty: log-uniform from RATE_OFF, where the penalty is off (the
+#: defaults' value, so the first trial is still the defaults), to RATE_MAX
+RATE_OFF, RATE_MAX = 1e-3, 1.0
 #: default training and evaluation tracks per vehicle (disjoint)
 DEFAULT_TRACKS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "gem": (("gem-circle", "gem-snake"), ("gem-oval", "gem-eight", "gem-combination")),
@@ -159,6 +165,12 @@ def search_space(controller: str, vehicle: str) -> list[Param]:
                 out.append(Param(name, d, d / SPREAD, d * SPREAD))
         for i, d in enumerate(w.control):
             out.append(Param(f"control.{i}", float(d), d / SPREAD, d * SPREAD))
+        for i in range(len(w.control)):  # the command-rate penalty (smooth commands)
+            if w.control_rate is None or not w.control_rate[i] > 0:
+                out.append(Param(f"control_rate.{i}", RATE_OFF, RATE_OFF, RATE_MAX))
+            else:
+                d = float(w.control_rate[i])
+                out.append(Param(f"control_rate.{i}", d, d / SPREAD, d * SPREAD))
         h = int(vdef.default_horizon)
         out.append(Param("horizon", h, max(h // 2, 2), (3 * h) // 2, integer=True))
         return out
@@ -181,7 +193,11 @@ def build(controller: str, vehicle: str, values: Mapping[str, float]) -> dict[st
     if controller == experiments.NNILQR:
         w = vdef.default_weights
         control = tuple(values.get(f"control.{i}", c) for i, c in enumerate(w.control))
-        kw = {k: v for k, v in values.items() if k in WEIGHT_FIELDS}
+        kw: dict[str, Any] = {k: v for k, v in values.items() if k in WEIGHT_FIELDS}
+        default_rate = w.control_rate or (0.0,) * len(w.control)
+        rate = tuple(float(values.get(f"control_rate.{i}", r)) for i, r in enumerate(default_rate))
+        rate = tuple(0.0 if r <= RATE_OFF else r for r in rate)  # at the floor: off
+        kw["control_rate"] = rate if any(r > 0 for r in rate) else w.control_rate
         weights = dataclasses.replace(w, control=control, **kw)
         return {"weights": weights, "horizon": int(values.get("horizon", vdef.default_horizon))}
     base = baselines.default_params(controller, vdef)
@@ -318,6 +334,8 @@ def config_toml(controller: str, vehicle: str, values: Mapping[str, float]) -> s
         w: TrackingWeights = settings["weights"]
         weights = {k: float(getattr(w, k)) for k in WEIGHT_FIELDS}
         weights["control"] = [float(c) for c in w.control]
+        if w.control_rate is not None:
+            weights["control_rate"] = [float(c) for c in w.control_rate]
         data.update(mpc={"horizon": settings["horizon"]}, weights=weights)
     else:
         p = settings["params"]

@@ -1059,8 +1059,11 @@ DEFAULT_FREE: tuple[str, ...] = ("drive gains", "deadband", "coast", "lag", "bra
 # ---------------------------------------------------------------------------- nominal model
 _P0 = GemParams()
 #: the drive-by-wire's throttle and brake, never pressed together: the throttle released reads
-#: ``pedal_idle`` (vehicles/tracking.py, "Pedals")
-PEDALS = Pedals.of(SPEC.control_names, SPEC.lower, SPEC.upper, idle=_P0.pedal_idle)
+#: ``pedal_idle``, braking begins at the calibrated ``brake_zero`` (vehicles/tracking.py,
+#: "Pedals")
+PEDALS = Pedals.of(
+    SPEC.control_names, SPEC.lower, SPEC.upper, idle=_P0.pedal_idle, brake_start=_P0.brake_zero
+)
 _G = 9.81
 
 

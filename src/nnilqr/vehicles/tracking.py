@@ -128,13 +128,17 @@ time (a driver, and the simulated joystick, either presses the pedal or releases
 idle value and brakes). Off that line the model extrapolates, and an optimizer that may press
 both finds plans the model rates well and the vehicle does not do (measured on the GEM: the
 plan held throttle 0.4 and brake 0.27, the model predicted constant speed, and the solver sat
-there while the cross-track error grew to 0.47 m). With :class:`Pedals` given, the propagation
-feeds the model ``pedals.project(u)``: the net pedal ``a = max(p - idle, 0) / (p_hi - idle) -
-(b - b_lo) / (b_hi - b_lo)`` in ``[-1, 1]``, pressed as throttle when ``a > 0`` and as brake
-when ``a < 0``, the other pedal released. The projection is idempotent, keeps the bounds, and
-the MPC emits the projected command, so the vehicle is driven exactly as the model predicted.
-The problem's throttle lower bound is the idle value (below it the throttle would have no
-effect on the model, a dead zone a gradient cannot leave).
+there while the cross-track error grew to 0.47 m). With :class:`Pedals` given, a plan's two
+pedals are one net pedal ``a = max(p - idle, 0) / (p_hi - idle) - (b - b_lo) / (b_hi - b_lo)``
+in ``[-1, 1]``, and the propagation feeds the model ``pedals.command(u)``: ``a > 0`` pressed
+as throttle, ``a < 0`` as brake from ``brake_start`` on (past the brake's dead band, where a
+command does nothing and the learned model is flat and noisy: a plan resting there held the
+GEM's brake at 0.4 for seconds while the car fell 3 m/s behind), the other pedal released.
+The MPC sends ``command`` of its plan, so the vehicle is driven exactly as the model predicted,
+and keeps its plans on the pedal line (``project``, idempotent); the plan's distance from that
+line is costed (``overlap_weight``). The problem's throttle lower bound is the idle value
+(below it the throttle would have no effect on the model, a dead zone a gradient cannot
+leave).
 
 This module imports nothing of ``nnilqr``; the vehicle definitions call :func:`bicycle_problem`
 (steered cars) or :func:`unicycle_problem` (skid-steer robots, anything driven by a twist) with
@@ -396,6 +400,10 @@ def _check_window(s: Any, kappa: Any, speed: Any, K: int) -> None:
         )
 
 
+#: net pedal below which :meth:`Pedals.command` releases both pedals
+PEDAL_SNAP = 1e-9
+
+
 @dataclass(frozen=True)
 class Pedals:
     """A throttle and a brake that are never pressed together (module docstring, "Pedals").
@@ -408,6 +416,9 @@ class Pedals:
         throttle_max: the throttle's upper bound (> idle).
         brake_min: the brake's released value (its lower bound).
         brake_max: the brake's upper bound (> brake_min).
+        brake_start: the brake command where braking begins (the end of the brake's dead
+            band, a calibrated property: the GEM's 0.589), in ``[brake_min, brake_max)``; None:
+            ``brake_min``. Braking commands skip the dead band (:meth:`command`).
         overlap_weight: cost per squared unit of the plan's distance from its projection,
             ``|u - project(u)|^2`` on the two pedals (>= 0). The model cannot tell plans on
             the same net pedal apart; this term can, so the planned pedals are unique (and
@@ -421,6 +432,7 @@ class Pedals:
     throttle_max: float
     brake_min: float
     brake_max: float
+    brake_start: float | None = None
     overlap_weight: float = 1.0
 
     def __post_init__(self) -> None:
@@ -432,6 +444,14 @@ class Pedals:
         vals = (self.idle, self.throttle_max, self.brake_min, self.brake_max)
         if not all(math.isfinite(float(v)) for v in vals):
             raise ValueError(f"Pedals: idle and bounds must be finite, got {vals}")
+        if self.brake_start is not None and not (
+            math.isfinite(float(self.brake_start))
+            and self.brake_min <= self.brake_start < self.brake_max
+        ):
+            raise ValueError(
+                f"Pedals: brake_start must lie in [brake_min, brake_max) = [{self.brake_min}, "
+                f"{self.brake_max}), got {self.brake_start}"
+            )
         if not (math.isfinite(float(self.overlap_weight)) and self.overlap_weight >= 0):
             raise ValueError(f"Pedals: overlap_weight must be >= 0, got {self.overlap_weight}")
         if not self.throttle_max > self.idle:
@@ -452,9 +472,11 @@ class Pedals:
         idle: float | None = None,
         throttle: str = "throttle",
         brake: str = "brake",
+        brake_start: float | None = None,
     ) -> Pedals:
         """The pedals named ``throttle`` and ``brake`` in ``control_names`` with the bounds
-        ``lower [m]``, ``upper [m]``; ``idle`` None: the throttle's lower bound.
+        ``lower [m]``, ``upper [m]``; ``idle`` None: the throttle's lower bound;
+        ``brake_start`` None: braking begins at the brake's lower bound.
 
         Raises:
             ValueError: a name missing, or an idle outside the throttle's bounds.
@@ -471,17 +493,78 @@ class Pedals:
             raise ValueError(
                 f"Pedals: idle {idle} must lie in the {throttle} bounds [{lo[t]}, {hi[t]})"
             )
-        return cls(t, b, idle, float(hi[t]), float(lo[b]), float(hi[b]))
+        start = None if brake_start is None else float(brake_start)
+        return cls(t, b, idle, float(hi[t]), float(lo[b]), float(hi[b]), start)
 
-    def project(self, u: Any) -> jax.Array:
-        """``u [m]`` with its two pedals replaced by the net pedal's (module docstring)."""
-        u = jnp.asarray(u)
+    @property
+    def _start(self) -> float:
+        return self.brake_min if self.brake_start is None else float(self.brake_start)
+
+    def _net(self, u: Any, xp: Any) -> Any:
+        """The net pedal ``a [...]`` in ``[-1, 1]`` of planned commands ``u [..., m]``."""
         span_t = self.throttle_max - self.idle
         span_b = self.brake_max - self.brake_min
-        a = jnp.maximum(u[self.throttle] - self.idle, 0.0) / span_t
-        a = a - (u[self.brake] - self.brake_min) / span_b
-        u = u.at[self.throttle].set(self.idle + jnp.maximum(a, 0.0) * span_t)
-        return u.at[self.brake].set(self.brake_min + jnp.maximum(-a, 0.0) * span_b)
+        a = _up(u[..., self.throttle] - self.idle, xp) / span_t
+        return a - (u[..., self.brake] - self.brake_min) / span_b
+
+    def command(self, u: Any) -> jax.Array:
+        """The pedals the vehicle is sent, and the model sees, for a planned ``u [m]``: the
+        net pedal pressed as throttle (``a > 0``) or as brake from ``brake_start`` on
+        (``a < 0``, past the dead band), the other pedal released; a net pedal within
+        :data:`PEDAL_SNAP` of zero releases both (the brake jumps to ``brake_start`` at the
+        switch, so round-off there must not decide). Every kink is one-sided, the throttle
+        side owning ``a = 0`` (its slopes are those of ``a > 0``), so that the coasting point,
+        where plans rest, has one linearization and not an average of two."""
+        u = jnp.asarray(u)
+        a = self._net(u, jnp)
+        # snapped to zero in value only: the slopes stay those at a = 0
+        a = jnp.where(jnp.abs(a) < PEDAL_SNAP, a - jax.lax.stop_gradient(a), a)
+        start = self._start
+        u = u.at[self.throttle].set(self.idle + _up(a, jnp) * (self.throttle_max - self.idle))
+        return u.at[self.brake].set(
+            jnp.where(a < 0.0, start + _down(a, jnp) * (self.brake_max - start), self.brake_min)
+        )
+
+    def command_numpy(self, U: ArrayLike) -> NDArray[np.float64]:
+        """:meth:`command` of every row of ``U [..., m]`` in numpy (a copy)."""
+        U = np.array(U, dtype=np.float64)
+        a = self._net(U, np)
+        a = np.where(np.abs(a) < PEDAL_SNAP, 0.0, a)
+        start = self._start
+        U[..., self.throttle] = self.idle + _up(a, np) * (self.throttle_max - self.idle)
+        U[..., self.brake] = np.where(
+            a < 0.0, start + _down(a, np) * (self.brake_max - start), self.brake_min
+        )
+        return U
+
+    def planned(self, U: ArrayLike) -> NDArray[np.float64]:
+        """The planned commands ``[..., m]`` whose :meth:`command` is the sent ``U [..., m]``
+        (the inverse on the pedal line; a brake inside the dead band reads as released):
+        what the problem compares the next plan's first command with (``u_prev``)."""
+        U = np.array(U, dtype=np.float64)
+        start = self._start
+        brake = np.maximum(U[..., self.brake] - start, 0.0) / (self.brake_max - start)
+        brake = np.where(U[..., self.brake] > start, brake, 0.0)
+        throttle = np.maximum(U[..., self.throttle] - self.idle, 0.0) / (
+            self.throttle_max - self.idle
+        )
+        a = np.where(brake > 0.0, -brake, throttle)
+        U[..., self.throttle] = self.idle + np.maximum(a, 0.0) * (self.throttle_max - self.idle)
+        U[..., self.brake] = self.brake_min + np.maximum(-a, 0.0) * (
+            self.brake_max - self.brake_min
+        )
+        return U
+
+    def project(self, u: Any) -> jax.Array:
+        """``u [m]`` with its two pedals replaced by the net pedal's, as planned commands: on
+        the pedal line, linear in the net pedal (module docstring; one-sided kinks as
+        :meth:`command`)."""
+        u = jnp.asarray(u)
+        a = self._net(u, jnp)
+        u = u.at[self.throttle].set(self.idle + _up(a, jnp) * (self.throttle_max - self.idle))
+        return u.at[self.brake].set(
+            self.brake_min + _down(a, jnp) * (self.brake_max - self.brake_min)
+        )
 
     def overlap_cost(self, u: Any) -> jax.Array:
         """``overlap_weight |u - project(u)|^2`` over the two pedals of ``u [m]``, scalar."""
@@ -492,13 +575,20 @@ class Pedals:
     def project_numpy(self, U: ArrayLike) -> NDArray[np.float64]:
         """:meth:`project` of every row of ``U [..., m]`` in numpy (a copy)."""
         U = np.array(U, dtype=np.float64)
-        span_t = self.throttle_max - self.idle
-        span_b = self.brake_max - self.brake_min
-        a = np.maximum(U[..., self.throttle] - self.idle, 0.0) / span_t
-        a = a - (U[..., self.brake] - self.brake_min) / span_b
-        U[..., self.throttle] = self.idle + np.maximum(a, 0.0) * span_t
-        U[..., self.brake] = self.brake_min + np.maximum(-a, 0.0) * span_b
+        a = self._net(U, np)
+        U[..., self.throttle] = self.idle + _up(a, np) * (self.throttle_max - self.idle)
+        U[..., self.brake] = self.brake_min + _down(a, np) * (self.brake_max - self.brake_min)
         return U
+
+
+def _up(x: Any, xp: Any) -> Any:
+    """``max(x, 0)`` with the slope 1 at ``x = 0`` (and 0 for NaN: ``where`` picks 0)."""
+    return xp.where(x >= 0.0, x, 0.0)
+
+
+def _down(x: Any, xp: Any) -> Any:
+    """``max(-x, 0)`` with the slope 0 at ``x = 0``."""
+    return xp.where(x < 0.0, -x, 0.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1078,7 +1168,7 @@ def _check_pedals(pedals: Any, lo: NDArray, hi: NDArray, vehicle: str) -> Pedals
             f"{vehicle}: pedals idle {pedals.idle} .. throttle_max {pedals.throttle_max} must "
             f"lie within the throttle bounds [{lo[t]}, {hi[t]}]"
         )
-    if not (lo[b] <= pedals.brake_min and pedals.brake_max <= hi[b]):
+    if not (lo[b] <= pedals.brake_min and pedals.brake_max <= hi[b]):  # brake_start: inside
         raise ValueError(
             f"{vehicle}: pedals brake {pedals.brake_min} .. {pedals.brake_max} must lie within "
             f"the brake bounds [{lo[b]}, {hi[b]}]"
@@ -1087,11 +1177,11 @@ def _check_pedals(pedals: Any, lo: NDArray, hi: NDArray, vehicle: str) -> Pedals
 
 
 def _with_pedals(kin: _Kinematics, pedals: Pedals) -> _Kinematics:
-    """``kin`` whose step feeds the model the projected pedals."""
+    """``kin`` whose step feeds the model the pedals the vehicle is sent."""
     inner = kin.step
 
     def step(vs: jax.Array, u: jax.Array, model_params: Any) -> jax.Array:
-        return inner(vs, pedals.project(u), model_params)
+        return inner(vs, pedals.command(u), model_params)
 
     return dataclasses.replace(kin, step=step)
 
