@@ -19,12 +19,29 @@ def test_search_spaces_bracket_the_defaults() -> None:
         space = tune.search_space(controller, vehicle)
         assert space, controller
         for p in space:
-            assert p.low < p.default < p.high, p
+            if p.name.startswith("control_rate."):  # off by default: the floor of its range
+                assert p.default == p.low == tune.RATE_OFF < p.high, p
+            else:
+                assert p.low < p.default < p.high, p
     names = {p.name for p in tune.search_space("pure-pursuit", "gem")}
     assert {"k_lookahead", "min_lookahead"} <= names
     nn = {p.name: p for p in tune.search_space("nnilqr", "gem")}
     assert nn["horizon"].integer and nn["horizon"].default == vehicles.get("gem").default_horizon
     assert {"control.0", "control.1", "control.2", "cross_track"} <= set(nn)
+
+
+def test_command_rate_weights_are_searched_and_off_at_their_floor(tmp_path) -> None:
+    nn = {p.name for p in tune.search_space("nnilqr", "warthog")}
+    assert {"control_rate.0", "control_rate.1"} <= nn
+    off = tune.build("nnilqr", "warthog", {"control_rate.0": tune.RATE_OFF,
+                                             "control_rate.1": tune.RATE_OFF})  # fmt: skip
+    assert off["weights"].control_rate is None  # the defaults: no rate penalty
+    on = tune.build("nnilqr", "warthog", {"control_rate.0": 0.2, "control_rate.1": tune.RATE_OFF})
+    assert on["weights"].control_rate == (0.2, 0.0)
+    path = tmp_path / "nnilqr.toml"
+    path.write_text(tune.config_toml("nnilqr", "warthog", {"control_rate.0": 0.2}))
+    cc = control_config.effective(vehicles.get("warthog"), path)
+    assert cc.weights.control_rate == pytest.approx((0.2, 0.0))
 
 
 def test_build_applies_values_and_rejects_what_the_dataclass_rejects() -> None:

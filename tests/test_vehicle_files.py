@@ -458,3 +458,24 @@ def test_iac_model_beats_arx_on_held_out_time_blocks() -> None:
     i_v, i_w = s.state_names.index("v"), s.state_names.index("w")
     assert gain[i_v] > 5.0 and gain[i_w] > 0.0, gain
     assert np.nanmean(table.improvement("rollout_3s_rmse")) > 0.0
+
+
+def test_pedals_table_sets_idle_and_brake_start_and_is_checked(tmp_path: Path) -> None:
+    """``[pedals]``: the MPC's problem plans the throttle from ``idle`` and brakes from
+    ``brake_start`` (tracking.Pedals); without it both sit at their lower bounds; a twist
+    vehicle has no pedals; a bad value names the file."""
+    text = RC.read_text()
+    plain, _ = vehicles.get(RC).nominal_problem(5)
+    assert plain.pedals is not None and plain.pedals.idle == plain.lower[0]
+    assert plain.pedals.brake_start is None
+    path = tmp_path / "car.toml"
+    path.write_text(text + "\n[pedals]\nidle = 0.05\nbrake_start = 0.2\n")
+    problem, _ = vehicles.get(path).nominal_problem(5)
+    assert problem.pedals.idle == 0.05 and problem.pedals.brake_start == 0.2
+    assert problem.lower[0] == 0.05
+    bad = tmp_path / "bad_car.toml"
+    bad.write_text(text + "\n[pedals]\nbrake_start = 1.5\n")
+    with pytest.raises(ValueError, match=r"bad_car\.toml: pedals: .*brake_start"):
+        vehicles.get(bad)
+    with pytest.raises(ValueError, match="has no pedals"):
+        read_vehicle_file(_write(tmp_path, BASE + "\n[pedals]\nidle = 0\n"))

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -246,6 +246,7 @@ class Vehicle:
         weights: the default tracking weights.
         top_speed: m/s.
         source: the file, for messages.
+        pedals: ``[pedals]`` (``idle``, ``brake_start``, SI), empty when not given.
     """
 
     family: Family
@@ -255,6 +256,7 @@ class Vehicle:
     weights: TrackingWeights
     top_speed: float
     source: str
+    pedals: Mapping[str, float] = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------------- nominal
@@ -344,12 +346,19 @@ def problem_builder(vehicle: Vehicle) -> Callable[..., TrackingProblem]:
     """``problem(model_step, horizon_points, formulation, weights) -> TrackingProblem`` with
     the vehicle's names, bounds, geometry and default weights; a pedal family's throttle and
     brake (its first two commands) are never pressed together (``tracking.Pedals``, the
-    throttle released at its lower bound)."""
+    throttle released at ``[pedals] idle``, braking from ``brake_start``: default both at
+    their lower bounds)."""
     spec, name = vehicle.spec, vehicle.family.name
     pedals = None
     if vehicle.family.command_interface.startswith("pedals"):  # (throttle, brake, steering)
         names = spec.control_names
-        pedals = Pedals.of(names, spec.lower, spec.upper, throttle=names[0], brake=names[1])
+        try:
+            pedals = Pedals.of(
+                names, spec.lower, spec.upper, throttle=names[0], brake=names[1],
+                idle=vehicle.pedals.get("idle"), brake_start=vehicle.pedals.get("brake_start"),
+            )  # fmt: skip
+        except ValueError as err:
+            raise ValueError(f"{vehicle.source}: pedals: {err}") from None
 
     def problem(
         model_step: ModelStep,

@@ -49,6 +49,11 @@ example, ``iac.toml`` the Dallara AV-21). Schema (keys not listed are errors)::
     [log.map]                        # csv/parquet: channel -> column, every state and
     v = "speed"                      # control channel (plus x, y, heading, ... optional)
 
+    [pedals]                         # optional, pedal families: the throttle's released
+    idle = 0.0                       # value and the brake command where braking begins
+    brake_start = 0.0                # (its dead band's end), in the commands' units; the
+                                     # MPC never presses both (tracking.Pedals)
+
     [driver]                         # optional overrides of tracks.DriverConfig
 
 Every file vehicle can be calibrated (``nnilqr calibrate --vehicle PATH.toml``): the family
@@ -99,6 +104,7 @@ __all__ = ["VehicleFile", "load_vehicle", "read_vehicle_file"]
 _TOP_KEYS = (
     "name", "description", "kinematics", "rate_hz", "dt", "top_speed", "real_log", "state",
     "control", "geometry", "plant", "mpc", "log", "driver", "max_lateral_accel", "max_yaw_rate",
+    "pedals",
 )  # fmt: skip
 #: m/s^2, standard gravity
 _G = 9.80665
@@ -409,7 +415,8 @@ def read_vehicle_file(path: str | Path) -> VehicleFile:
     driver = _table(data, "driver", w)
     real_log = _string(data, "real_log", w) if "real_log" in data else None
     a_lat, w_max = _turn_limits(data, kin, spec, params, w)
-    vehicle = Vehicle(family, spec, geometry, params, weights, top, str(path))
+    pedals = _pedals(data, family, controls, w)
+    vehicle = Vehicle(family, spec, geometry, params, weights, top, str(path), pedals)
     return VehicleFile(
         path=path,
         vehicle=vehicle,
@@ -472,6 +479,23 @@ def _geometry(data: Mapping[str, Any], family: Family, w: _Where) -> dict[str, f
     for key in family.geometry:
         if key not in out:
             raise w.error(f"geometry.{key}", f"missing (the {family.name} family needs it)")
+    return out
+
+
+def _pedals(data: Mapping[str, Any], family: Family, controls: list, w: _Where) -> dict:
+    """``[pedals]``: the throttle's released value ``idle`` and the brake command where
+    braking begins, ``brake_start`` (the end of its dead band), in the commands' file units;
+    a pedal family only (its first two commands)."""
+    table = _table(data, "pedals", w)
+    if not table:
+        return {}
+    if not family.command_interface.startswith("pedals"):
+        raise w.error("pedals", f"the {family.name} family has no pedals")
+    _unknown(table, ("idle", "brake_start"), "pedals", w)
+    out = {}
+    for key, i in (("idle", 0), ("brake_start", 1)):
+        if key in table:
+            out[key] = _number(table[key], f"pedals.{key}", w) * controls[i][3]
     return out
 
 
