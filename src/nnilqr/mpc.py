@@ -96,6 +96,13 @@ class Observation:
         return bool(all(np.all(np.isfinite(v)) for v in vals)) and math.isfinite(self.t)
 
 
+#: the OOD warning's margin over ``MPCConfig.ood_threshold``: the threshold is the calibration
+#: quantile (0.99) of held-out training data, so 1 % of in-distribution steps exceed it; a
+#: warning at the threshold itself fired on the paper's own tracks (scores 1.00-1.06). The
+#: per-step score, the policies and the stress suite's OOD share use the threshold itself.
+OOD_WARN_MARGIN = 1.5
+
+
 @dataclass(frozen=True)
 class StepRecord:
     """What one controller step did (one row of the run log's solver columns).
@@ -375,9 +382,10 @@ class MPCConfig:
             steps are not failures. Past this time without a pose it stops with status
             ``"no_fix_timeout"`` (latched until :meth:`MPC.reset`). Default 5 s.
         ood_policy: what a step does when the OOD score (``StepRecord.ood``, from the MPC's
-            ``coverage``) exceeds ``ood_threshold``: ``"warn"`` (default) records it and warns
-            once per run, ``"slow"`` also scales the reference speed by ``ood_slow_factor``,
-            ``"stop"`` makes a safe stop (status ``"ood_stop"``, latched like the others).
+            ``coverage``) exceeds ``ood_threshold``: ``"warn"`` (default) records it (and warns
+            once per run, at :data:`OOD_WARN_MARGIN` times the threshold), ``"slow"`` also
+            scales the reference speed by ``ood_slow_factor``, ``"stop"`` makes a safe stop
+            (status ``"ood_stop"``, latched like the others).
         ood_threshold: the score above which a step is out of distribution (1: beyond the
             calibration quantile of held-out training data).
         ood_slow_factor: reference-speed scale of the ``"slow"`` policy, in (0, 1].
@@ -999,11 +1007,12 @@ class MPC:
 
     def _ood_score(self, model_state: ArrayLike) -> float:
         """OOD score of (model state ``[n]``, last command ``[m]``); NaN without coverage.
-        Warns once per run (after :meth:`reset`) when it first exceeds the threshold."""
+        Warns once per run (after :meth:`reset`) when it first exceeds :data:`OOD_WARN_MARGIN`
+        times the threshold."""
         if self.coverage is None:
             return math.nan
         score = self.coverage.score_one(np.asarray(model_state, float), self.u_last)
-        if score > self.config.ood_threshold and not self._ood_warned:
+        if score > OOD_WARN_MARGIN * self.config.ood_threshold and not self._ood_warned:
             self._ood_warned = True
             warnings.warn(
                 f"{self.name}: state/command outside the model's training coverage (OOD score "
