@@ -483,8 +483,9 @@ def summarize(runs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             row["status"] = f"done {len(done)}/{len(rs)}"
         else:
             row["status"] = "ok"
-        for k in METRICS:
-            row[k], row[f"{k}_lo"], row[f"{k}_hi"] = interval([float(r[k]) for r in done])
+        for k in METRICS:  # a row without a metric (older results: no "ood") counts as NaN
+            values = [float(r.get(k, math.nan)) for r in done]
+            row[k], row[f"{k}_lo"], row[f"{k}_hi"] = interval(values)
         table.append(row)
     return table
 
