@@ -38,6 +38,14 @@ def net(p: Pedals, u: np.ndarray) -> float:
     ) / (p.brake_max - p.brake_min)
 
 
+def assert_one_pedal(q: np.ndarray, steer: float) -> None:
+    """``q [3]`` within the pedals' bounds, at most one pedal off its released value, the
+    steering command untouched."""
+    assert GEM.idle <= q[0] <= GEM.throttle_max and GEM.brake_min <= q[1] <= GEM.brake_max
+    assert q[0] == GEM.idle or q[1] == GEM.brake_min  # never both pressed
+    assert q[2] == steer
+
+
 @settings(max_examples=200, deadline=None)
 @given(throttle=_unit, brake=_unit, steer=st.floats(-1.0, 1.0))
 def test_projection_keeps_bounds_one_pedal_the_net_pedal_and_is_idempotent(
@@ -45,9 +53,7 @@ def test_projection_keeps_bounds_one_pedal_the_net_pedal_and_is_idempotent(
 ) -> None:
     u = np.array([throttle, brake, steer])
     q = GEM.project_numpy(u)
-    assert GEM.idle <= q[0] <= GEM.throttle_max and GEM.brake_min <= q[1] <= GEM.brake_max
-    assert q[0] == GEM.idle or q[1] == GEM.brake_min  # never both pressed
-    assert q[2] == steer  # the other commands untouched
+    assert_one_pedal(q, steer)
     if throttle >= GEM.idle:  # within the problem's bounds the net pedal is kept
         assert math.isclose(net(GEM, q), net(GEM, u), abs_tol=1e-12)
     np.testing.assert_allclose(GEM.project_numpy(q), q, rtol=0, atol=1e-15)
@@ -61,10 +67,8 @@ def test_the_command_sent_brakes_past_the_dead_band_and_inverts_on_the_pedal_lin
 ) -> None:
     u = np.array([throttle, brake, steer])
     c = GEM.command_numpy(u)
-    assert GEM.idle <= c[0] <= GEM.throttle_max and GEM.brake_min <= c[1] <= GEM.brake_max
-    assert c[0] == GEM.idle or c[1] == GEM.brake_min  # never both pressed
+    assert_one_pedal(c, steer)
     assert c[1] == GEM.brake_min or c[1] >= GEM.brake_start  # never inside the dead band
-    assert c[2] == steer
     a = net(GEM, u)
     if a > 1e-9:
         assert c[0] > GEM.idle

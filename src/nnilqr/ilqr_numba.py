@@ -144,6 +144,14 @@ def _down(x: float) -> float:
 
 
 @_jit
+def _net_pedal(u, pi, pf):
+    """``(above, a)``: the throttle above idle and the net pedal of ``u [m]`` (``pi``, ``pf``
+    as :func:`_gamma` takes them; ``tracking.Pedals._net``)."""
+    above = u[pi[6]] - pf[4]
+    return above, _up(above) / (pf[5] - pf[4]) - (u[pi[7]] - pf[6]) / (pf[7] - pf[6])
+
+
+@_jit
 def _floor_slope(z: float, floor: float) -> float:
     """Derivative of ``jnp.maximum(z, floor)`` in ``z``."""
     return 1.0 if z > floor else (0.5 if z == floor else 0.0)
@@ -396,8 +404,7 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
         uq[c] = u[c]
     if pedals:  # the net pedal a: throttle above idle minus brake, as fractions of their spans
         span_t, span_b, span_o = pf[5] - pf[4], pf[7] - pf[6], pf[7] - pf[9]
-        above = u[it] - pf[4]
-        a = _up(above) / span_t - (u[ib] - pf[6]) / span_b
+        above, a = _net_pedal(u, pi, pf)
         if abs(a) < _PEDAL_SNAP:  # both released near the switch (tracking.Pedals.command)
             a = 0.0
         uq[it] = pf[4] + _up(a) * span_t
@@ -589,20 +596,30 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
 
 
 @_jit
+def _overlap_residual(u, pi, pf, a):
+    """``u - project(u)`` on (throttle, brake) for the net pedal ``a`` of ``u [m]``."""
+    span_t, span_b = pf[5] - pf[4], pf[7] - pf[6]
+    rp = u[pi[6]] - (pf[4] + _up(a) * span_t)
+    rb = u[pi[7]] - (pf[6] + _down(a) * span_b)
+    return rp, rb
+
+
+@_jit
+def _overlap_cost(u, pi, pf):
+    """``tracking.Pedals.overlap_cost(u)`` (``pf[8]`` its weight), the value only."""
+    a = _net_pedal(u, pi, pf)[1]
+    rp, rb = _overlap_residual(u, pi, pf, a)
+    return pf[8] * (rp * rp + rb * rb)
+
+
+@_jit
 def _overlap(u, pi, pf, g, H):
-    """``tracking.Pedals.overlap_cost(u)`` (``pf[8]`` its weight, 0 without pedals), its
-    gradient over (throttle, brake) into ``g [2]`` and its Hessian into ``H [2, 2]`` (exact:
-    the projection is piecewise linear; one-sided slopes at its kinks, as in JAX)."""
-    g[0], g[1] = 0.0, 0.0
-    H[0, 0], H[0, 1], H[1, 0], H[1, 1] = 0.0, 0.0, 0.0, 0.0
-    if pi[5] == 0:
-        return 0.0
-    it, ib = pi[6], pi[7]
-    idle, span_t, bmin, span_b, c = pf[4], pf[5] - pf[4], pf[6], pf[7] - pf[6], pf[8]
-    above = u[it] - idle
-    a = _up(above) / span_t - (u[ib] - bmin) / span_b
-    rp = u[it] - (idle + _up(a) * span_t)
-    rb = u[ib] - (bmin + _down(a) * span_b)
+    """:func:`_overlap_cost` with its gradient over (throttle, brake) into ``g [2]`` and its
+    Hessian into ``H [2, 2]`` (exact: the projection is piecewise linear; one-sided slopes at
+    its kinks, as in JAX)."""
+    span_t, span_b, c = pf[5] - pf[4], pf[7] - pf[6], pf[8]
+    above, a = _net_pedal(u, pi, pf)
+    rp, rb = _overlap_residual(u, pi, pf, a)
     pos, neg = _up_slope(a), (1.0 if a < 0.0 else 0.0)
     da_t, da_b = _up_slope(above) / span_t, -1.0 / span_b
     # J = I - d project / d (throttle, brake)
@@ -618,9 +635,8 @@ def _overlap(u, pi, pf, g, H):
 
 
 @_jit
-def _cost(x, u, w, smooth, i_u, pi, pf, og, oH):
-    """``e'Ae + u'Bu [+ du'B_rate du] [+ pedal overlap]``; ``w = (q, q_terminal, r, r_rate)``;
-    ``og [2]``, ``oH [2, 2]`` scratch for :func:`_overlap`."""
+def _cost(x, u, w, smooth, i_u, pi, pf):
+    """``e'Ae + u'Bu [+ du'B_rate du] [+ pedal overlap]``; ``w = (q, q_terminal, r, r_rate)``."""
     q, r, rr = w[0], w[2], w[3]
     c = 0.0
     for i in range(6):
@@ -637,7 +653,7 @@ def _cost(x, u, w, smooth, i_u, pi, pf, og, oH):
             cr += rr[j] * du * du
         c = c + cr
     if pi[5] != 0:
-        c = c + _overlap(u, pi, pf, og, oH)
+        c = c + _overlap_cost(u, pi, pf)
     return c
 
 
@@ -671,7 +687,7 @@ def _simulate(x0, U, X, pi, pf, ref, w, mlp, act, mw, Fdummy, Dx):
     X[0, :] = x0
     J = 0.0
     for t in range(N):
-        J += _cost(X[t], U[t], w, smooth, i_u, pi, pf, mw[9], mw[10])
+        J += _cost(X[t], U[t], w, smooth, i_u, pi, pf)
         _gamma(X[t], U[t], X[t + 1], Fdummy, False, pi, pf, ref, mlp, act, mw, Dx[t])
     return J + _terminal(X[N], w)
 
@@ -693,7 +709,7 @@ def _rollout(x0, X, U, k, K, alpha, lo, hi, Xn, Un, pi, pf, ref, w, mlp, act, mw
             for i in range(n):
                 fb += K[t, j, i] * dx[i]
             Un[t, j] = _clip(U[t, j] + alpha * k[t, j] + fb, lo[t, j], hi[t, j])
-        J += _cost(Xn[t], Un[t], w, smooth, i_u, pi, pf, mw[9], mw[10])
+        J += _cost(Xn[t], Un[t], w, smooth, i_u, pi, pf)
         _gamma(Xn[t], Un[t], Xn[t + 1], Fd, False, pi, pf, ref, mlp, act, mw, Dn[t])
     return J + _terminal(Xn[N], w)
 

@@ -507,6 +507,18 @@ class Pedals:
         a = _up(u[..., self.throttle] - self.idle, xp) / span_t
         return a - (u[..., self.brake] - self.brake_min) / span_b
 
+    def _press(self, u: Any, a: Any, start: float, xp: Any) -> Any:
+        """``u [..., m]`` with its pedals pressed for the net pedal ``a [...]``: throttle from
+        ``idle`` for ``a > 0``, brake from ``start`` for ``a < 0``, the other released (a new
+        array; ``xp`` is ``jnp`` or ``np``)."""
+        throttle = self.idle + _up(a, xp) * (self.throttle_max - self.idle)
+        brake = xp.where(a < 0.0, start + _down(a, xp) * (self.brake_max - start), self.brake_min)
+        if xp is jnp:
+            return u.at[..., self.throttle].set(throttle).at[..., self.brake].set(brake)
+        u = np.array(u, dtype=np.float64)
+        u[..., self.throttle], u[..., self.brake] = throttle, brake
+        return u
+
     def command(self, u: Any) -> jax.Array:
         """The pedals the vehicle is sent, and the model sees, for a planned ``u [m]``: the
         net pedal pressed as throttle (``a > 0``) or as brake from ``brake_start`` on
@@ -519,52 +531,33 @@ class Pedals:
         a = self._net(u, jnp)
         # snapped to zero in value only: the slopes stay those at a = 0
         a = jnp.where(jnp.abs(a) < PEDAL_SNAP, a - jax.lax.stop_gradient(a), a)
-        start = self._start
-        u = u.at[self.throttle].set(self.idle + _up(a, jnp) * (self.throttle_max - self.idle))
-        return u.at[self.brake].set(
-            jnp.where(a < 0.0, start + _down(a, jnp) * (self.brake_max - start), self.brake_min)
-        )
+        return self._press(u, a, self._start, jnp)
 
     def command_numpy(self, U: ArrayLike) -> NDArray[np.float64]:
         """:meth:`command` of every row of ``U [..., m]`` in numpy (a copy)."""
-        U = np.array(U, dtype=np.float64)
+        U = np.asarray(U, dtype=np.float64)
         a = self._net(U, np)
-        a = np.where(np.abs(a) < PEDAL_SNAP, 0.0, a)
-        start = self._start
-        U[..., self.throttle] = self.idle + _up(a, np) * (self.throttle_max - self.idle)
-        U[..., self.brake] = np.where(
-            a < 0.0, start + _down(a, np) * (self.brake_max - start), self.brake_min
-        )
-        return U
+        return self._press(U, np.where(np.abs(a) < PEDAL_SNAP, 0.0, a), self._start, np)
 
     def planned(self, U: ArrayLike) -> NDArray[np.float64]:
         """The planned commands ``[..., m]`` whose :meth:`command` is the sent ``U [..., m]``
         (the inverse on the pedal line; a brake inside the dead band reads as released):
         what the problem compares the next plan's first command with (``u_prev``)."""
-        U = np.array(U, dtype=np.float64)
+        U = np.asarray(U, dtype=np.float64)
         start = self._start
         brake = np.maximum(U[..., self.brake] - start, 0.0) / (self.brake_max - start)
         brake = np.where(U[..., self.brake] > start, brake, 0.0)
         throttle = np.maximum(U[..., self.throttle] - self.idle, 0.0) / (
             self.throttle_max - self.idle
         )
-        a = np.where(brake > 0.0, -brake, throttle)
-        U[..., self.throttle] = self.idle + np.maximum(a, 0.0) * (self.throttle_max - self.idle)
-        U[..., self.brake] = self.brake_min + np.maximum(-a, 0.0) * (
-            self.brake_max - self.brake_min
-        )
-        return U
+        return self._press(U, np.where(brake > 0.0, -brake, throttle), self.brake_min, np)
 
     def project(self, u: Any) -> jax.Array:
         """``u [m]`` with its two pedals replaced by the net pedal's, as planned commands: on
         the pedal line, linear in the net pedal (module docstring; one-sided kinks as
         :meth:`command`)."""
         u = jnp.asarray(u)
-        a = self._net(u, jnp)
-        u = u.at[self.throttle].set(self.idle + _up(a, jnp) * (self.throttle_max - self.idle))
-        return u.at[self.brake].set(
-            self.brake_min + _down(a, jnp) * (self.brake_max - self.brake_min)
-        )
+        return self._press(u, self._net(u, jnp), self.brake_min, jnp)
 
     def overlap_cost(self, u: Any) -> jax.Array:
         """``overlap_weight |u - project(u)|^2`` over the two pedals of ``u [m]``, scalar."""
@@ -574,11 +567,8 @@ class Pedals:
 
     def project_numpy(self, U: ArrayLike) -> NDArray[np.float64]:
         """:meth:`project` of every row of ``U [..., m]`` in numpy (a copy)."""
-        U = np.array(U, dtype=np.float64)
-        a = self._net(U, np)
-        U[..., self.throttle] = self.idle + _up(a, np) * (self.throttle_max - self.idle)
-        U[..., self.brake] = self.brake_min + _down(a, np) * (self.brake_max - self.brake_min)
-        return U
+        U = np.asarray(U, dtype=np.float64)
+        return self._press(U, self._net(U, np), self.brake_min, np)
 
 
 def _up(x: Any, xp: Any) -> Any:
