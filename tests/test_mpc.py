@@ -223,6 +223,34 @@ def test_warm_start_catches_up_when_measurements_were_skipped(monkeypatch) -> No
     np.testing.assert_allclose(seen[0], expect)
 
 
+def test_the_regularization_handed_to_the_next_step_is_capped(monkeypatch) -> None:
+    """A solve that ends with a huge mu (its line searches kept failing) hands the next step at
+    most ``mu_carry_max``: an uncapped mu freezes the plan while the error grows."""
+    import nnilqr.mpc as mpc_mod
+
+    real = mpc_mod.fused_step
+    seen = []
+
+    def inflated(*args):
+        seen.append(float(args[12]))  # mu0 (see fused_step's argument list)
+        return real(*args)._replace(mu=jnp.asarray(5e8))
+
+    config = dataclasses.replace(CONFIG, backend="jax", cold_start_solves=1, mu_carry_max=10.0)
+    mpc = make_mpc(straight(), config=config)
+    monkeypatch.setattr(mpc_mod, "fused_step", inflated)
+    for k in range(3):
+        _, rec = mpc.step(
+            Observation(k * DT, np.array([5.0 + 0.15 * k, 0.3, 0.0]), np.array([3.0, 0.0]))
+        )
+        assert not rec.fallback
+        assert mpc.mu == 10.0
+    assert seen == [0.0, 10.0, 10.0]
+    with pytest.raises(ValueError, match="mu_carry_max"):
+        MPCConfig(mu_carry_max=-1.0)
+    with pytest.raises(ValueError, match="mu_carry_max"):
+        MPCConfig(mu_carry_max=math.inf)
+
+
 def test_off_path_start_commands_safe_stop() -> None:
     ref = straight()
     mpc = make_mpc(ref)

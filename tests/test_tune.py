@@ -102,6 +102,35 @@ def test_tiny_study_end_to_end(tmp_path) -> None:
         tune.write(res, tmp_path)
 
 
+def test_scenarios_are_validated() -> None:
+    with pytest.raises(ValueError, match="unknown stress scenario 'fog'"):
+        tune.TuneConfig("gem", "lqr", scenarios=("fog",))
+    with pytest.raises(ValueError, match="sand cannot run on the gem"):  # a Warthog terrain
+        tune.TuneConfig("gem", "lqr", scenarios=("sand",))
+    with pytest.raises(ValueError, match="each once"):
+        tune.TuneConfig("gem", "lqr", scenarios=("speed-2x", "speed-2x"))
+    with pytest.raises(ValueError, match="name one or more"):
+        tune.TuneConfig("gem", "lqr", scenarios=())
+    assert tune.TuneConfig("gem", "lqr").scenarios == ("nominal-rtk",)
+
+
+def test_every_track_runs_under_every_scenario() -> None:
+    cfg = tune.TuneConfig(
+        "gem", "lqr", trials=1, train_tracks=("s-curve:3",), eval_tracks=("s-curve:4",),
+        scenarios=("nominal-rtk", "speed-2x", "nominal-vn300"), progress=False,
+    )  # fmt: skip
+    settings = tune.build("lqr", "gem", {})
+    res = tune.evaluate(cfg, settings, cfg.training, {}, {}, None)
+    runs = {r["scenario"]: r for r in res["runs"]}
+    assert list(runs) == ["nominal-rtk", "speed-2x", "nominal-vn300"]
+    assert all(r["track"] == "s-curve:3" and r["completed"] for r in runs.values())
+    # the conditions are the stress suite's: a faster reference, a coarser receiver
+    assert runs["speed-2x"]["mve"] != runs["nominal-rtk"]["mve"]
+    assert runs["nominal-vn300"]["ace"] > runs["nominal-rtk"]["ace"]
+    mean = sum(r["ace"] + tune.MVE_WEIGHT * r["mve"] for r in runs.values()) / 3
+    assert res["objective"] == pytest.approx(mean)
+
+
 def test_cli_help() -> None:
     r = CliRunner().invoke(app, ["tune", "--help"])
     assert r.exit_code == 0 and "--trials" in r.output

@@ -1886,6 +1886,14 @@ def tune_cmd(
         str | None,
         typer.Option("--eval", help="Comma-separated evaluation tracks, disjoint from --train."),
     ] = None,
+    scenarios: Annotated[
+        str | None,
+        typer.Option(
+            "--scenarios",
+            help="Comma-separated stress scenarios every track is driven under (default "
+            "nominal-rtk; `nnilqr stress --list` lists them), e.g. nominal-rtk,speed-1.5x.",
+        ),
+    ] = None,
     model: Annotated[
         Path | None, typer.Option("--model", "-m", help="Learned model (.npz); nnilqr only.")
     ] = None,
@@ -1895,7 +1903,8 @@ def tune_cmd(
     """Tune one controller's own parameters with Optuna's TPE sampler (iLQR: cost weights and
     horizon; pure pursuit: look-ahead gains; Stanley: gains; LQR: weights) on training tracks,
     the objective mean true ACE + 0.1 x mean MVE (a run that does not complete scores 10 m),
-    and compare the defaults with the tuned set on disjoint evaluation tracks. Writes
+    and compare the defaults with the tuned set on disjoint evaluation tracks. Every track is
+    driven under each of --scenarios (the stress suite's conditions). Writes
     OUT/CONTROLLER.toml (nnilqr: an mpc.toml that --mpc-config reads; a baseline: its
     parameter table that --params reads) and OUT/CONTROLLER-tune.json (every trial, the evaluation,
     the wall time). `nnilqr stress --params OUT` and `nnilqr paper --params OUT` then run
@@ -1906,6 +1915,8 @@ def tune_cmd(
         nnilqr tune --vehicle gem --controller stanley --trials 30 --out runs/tune
 
         nnilqr tune --vehicle gem --controller nnilqr --model gem.npz --trials 30
+
+        nnilqr tune --vehicle gem --controller lqr --scenarios nominal-rtk,speed-1.5x
     """
     console = _console()
     with _user_errors():
@@ -1915,6 +1926,7 @@ def tune_cmd(
             vehicle=vehicle, controller=controller, trials=trials,
             train_tracks=_split(train) or (), eval_tracks=_split(evaluate) or (),
             seed=seed, model=model,
+            **({"scenarios": tuple(_split(scenarios))} if scenarios else {}),
         )  # fmt: skip
         paths = [out / f"{controller}.toml", out / f"{controller}-tune.json"]
         there = [p.name for p in paths if p.exists()]

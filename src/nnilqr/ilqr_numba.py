@@ -959,6 +959,7 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, pf, kn, K
                 Qa[c] = 0.0
             qv[a] = lq[t, a]
             lamF[a] = 0.0
+        # F'V_xx F is symmetric (V_xx is): its upper triangle, mirrored
         for k in range(n):
             Fk = Ft[k]
             Ak = A[k]
@@ -968,15 +969,13 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, pf, kn, K
                 a = ck[idx]
                 f = Fk[a]
                 Qa = Q[a]
-                for c in range(nz):
+                for c in range(a, nz):
                     Qa[c] += f * Ak[c]
                 qv[a] += f * vk
                 lamF[a] += f * lk
         for a in range(nz):
             for c in range(a):
-                sym = 0.5 * (Q[a, c] + Q[c, a])
-                Q[a, c] = sym
-                Q[c, a] = sym
+                Q[a, c] = Q[c, a]
         for i in range(6):  # the cost's Hessian: 2 diag(q) on the errors, 2 diag(r) on u
             Q[i, i] += 2.0 * w[0][i]
         for j in range(m):
@@ -993,10 +992,12 @@ def _backward(F, lq, xN, U, lo, hi, k0, mu, box, qp_it, qp_tol, w, pi, pf, kn, K
             Q[it, ib] += oH[0, 1]
             Q[ib, it] += oH[1, 0]
             Q[ib, ib] += oH[1, 1]
-        for j in range(m):  # Mu = f_u' F
+        for j in range(m):  # Mu = f_u' F (zero without regularization: it is scaled by mu)
             Mj = Mu[j]
             for c in range(nz):
                 Mj[c] = 0.0
+            if mu == 0.0:
+                continue
             for k in range(n):
                 Fk = Ft[k]
                 f = Fk[n + j]

@@ -434,6 +434,14 @@ class MPCConfig:
             launch floor; so the MPC plans slower where the members disagree. The solver and
             its compiled kernel are unchanged (only the reference it tracks); the recorded
             ``v_ref`` stays the path's. Without an ensemble it does nothing.
+        mu_carry_max: >= 0, the largest regularization ``mu`` a solve hands to the next
+            step's warm start (each step starts from the last solve's ``mu``, at most this).
+            Line searches that keep failing raise ``mu`` (Levenberg-Marquardt), and a huge
+            ``mu`` freezes the plan: every step then moves its warm start by almost nothing
+            and reports convergence while the tracking error grows (measured: the GEM with
+            RTK-class sensing, one seed in five, ``mu`` 5e8, off the path by 4 m and stopped).
+            Default 1e3 (0, 1 and 1e3 all kept that run on the path, 2.7 cm ACE); 0 starts
+            every step unregularized.
     """
 
     horizon: int = 60
@@ -464,8 +472,13 @@ class MPCConfig:
     adaptation_max_deviation: float = 5.0
     launch_speed: float = 1.0
     risk_weight: float = 0.0
+    mu_carry_max: float = 1e3
 
     def __post_init__(self) -> None:
+        if not (self.mu_carry_max >= 0.0 and math.isfinite(self.mu_carry_max)):
+            raise ValueError(
+                f"MPCConfig.mu_carry_max must be >= 0 and finite, got {self.mu_carry_max!r}"
+            )
         if not (math.isfinite(self.risk_weight) and self.risk_weight >= 0.0):
             raise ValueError(
                 f"MPCConfig.risk_weight must be >= 0 and finite, got {self.risk_weight!r}"
@@ -1128,7 +1141,7 @@ class MPC:
             if status not in USABLE:
                 break
             U0 = out.U
-            self.mu = float(out.mu)
+            self.mu = min(float(out.mu), self.config.mu_carry_max)
         assert out is not None
         cost = float(out.cost)
         if status not in USABLE or not math.isfinite(cost):

@@ -16,7 +16,9 @@ default x 4]`` around the shipped default:
   tuned defaults. A sampled set the dataclass rejects (e.g. max < min look-ahead) scores
   :data:`FAIL_SCORE`.
 
-Objective (lower is better), over the training tracks, one run each, seed ``seed``:
+Objective (lower is better), over the training tracks, one run each under each scenario of
+``TuneConfig.scenarios`` (the stress suite's conditions: tuning for speed, say, with
+``nominal-rtk`` and ``speed-1.5x``), seed ``seed``:
 ``mean(true ACE) + MVE_WEIGHT x mean(true MVE)`` in metres; a run that does not complete
 scores :data:`FAIL_SCORE` (never averaged as if it had). The defaults are the first trial,
 so a tuned set is never worse than the defaults on the training tracks. The same number of
@@ -99,8 +101,11 @@ class TuneConfig:
         train_tracks: tracks the objective is measured on.
         eval_tracks: tracks the defaults and the tuned set are compared on (disjoint).
         seed: the runs' seed and the sampler's.
-        sensors: sensor grade, a key of ``stress.SENSORS`` (default RTK-class: the error
-            against the true position then reflects the controller, not the receiver).
+        scenarios: conditions every track is driven under, names of ``stress.SCENARIOS``
+            (speed, ground, actuation, sensors; default ``nominal-rtk``: the paper's speeds
+            and ground with RTK-class sensing, so that the error against the true position
+            reflects the controller, not the receiver). The objective and the evaluation
+            average over every (track, scenario) pair.
         model: the learned model (.npz) for ``nnilqr``.
         progress: show a progress bar.
     """
@@ -111,7 +116,7 @@ class TuneConfig:
     train_tracks: tuple[str, ...] = ()
     eval_tracks: tuple[str, ...] = ()
     seed: int = 0
-    sensors: str = "rtk"
+    scenarios: tuple[str, ...] = ("nominal-rtk",)
     model: Path | None = None
     progress: bool = True
     _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
@@ -136,8 +141,17 @@ class TuneConfig:
         if both:
             raise ValueError(f"TuneConfig: tracks {both} are both training and evaluation tracks")
         object.__setattr__(self, "_tracks", (train, evl))
-        if self.sensors not in stress.SENSORS:
-            raise ValueError(f"TuneConfig.sensors must be one of {tuple(stress.SENSORS)}")
+        names = tuple(self.scenarios)
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"TuneConfig.scenarios: name one or more, each once; got {names}")
+        for name in names:
+            try:
+                sc = stress.scenario(name)
+            except ValueError as err:  # an unknown name: the known ones are listed
+                raise ValueError(f"TuneConfig.scenarios: {err}") from None
+            if not sc.applies(vdef.name):
+                raise ValueError(f"TuneConfig.scenarios: {name} cannot run on the {vdef.name}")
+        object.__setattr__(self, "scenarios", names)
         if self.controller == experiments.NNILQR:
             if self.model is None or not Path(self.model).is_file():
                 raise ValueError(f"TuneConfig.model: nnilqr needs a model file, got {self.model}")
@@ -220,34 +234,40 @@ def evaluate(
     cache: dict[Any, Any],
     model: dynamics.MLPModel | None,
 ) -> dict[str, Any]:
-    """Run the controller with ``settings`` (:func:`build`) once per track: per-track true
-    ACE, MVE, completion, and the objective (module docstring)."""
+    """Run the controller with ``settings`` (:func:`build`) once per track and scenario
+    (``config.scenarios``): per-run true ACE, MVE, completion, and the objective (module
+    docstring)."""
     vdef = vehicles.get(config.vehicle)
     rows = []
     for name in track_names:
         if name not in refs:
             refs[name] = load_track(name, config.vehicle)
-        ref = refs[name]
-        if config.controller == experiments.NNILQR:
-            key = (settings["horizon"], settings["weights"])
-            if cache.get("settings") != key:  # the weights are part of the problem: rebuild
-                cache.clear()
-                cache["settings"] = key
-            ctrl = experiments.make_mpc(
-                vdef, model, ref, config=MPCConfig(horizon=settings["horizon"]),
-                weights=settings["weights"], cache=cache.setdefault("problems", {}),
+        for sc_name in config.scenarios:
+            sc = stress.scenario(sc_name)
+            ref = sc.reference(refs[name], float(vdef.top_speed))
+            if config.controller == experiments.NNILQR:
+                key = (settings["horizon"], settings["weights"])
+                if cache.get("settings") != key:  # the weights are part of the problem
+                    cache.clear()
+                    cache["settings"] = key
+                ctrl = experiments.make_mpc(
+                    vdef, model, ref, config=MPCConfig(horizon=settings["horizon"]),
+                    weights=settings["weights"], cache=cache.setdefault("problems", {}),
+                )  # fmt: skip
+            else:
+                ctrl = baselines.make_baseline(
+                    config.controller, vdef, ref, params=settings["params"]
+                )
+            result = sim.run(
+                vdef.plant(terrain=sc.terrain)[0], ctrl, ref, vdef.spec.state_names,
+                seed=config.seed, config=sc.sim_config(config.vehicle),
             )  # fmt: skip
-        else:
-            ctrl = baselines.make_baseline(config.controller, vdef, ref, params=settings["params"])
-        result = sim.run(
-            vdef.plant()[0], ctrl, ref, vdef.spec.state_names, seed=config.seed,
-            config=sim.SimConfig(gps=stress.SENSORS[config.sensors]),
-        )  # fmt: skip
-        m = result.metrics.to_dict()
-        rows.append(
-            {"track": name, "completed": bool(result.completed), "ace": float(m["ace"]),
-             "mve": float(m["mve"]), "ace_measured": float(m["ace_measured"])}
-        )  # fmt: skip
+            m = result.metrics.to_dict()
+            rows.append(
+                {"track": name, "scenario": sc_name, "completed": bool(result.completed),
+                 "ace": float(m["ace"]), "mve": float(m["mve"]),
+                 "ace_measured": float(m["ace_measured"])}
+            )  # fmt: skip
     done = [r for r in rows if r["completed"]]
     if len(done) < len(rows):
         score = FAIL_SCORE
@@ -312,7 +332,10 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     }  # fmt: skip
     cfg = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()}
     cfg.pop("_tracks", None)
-    cfg.update(train_tracks=list(config.training), eval_tracks=list(config.evaluation))
+    cfg.update(
+        train_tracks=list(config.training), eval_tracks=list(config.evaluation),
+        scenarios=list(config.scenarios),
+    )  # fmt: skip
     return {
         "config": cfg,
         "space": [dataclasses.asdict(p) for p in space],
