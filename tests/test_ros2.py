@@ -623,6 +623,43 @@ def _ros_env(tmp_path: Path) -> dict[str, str]:
 
 @pytest.mark.live
 @needs_ros
+def test_live_an_interrupt_at_any_moment_ends_a_node_cleanly(tmp_path: Path) -> None:
+    """SIGINT (and SIGTERM) a few milliseconds to half a second after the node is ready, while
+    messages arrive: the recorder exits 0 within a few seconds and its bag is finalised (the
+    rclpy handler's races once left it hung, or exited 1 from an invalid context)."""
+    env = _ros_env(tmp_path)
+    pub = _start(
+        ["nnilqr.ros2.path", "--reference", str(_reference_csv(tmp_path / "ref.csv")),
+         "--ros-args", "-p", "period:=0.01"],
+        tmp_path / "path.log", env,
+    )  # fmt: skip
+    try:
+        _wait_for(pub, tmp_path / "path.log", "ready", 60)
+        for k, (delay, sig) in enumerate(
+            [(0.0, signal.SIGINT), (0.013, signal.SIGINT), (0.05, signal.SIGTERM),
+             (0.1, signal.SIGINT), (0.27, signal.SIGINT), (0.5, signal.SIGTERM)]
+        ):  # fmt: skip
+            out, log = tmp_path / f"bag{k}", tmp_path / f"bag{k}.log"
+            proc = _start(
+                ["nnilqr.ros2.bag", "--topic", "/plan=nav_msgs/msg/Path", "--out", str(out)],
+                log, env,
+            )  # fmt: skip
+            try:
+                _wait_for(proc, log, "ready", 60)
+                time.sleep(delay)
+                proc.send_signal(sig)
+                code = proc.wait(10.0)
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+            assert code == 0, log.read_text()[-3000:]
+            assert (out / "metadata.yaml").exists(), log.read_text()[-3000:]
+    finally:
+        _stop(pub)
+
+
+@pytest.mark.live
+@needs_ros
 def test_live_sim_and_control_over_ros2(tmp_path: Path, request: pytest.FixtureRequest) -> None:
     from nnilqr.logs import read_log
     from nnilqr.reference import Reference

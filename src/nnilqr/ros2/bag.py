@@ -84,13 +84,14 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Record until interrupted; returns the exit code."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
     from nnilqr.ros2.qos import declare_qos
+    from nnilqr.ros2.spin import spin
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(remove_ros_args(args=["prog", *argv])[1:])
@@ -131,7 +132,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             node.create_subscription(msg_type, name, on_msg, qos, raw=True)
         node.get_logger().info(f"ready: recording {sorted(topics)} to {args.out}")
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin(executor, node.context)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

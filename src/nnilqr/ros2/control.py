@@ -258,6 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from std_msgs.msg import Float64
 
     from nnilqr.ros2.qos import declare_qos, param
+    from nnilqr.ros2.spin import spin
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(remove_ros_args(args=["prog", *argv])[1:])
@@ -438,7 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
+        spin(executor, node.context)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

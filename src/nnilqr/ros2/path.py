@@ -62,11 +62,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     from builtin_interfaces.msg import Time
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Path as PathMsg
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
 
     from nnilqr.ros2.qos import declare_qos, param
+    from nnilqr.ros2.spin import spin
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser().parse_args(remove_ros_args(args=["prog", *argv])[1:])
@@ -111,7 +112,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.get_logger().info(
             f"ready: {args.reference} as a {len(x)}-pose path on {topic} every {period:g} s"
         )
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin(executor, node.context)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

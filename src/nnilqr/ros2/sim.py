@@ -105,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from nav_msgs.msg import Odometry
     from rclpy.clock import Clock as SteadyClock
     from rclpy.clock import ClockType
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
     from rosgraph_msgs.msg import Clock
@@ -114,6 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from nnilqr.reference import LocalFrame
     from nnilqr.ros2.qos import declare_qos, param
+    from nnilqr.ros2.spin import spin
     from nnilqr.sensors import Gps, GpsConfig
     from nnilqr.sim import DEFAULT_ODOMETRY_SIGMA
 
@@ -280,7 +281,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"({x0:.2f}, {y0:.2f}, {h0:.3f})"
             + (f", publishing /clock at {factor:g} x real time" if publish_clock else "")
         )
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        spin(executor, node.context)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
