@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import tomllib
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -129,6 +130,21 @@ def test_every_track_runs_under_every_scenario() -> None:
     assert runs["nominal-vn300"]["ace"] > runs["nominal-rtk"]["ace"]
     mean = sum(r["ace"] + tune.MVE_WEIGHT * r["mve"] for r in runs.values()) / 3
     assert res["objective"] == pytest.approx(mean)
+
+
+def test_the_shipped_tuned_files_load_for_their_vehicle_and_controller() -> None:
+    root = Path(__file__).resolve().parents[1] / "tuned"
+    files = sorted(root.glob("*/*.toml"))
+    assert len(files) >= 12, files
+    for path in files:
+        data = tomllib.loads(path.read_text())
+        vehicle, controller = data["vehicle"], data["controller"]
+        assert path.stem == controller and path.parent.name.split("-")[0] == vehicle, path
+        if controller == "nnilqr":
+            cc = control_config.effective(vehicles.get(vehicle), path)
+            assert cc.mpc.horizon >= 2, path
+        else:
+            assert baselines.load_params(controller, vehicle, path) is not None, path
 
 
 def test_cli_help() -> None:
