@@ -84,7 +84,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Record until interrupted; returns the exit code."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -132,9 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             node.create_subscription(msg_type, name, on_msg, qos, raw=True)
         node.get_logger().info(f"ready: recording {sorted(topics)} to {args.out}")
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spin(executor, node.context)
+        spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -251,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from geometry_msgs.msg import Twist, TwistStamped
     from nav_msgs.msg import Odometry
     from nav_msgs.msg import Path as PathMsg
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
     from sensor_msgs.msg import NavSatFix
@@ -437,9 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.get_logger().info(
             f"ready: {vdef.name} at {1 / spec.dt:.0f} Hz, estimator {estimator}, {source}"
         )
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spin(executor, node.context)
+        spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -62,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from builtin_interfaces.msg import Time
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Path as PathMsg
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
 
@@ -112,9 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.get_logger().info(
             f"ready: {args.reference} as a {len(x)}-pose path on {topic} every {period:g} s"
         )
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spin(executor, node.context)
+        spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

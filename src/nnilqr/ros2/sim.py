@@ -105,7 +105,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from nav_msgs.msg import Odometry
     from rclpy.clock import Clock as SteadyClock
     from rclpy.clock import ClockType
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
     from rosgraph_msgs.msg import Clock
@@ -281,9 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"({x0:.2f}, {y0:.2f}, {h0:.3f})"
             + (f", publishing /clock at {factor:g} x real time" if publish_clock else "")
         )
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        spin(executor, node.context)
+        spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

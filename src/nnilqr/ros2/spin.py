@@ -21,14 +21,17 @@ __all__ = ["POLL_S", "spin"]
 POLL_S = 0.1
 
 
-def spin(executor: Any, context: Any, poll_s: float = POLL_S) -> None:
-    """Spin ``executor`` (an rclpy executor with its nodes added) until ``context`` (the
-    nodes' ``rclpy.context.Context``) is shut down: by a signal, or by another thread.
+def spin(node: Any, poll_s: float = POLL_S) -> None:
+    """Spin ``node`` (an rclpy node) on a single-threaded executor until its context is shut
+    down: by a signal, or by another thread.
 
     Returns normally on shutdown; raises what the callbacks raise while the context is valid.
     """
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
+    context = node.context
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
     try:
         while context.ok():
             executor.spin_once(timeout_sec=poll_s)
