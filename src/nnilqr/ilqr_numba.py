@@ -1427,8 +1427,7 @@ class Solver:
         )
         self._pedals = (0.0, 1.0, 0.0, 1.0, 0.0, 0.0) if pedals is None else (
             pedals.idle, pedals.throttle_max, pedals.brake_min, pedals.brake_max,
-            pedals.overlap_weight,
-            pedals.brake_min if pedals.brake_start is None else float(pedals.brake_start),
+            pedals.overlap_weight, pedals.braking_from,
         )  # fmt: skip
         self._dt = float(problem.dt)
         self._model_leaves: list[Any] | None = None  # the packed parameters' arrays, kept

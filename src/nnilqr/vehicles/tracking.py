@@ -497,7 +497,8 @@ class Pedals:
         return cls(t, b, idle, float(hi[t]), float(lo[b]), float(hi[b]), start)
 
     @property
-    def _start(self) -> float:
+    def braking_from(self) -> float:
+        """The brake command where braking begins: ``brake_start``, or ``brake_min``."""
         return self.brake_min if self.brake_start is None else float(self.brake_start)
 
     def _net(self, u: Any, xp: Any) -> Any:
@@ -531,20 +532,20 @@ class Pedals:
         a = self._net(u, jnp)
         # snapped to zero in value only: the slopes stay those at a = 0
         a = jnp.where(jnp.abs(a) < PEDAL_SNAP, a - jax.lax.stop_gradient(a), a)
-        return self._press(u, a, self._start, jnp)
+        return self._press(u, a, self.braking_from, jnp)
 
     def command_numpy(self, U: ArrayLike) -> NDArray[np.float64]:
         """:meth:`command` of every row of ``U [..., m]`` in numpy (a copy)."""
         U = np.asarray(U, dtype=np.float64)
         a = self._net(U, np)
-        return self._press(U, np.where(np.abs(a) < PEDAL_SNAP, 0.0, a), self._start, np)
+        return self._press(U, np.where(np.abs(a) < PEDAL_SNAP, 0.0, a), self.braking_from, np)
 
     def planned(self, U: ArrayLike) -> NDArray[np.float64]:
         """The planned commands ``[..., m]`` whose :meth:`command` is the sent ``U [..., m]``
         (the inverse on the pedal line; a brake inside the dead band reads as released):
         what the problem compares the next plan's first command with (``u_prev``)."""
         U = np.asarray(U, dtype=np.float64)
-        start = self._start
+        start = self.braking_from
         brake = np.maximum(U[..., self.brake] - start, 0.0) / (self.brake_max - start)
         brake = np.where(U[..., self.brake] > start, brake, 0.0)
         throttle = np.maximum(U[..., self.throttle] - self.idle, 0.0) / (
