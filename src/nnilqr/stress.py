@@ -149,6 +149,17 @@ class Scenario:
             faults = (make_fault(self.fault, 0.0, math.inf, **self._fault_kw(vehicle)),)
         return sim.SimConfig(gps=SENSORS[self.sensors], faults=faults)
 
+    def run(self, vehicle: str, controller: Any, ref: Reference, seed: int) -> sim.RunResult:
+        """One closed loop of ``controller`` along ``ref`` (:meth:`reference` of the track)
+        under this scenario: ``vehicle``'s plant on the scenario's terrain, its sensors and
+        faults (:meth:`sim_config`)."""
+        vdef = vehicles.get(vehicle)
+        plant = vdef.plant(terrain=self.terrain)[0]
+        return sim.run(
+            plant, controller, ref, vdef.spec.state_names, seed=seed,
+            config=self.sim_config(vehicle),
+        )  # fmt: skip
+
     def reference(self, ref: Reference, top_speed: float) -> Reference:
         """``ref`` with its speed scaled by ``speed_scale`` and capped (module docstring)."""
         if self.speed_scale == 1.0:
@@ -396,10 +407,7 @@ def run_one(
     ctrl = experiments.make_controller(
         task.controller, vdef, ref, model=model, cache=_CACHE["problems"], **kw
     )
-    plant = vdef.plant(terrain=sc.terrain)[0]
-    result = sim.run(
-        plant, ctrl, ref, vdef.spec.state_names, seed=task.seed, config=sc.sim_config(task.vehicle)
-    )
+    result = sc.run(task.vehicle, ctrl, ref, task.seed)
     m = result.metrics.to_dict()
     row: dict[str, Any] = asdict(task)
     row.update(

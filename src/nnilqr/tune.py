@@ -52,7 +52,7 @@ import tomli_w
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from nnilqr import baselines, dynamics, experiments, sim, stress, tracks, vehicles
+from nnilqr import baselines, dynamics, experiments, stress, tracks, vehicles
 from nnilqr.mpc import MPCConfig
 from nnilqr.reference import Reference
 from nnilqr.vehicles.tracking import TrackingWeights
@@ -258,10 +258,7 @@ def evaluate(
                 ctrl = baselines.make_baseline(
                     config.controller, vdef, ref, params=settings["params"]
                 )
-            result = sim.run(
-                vdef.plant(terrain=sc.terrain)[0], ctrl, ref, vdef.spec.state_names,
-                seed=config.seed, config=sc.sim_config(config.vehicle),
-            )  # fmt: skip
+            result = sc.run(config.vehicle, ctrl, ref, config.seed)
             m = result.metrics.to_dict()
             rows.append(
                 {"track": name, "scenario": sc_name, "completed": bool(result.completed),
