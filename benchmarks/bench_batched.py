@@ -103,8 +103,7 @@ def scenarios(
         v = max(float(r0.speed) + rng.normal(0.0, 0.3), 0.5)
         steer = float(rng.normal(0.0, 0.05)) if mpc._needs_steer else None
         x0s.append(np.asarray(p.error_state(pose, np.array([v, 0.0]), point, steer=steer)))
-        win = ref.sample(s + mpc._offsets)
-        prms.append(p.make_params(mpc._window_table(s, win), mpc.model_params, check=False))
+        prms.append(p.make_params(mpc._window_table(s), mpc.model_params, check=False))
     params = {k: (prms[0][k] if k == "model" else jnp.stack([q[k] for q in prms])) for k in prms[0]}
     N, m = mpc.config.horizon, p.m
     lo = jnp.broadcast_to(jnp.asarray(mpc.lower), (N, m))

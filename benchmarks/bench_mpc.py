@@ -202,8 +202,7 @@ def build_mpc(
 def compile_time(mpc: MPC) -> dict[str, float]:
     """Trace+compile time of the MPC's solve: first call minus a warm call, same shapes (JAX:
     ``mpc.fused_step``; Numba: the kernel, loaded from Numba's disk cache when it is there)."""
-    ref0 = mpc.reference.sample(mpc._offsets)
-    window = mpc._window_table(0.0, ref0)
+    window = mpc._window_table(0.0)
     point = window[0].copy()
     m = mpc.problem.m
 
@@ -342,7 +341,7 @@ def profile_step(
     point_arr = np.array([point.s, point.x, point.y, point.heading, point.curvature, point.speed])
 
     def window() -> Any:  # reference.sample (scipy splines) and the [K, 6] table
-        return mpc._window_table(point.s, mpc.reference.sample(point.s + mpc._offsets))
+        return mpc._window_table(point.s)
 
     win = window()
     s = mpc._settings

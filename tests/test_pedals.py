@@ -104,6 +104,27 @@ def test_overlap_cost_is_zero_on_the_pedal_line_and_its_derivatives_match_differ
             assert g[c] == pytest.approx(fd, rel=1e-5, abs=1e-7)
 
 
+# any float, and the maps' edges: the idle throttle, the brake's start, a hair beside them
+_edges = (GEM.idle, GEM.brake_min, GEM.braking_from, GEM.throttle_max, GEM.brake_max)
+_any = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.sampled_from([e + d for e in _edges for d in (0.0, 1e-12, -1e-12, 1e-8)]),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(rows=st.lists(st.tuples(_any, _any, _any), min_size=1, max_size=4))
+def test_one_command_takes_the_same_values_as_a_batch_of_them(rows) -> None:
+    # the maps of one command [m] run on floats, of a batch [k, m] on arrays: the same numbers
+    # for any input, NaN and infinities included
+    U = np.array(rows, dtype=np.float64)
+    for f in (GEM.command_numpy, GEM.planned, GEM.project_numpy):
+        batch = f(U)
+        for row, expect in zip(U, batch, strict=True):
+            np.testing.assert_array_equal(f(row), expect)
+            assert f(row).dtype == np.float64 and f(row) is not row
+
+
 def test_the_gem_problem_sees_only_the_net_pedal_and_plans_the_throttle_from_idle() -> None:
     vdef = vehicles.get("gem")
     problem, _ = vdef.nominal_problem(vdef.default_horizon + 2, "frenet")

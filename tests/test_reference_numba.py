@@ -86,6 +86,24 @@ def test_sample_equals_scipy(name, s) -> None:
         assert float(a) == pytest.approx(float(b), rel=1e-12, abs=1e-10)
 
 
+@settings(max_examples=50, deadline=None)
+@given(name=st.sampled_from(sorted(PATHS)), s=st.lists(st.floats(-100.0, 400.0), max_size=70))
+def test_the_sample_table_holds_s_and_the_samples(name, s) -> None:
+    """``sample_table``: the arc lengths as given (unwrapped), then the samples, column by
+    column; bad shapes and non-finite arc lengths raise naming them."""
+    ref = PATHS[name]
+    s = np.array(s, dtype=np.float64)
+    table = ref.sample_table(s)
+    assert table.shape == (s.shape[0], 6)
+    np.testing.assert_array_equal(table[:, 0], s)
+    for c, column in enumerate(ref.sample(s) if s.size else [np.empty(0)] * 5, start=1):
+        np.testing.assert_array_equal(table[:, c], column)
+    with pytest.raises(PathError, match="one-dimensional"):
+        ref.sample_table(np.zeros((2, 2)))
+    with pytest.raises(PathError, match=r"s\[1\] = nan"):
+        ref.sample_table(np.array([0.0, np.nan]))
+
+
 def test_samples_at_grid_points_are_the_tables() -> None:
     """At the grid's own arc lengths the splines give the tables back (exact interpolation)."""
     for ref in PATHS.values():

@@ -90,10 +90,9 @@ class Observation:
     @property
     def finite(self) -> bool:
         """True when every number in the observation is finite."""
-        vals = [np.asarray(self.pose), np.asarray(self.model_state), np.asarray([self.lever])]
-        if self.steer is not None:
-            vals.append(np.asarray([self.steer]))
-        return bool(all(np.all(np.isfinite(v)) for v in vals)) and math.isfinite(self.t)
+        values = [self.t, self.lever] if self.steer is None else [self.t, self.lever, self.steer]
+        values += np.ravel(self.pose).tolist() + np.ravel(self.model_state).tolist()
+        return all(map(math.isfinite, values))  # floats: cheaper than ufuncs at this size
 
 
 #: the OOD warning's margin over ``MPCConfig.ood_threshold``: the threshold is the calibration
@@ -869,8 +868,7 @@ class MPC:
         self._lower_N = jnp.broadcast_to(jnp.asarray(self.lower, jnp.float64), (N, m))
         self._upper_N = jnp.broadcast_to(jnp.asarray(self.upper, jnp.float64), (N, m))
         # validate the window/model once with concrete arrays; steps then skip the checks
-        first = reference.sample(self._offsets)
-        problem.make_params(self._window_table(0.0, first), model_params, check=True)
+        problem.make_params(self._window_table(0.0), model_params, check=True)
         self.reset()
 
     # -- state ----------------------------------------------------------------------------
@@ -919,8 +917,9 @@ class MPC:
                 self.model_params = self.trained_params
         self._adapt_prev = (float(t), xm.copy())
 
-    def _window_table(self, s0: float, r: Any) -> NDArray[np.float64]:
-        return np.column_stack([s0 + self._offsets, r.x, r.y, r.heading, r.curvature, r.speed])
+    def _window_table(self, s0: float) -> NDArray[np.float64]:
+        """The reference window ``[K, 6]`` (module docstring) ahead of arc length ``s0``."""
+        return self.reference.sample_table(s0 + self._offsets)
 
     def _record(self, status: str, proj: Any, **kw: Any) -> StepRecord:
         base = dict(
@@ -963,8 +962,9 @@ class MPC:
         return self.u_last if pedals is None else pedals.planned(self.u_last)
 
     def _emit(self, u: ArrayLike) -> NDArray[np.float64]:
-        u = self.guard.limit(np.clip(np.asarray(u, float), self.lower, self.upper), self.u_last)
-        u_safe, _ = sanitize_command(np.clip(u, self.lower, self.upper), self.spec)
+        lo, hi = self.lower, self.upper  # (np.minimum / np.maximum: np.clip, NaN kept, faster)
+        u = self.guard.limit(np.minimum(np.maximum(np.asarray(u, float), lo), hi), self.u_last)
+        u_safe, _ = sanitize_command(np.minimum(np.maximum(u, lo), hi), self.spec)
         self.u_last = u_safe
         return u_safe
 
@@ -1092,7 +1092,7 @@ class MPC:
             [proj.s, proj.x_ref, proj.y_ref, proj.heading_ref, proj.curvature, proj.speed],
             dtype=np.float64,
         )
-        window = self._window_table(point[0], self.reference.sample(point[0] + self._offsets))
+        window = self._window_table(point[0])
         if ood and self.config.ood_policy == "slow":  # the speed columns of point and window
             point[5] *= self.config.ood_slow_factor
             window[:, 5] *= self.config.ood_slow_factor

@@ -1651,6 +1651,25 @@ class Reference:
             return RefSample(*_compiled().sample(self._packed, s.reshape(1)).reshape(5))
         return self._sample_scipy(s)
 
+    def sample_table(self, s: np.ndarray) -> np.ndarray:
+        """:meth:`sample` at the finite arc lengths ``s [W]`` (m) as one table ``[W, 6]`` of
+        columns ``(s, x, y, heading, curvature, speed)`` (``s`` as given, unwrapped): the
+        MPC's reference window, built without a column stack.
+
+        Raises:
+            PathError: ``s`` is not one-dimensional, or not finite.
+        """
+        s = np.asarray(s, dtype=np.float64)
+        if s.ndim != 1:
+            raise PathError(f"sample_table: s must be one-dimensional, got shape {s.shape}")
+        if not np.isfinite(s).all():
+            i = int(np.flatnonzero(~np.isfinite(s))[0])
+            raise PathError(f"sample_table: s[{i}] = {float(s[i])} is not finite")
+        out = np.empty((s.shape[0], 6))
+        out[:, 0] = s
+        out[:, 1:] = _compiled().sample(self._packed, s).T
+        return out
+
     def _sample_scipy(self, s: np.ndarray) -> RefSample:
         """:meth:`sample` by scipy's splines (any shape of finite s): the kernel's oracle."""
         sxy, _, sh, sk, sv, trend = self._splines

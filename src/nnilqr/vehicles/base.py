@@ -10,6 +10,7 @@ Shapes: a control ``u`` is ``[m]`` with ``m = len(spec.control_names)``; a plant
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -82,15 +83,21 @@ class VehicleSpec:
                     f"(or None), got {self.stop_rates}"
                 )
 
-    @property
+    @functools.cached_property
     def lower_array(self) -> NDArray[np.float64]:
-        """Lower bounds as an array ``[m]``."""
-        return np.asarray(self.lower, dtype=np.float64)
+        """Lower bounds as an array ``[m]`` (read-only, built once)."""
+        return _frozen_array(self.lower)
 
-    @property
+    @functools.cached_property
     def upper_array(self) -> NDArray[np.float64]:
-        """Upper bounds as an array ``[m]``."""
-        return np.asarray(self.upper, dtype=np.float64)
+        """Upper bounds as an array ``[m]`` (read-only, built once)."""
+        return _frozen_array(self.upper)
+
+
+def _frozen_array(values: Any) -> NDArray[np.float64]:
+    out = np.array(values, dtype=np.float64)
+    out.flags.writeable = False
+    return out
 
 
 def check_field(obj: Any, name: str, strict: bool = True) -> None:
@@ -143,11 +150,13 @@ def sanitize_command(u: ArrayLike, spec: VehicleSpec) -> tuple[NDArray[np.float6
         raise ValueError(
             f"{spec.name}: command must have shape ({m},) for {spec.control_names}, got {arr.shape}"
         )
+    values = arr.tolist()  # floats: a per-element check costs less than ufuncs at this size
+    if all(map(math.isfinite, values)):
+        clipped = np.minimum(np.maximum(arr, spec.lower_array), spec.upper_array)
+        return clipped, clipped.tolist() != values
     finite = np.isfinite(arr)
     safe = np.where(finite, arr, np.asarray(spec.safe_command, dtype=np.float64))
-    clipped = np.clip(safe, spec.lower_array, spec.upper_array)
-    changed = bool((~finite).any() or np.any(clipped != safe))
-    return clipped, changed
+    return np.clip(safe, spec.lower_array, spec.upper_array), True
 
 
 @runtime_checkable

@@ -502,9 +502,14 @@ class Pedals:
         return self.brake_min if self.brake_start is None else float(self.brake_start)
 
     def _net(self, u: Any, xp: Any) -> Any:
-        """The net pedal ``a [...]`` in ``[-1, 1]`` of planned commands ``u [..., m]``."""
+        """The net pedal ``a [...]`` in ``[-1, 1]`` of planned commands ``u [..., m]`` (a
+        float for one numpy command: the MPC's per-step calls, where a ufunc per scalar would
+        cost more than the arithmetic)."""
         span_t = self.throttle_max - self.idle
         span_b = self.brake_max - self.brake_min
+        if xp is np and u.ndim == 1:
+            above = float(u[self.throttle]) - self.idle
+            return _up_float(above) / span_t - (float(u[self.brake]) - self.brake_min) / span_b
         a = _up(u[..., self.throttle] - self.idle, xp) / span_t
         return a - (u[..., self.brake] - self.brake_min) / span_b
 
@@ -512,8 +517,14 @@ class Pedals:
         """``u [..., m]`` with its pedals pressed for the net pedal ``a [...]``: throttle from
         ``idle`` for ``a > 0``, brake from ``start`` for ``a < 0``, the other released (a new
         array; ``xp`` is ``jnp`` or ``np``)."""
-        throttle = self.idle + _up(a, xp) * (self.throttle_max - self.idle)
-        brake = xp.where(a < 0.0, start + _down(a, xp) * (self.brake_max - start), self.brake_min)
+        if xp is np and u.ndim == 1:  # one command, ``a`` a float (as :meth:`_net`)
+            a = float(a)
+            throttle = self.idle + _up_float(a) * (self.throttle_max - self.idle)
+            brake = start + (-a) * (self.brake_max - start) if a < 0.0 else self.brake_min
+        else:
+            throttle = self.idle + _up(a, xp) * (self.throttle_max - self.idle)
+            below = start + _down(a, xp) * (self.brake_max - start)
+            brake = xp.where(a < 0.0, below, self.brake_min)
         if xp is jnp:
             return u.at[..., self.throttle].set(throttle).at[..., self.brake].set(brake)
         u = np.array(u, dtype=np.float64)
@@ -538,7 +549,12 @@ class Pedals:
         """:meth:`command` of every row of ``U [..., m]`` in numpy (a copy)."""
         U = np.asarray(U, dtype=np.float64)
         a = self._net(U, np)
-        return self._press(U, np.where(np.abs(a) < PEDAL_SNAP, 0.0, a), self.braking_from, np)
+        a = (
+            (0.0 if abs(a) < PEDAL_SNAP else a)
+            if U.ndim == 1
+            else np.where(np.abs(a) < PEDAL_SNAP, 0.0, a)
+        )
+        return self._press(U, a, self.braking_from, np)
 
     def planned(self, U: ArrayLike) -> NDArray[np.float64]:
         """The planned commands ``[..., m]`` whose :meth:`command` is the sent ``U [..., m]``
@@ -546,6 +562,13 @@ class Pedals:
         what the problem compares the next plan's first command with (``u_prev``)."""
         U = np.asarray(U, dtype=np.float64)
         start = self.braking_from
+        if U.ndim == 1:  # one command: floats (as :meth:`_net`)
+            b, above = float(U[self.brake]), float(U[self.throttle]) - self.idle
+            if b > start:
+                a = -(b - start) / (self.brake_max - start)
+            else:  # NaN stays NaN (released below), as np.maximum
+                a = (0.0 if above < 0.0 else above) / (self.throttle_max - self.idle)
+            return self._press(U, a, self.brake_min, np)
         brake = np.maximum(U[..., self.brake] - start, 0.0) / (self.brake_max - start)
         brake = np.where(U[..., self.brake] > start, brake, 0.0)
         throttle = np.maximum(U[..., self.throttle] - self.idle, 0.0) / (
@@ -575,6 +598,11 @@ class Pedals:
 def _up(x: Any, xp: Any) -> Any:
     """``max(x, 0)`` with the slope 1 at ``x = 0`` (and 0 for NaN: ``where`` picks 0)."""
     return xp.where(x >= 0.0, x, 0.0)
+
+
+def _up_float(x: float) -> float:
+    """:func:`_up` of a float (0 for NaN)."""
+    return x if x >= 0.0 else 0.0
 
 
 def _down(x: Any, xp: Any) -> Any:
