@@ -135,6 +135,12 @@ class TimedController:
     records: list[StepRecord] = field(default_factory=list)
     #: the arguments of each compiled-kernel solve (``ilqr_numba.Solver.step``), numba only
     kernel_calls: list[tuple] = field(default_factory=list)
+    #: the closed-loop step of each recorded solve (0: the cold start's repeated solves)
+    kernel_call_steps: list[int] = field(default_factory=list)
+    #: per step, the CPU time of the MPC step outside its compiled solves (numba only)
+    outside_ms: list[float] = field(default_factory=list)
+    _solve_ms: float = 0.0  # this step's compiled solves, CPU ms
+    _copy_ms: float = 0.0  # this step's recording of the solve arguments (not the MPC's)
 
     def __post_init__(self) -> None:
         kernel = self.inner._numba
@@ -143,12 +149,30 @@ class TimedController:
         solve = kernel.step
 
         def recorded(*args: Any) -> Any:
+            c0 = time.process_time()
             self.kernel_calls.append(
                 tuple(np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args)
             )
-            return solve(*args)
+            self.kernel_call_steps.append(len(self.cpu_ms))
+            c1 = time.process_time()
+            out = solve(*args)
+            self._copy_ms += (c1 - c0) * 1e3
+            self._solve_ms += (time.process_time() - c1) * 1e3
+            return out
 
         kernel.step = recorded  # type: ignore[method-assign]
+
+    @property
+    def warm_kernel_calls(self) -> list[tuple]:
+        """The recorded solves of the warm steps (after the cold start's)."""
+        return [c for c, k in zip(self.kernel_calls, self.kernel_call_steps, strict=True) if k]
+
+    def stop_recording(self) -> None:
+        """The kernel's own ``step`` again: the profiles that replay the recorded solves must
+        not add to them."""
+        kernel = self.inner._numba
+        if kernel is not None and "step" in vars(kernel):
+            del kernel.step
 
     @property
     def spec(self) -> Any:
@@ -162,10 +186,14 @@ class TimedController:
         self.inner.reset(*args, **kwargs)
 
     def step(self, obs: Observation) -> tuple[np.ndarray, StepRecord]:
+        self._solve_ms = self._copy_ms = 0.0
         c0, t0 = time.process_time(), time.perf_counter()
         u, rec = self.inner.step(obs)
-        self.cpu_ms.append((time.process_time() - c0) * 1e3)
-        self.wall_ms.append((time.perf_counter() - t0) * 1e3)
+        cpu = (time.process_time() - c0) * 1e3 - self._copy_ms
+        self.cpu_ms.append(cpu)
+        self.wall_ms.append((time.perf_counter() - t0) * 1e3 - self._copy_ms)
+        if self.inner._numba is not None:
+            self.outside_ms.append(cpu - self._solve_ms)
         self.observations.append(obs)
         self.records.append(rec)
         return u, rec
@@ -263,6 +291,7 @@ def closed_loop(
         config=sim_config_for_steps(ref, steps, vdef.spec.dt),
     )
     run_s = time.perf_counter() - t0
+    timed.stop_recording()
     log = result.log
     solve_ms = log["solve_ms"].to_numpy()
     status = log["status"].to_numpy()
@@ -278,12 +307,19 @@ def closed_loop(
         "backend": mpc.backend,
         "steps": len(log),
         "warm_solved_steps": int(solved.sum()),
+        "recorded_solves": len(timed.kernel_calls),  # compiled solves in the loop (numba)
+        "cold_start_solves": timed.kernel_call_steps.count(0),
         "fallback_steps": int(log["fallback"].sum()),
         "safe_stop_steps": int(log["safe_stop"].sum()),
         **comp,
         "cold_first_step_ms": float(solve_ms[0]),
         "solve_ms": stats_ms(solve_ms[solved]),
         "cpu_ms": stats_ms(np.asarray(timed.cpu_ms)[solved]),
+        # the step's CPU time outside its compiled solves (error state, projection, window,
+        # pedal maps, command checks, record); numba only
+        "outside_kernel_cpu_ms": (
+            stats_ms(np.asarray(timed.outside_ms)[solved]) if timed.outside_ms else None
+        ),
         "mean_cost": float(np.nanmean(cost[solved])) if solved.any() else math.nan,
         "ace_true_m": float(result.metrics.to_dict().get("ace", math.nan)),
         "run_wall_s": run_s,
@@ -552,7 +588,7 @@ def profile_kernel(mpc: MPC, calls: list[tuple], repeats: int) -> dict[str, Any]
     """
     kernel = mpc._numba
     assert kernel is not None
-    warm = calls[1:]
+    warm = calls
     picks = warm[:: max(len(warm) // max(repeats, 1), 1)][:repeats]
     per = [_kernel_stages(kernel, args, inner=20) for args in picks]
     s = kernel.settings
@@ -574,6 +610,46 @@ def profile_kernel(mpc: MPC, calls: list[tuple], repeats: int) -> dict[str, Any]
             for k in names
         ],
     }
+
+
+def line_search_study(mpc: MPC, calls: list[tuple]) -> dict[str, Any]:
+    """Where the compiled kernel's line-search trials go, on the warm solves ``calls``
+    recorded in the closed loop (``TimedController.warm_kernel_calls``; numba backend): each
+    solve replayed as recorded, then with each command held at its warm start (its bounds
+    pinned to it over the horizon), so that the trials one command's nonlinearity costs
+    show. Per case: line-search trials per solve, per iteration, the share of iterations that
+    accept the full step (alpha = 1) and that fail their search, and the mean plan cost."""
+    kernel = mpc._numba
+    assert kernel is not None
+    warm = calls
+    names = mpc.problem.control_names
+    cases: list[dict[str, Any]] = []
+    for held in (None, *range(len(names))):
+        trials, alpha, cost = [], [], []
+        for args in warm:
+            a = list(args)
+            if held is not None:
+                U0 = np.asarray(a[9], dtype=np.float64)
+                N, m = U0.shape
+                lo = np.array(np.broadcast_to(np.asarray(a[11], dtype=np.float64), (N, m)))
+                hi = np.array(np.broadcast_to(np.asarray(a[12], dtype=np.float64), (N, m)))
+                lo[:, held] = hi[:, held] = np.clip(U0[:, held], lo[:, held], hi[:, held])
+                a[11], a[12] = lo, hi
+            sol = kernel.step(*a)
+            trials.append(np.asarray(sol.stats.line_search_steps, dtype=float))
+            alpha.append(np.asarray(sol.stats.alpha_history, dtype=float))
+            cost.append(float(sol.cost))
+        T, A = np.array(trials), np.array(alpha)
+        searched = T > 0
+        cases.append({
+            "held": "none" if held is None else names[held],
+            "trials_per_solve": float(T.sum(axis=1).mean()),
+            "trials_per_iteration": [float(v) for v in T.mean(axis=0)],
+            "full_step_share": float((A[searched] == 1.0).mean()) if searched.any() else math.nan,
+            "failed_share": float((A[searched] == 0.0).mean()) if searched.any() else math.nan,
+            "mean_cost": float(np.mean(cost)),
+        })  # fmt: skip
+    return {"vehicle": mpc.problem.vehicle, "solves": len(warm), "cases": cases}
 
 
 # ----------------------------------------------------------------------------- main
@@ -665,6 +741,7 @@ def main(argv: list[str] | None = None) -> dict:
     machine = machine_info()
     latency, clamp_box, profiles, models = [], [], [], {}
     kernel_profiles: list[dict[str, Any]] = []
+    searches: list[dict[str, Any]] = []
     cases = [(v, N, it) for v in args.vehicles for N in horizons for it in iteration_counts]
     with Progress(console=console, transient=True) as progress:
         n_runs = len(args.backends) * (len(cases) + len(args.vehicles))
@@ -695,7 +772,10 @@ def main(argv: list[str] | None = None) -> dict:
                                 )  # fmt: skip
                             if timed.kernel_calls:
                                 kernel_profiles.append(
-                                    profile_kernel(timed.inner, timed.kernel_calls, repeats)
+                                    profile_kernel(timed.inner, timed.warm_kernel_calls, repeats)
+                                )
+                                searches.append(
+                                    line_search_study(timed.inner, timed.warm_kernel_calls)
                                 )
                             clamp_box.append(row)
                         progress.advance(task)
@@ -736,6 +816,28 @@ def main(argv: list[str] | None = None) -> dict:
         for r in prof["stages"]:
             t.add_row(r["stage"], f"{r['cpu_ms_p50']:.3f}", f"{r['cpu_ms_p90']:.3f}")
         console.print(t)
+    for study in searches:
+        t = Table(
+            title=f"Line search of the compiled kernel, {study['vehicle']}: {study['solves']} "
+            "recorded solves replayed, each command held in turn"
+        )
+        for c in ("held", "trials / solve", "per iteration", "full step", "failed", "cost"):
+            t.add_column(c, justify="right", no_wrap=True)
+        for r in study["cases"]:
+            t.add_row(
+                r["held"], f"{r['trials_per_solve']:.2f}",
+                " / ".join(f"{v:.2f}" for v in r["trials_per_iteration"]),
+                f"{100 * r['full_step_share']:.0f} %", f"{100 * r['failed_share']:.1f} %",
+                f"{r['mean_cost']:.4g}",
+            )  # fmt: skip
+        console.print(t)
+    for r in latency:
+        if r["outside_kernel_cpu_ms"] is not None:
+            o = r["outside_kernel_cpu_ms"]
+            console.print(
+                f"{r['vehicle']} N={r['N']} iterations={r['iterations']} numba: outside the "
+                f"compiled solves p50 {o['p50']:.3f} ms, p90 {o['p90']:.3f} ms per step"
+            )
     machine["load_average_end"] = list(os.getloadavg())
     doc = {
         "benchmark": "bench_mpc",
@@ -748,6 +850,7 @@ def main(argv: list[str] | None = None) -> dict:
         "backends": backends,
         "profile": profiles,
         "kernel_profile": kernel_profiles,
+        "line_search": searches,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2, default=float) + "\n")

@@ -79,6 +79,20 @@ def test_bench_mpc_smoke(tmp_path, model_cache):
     kstages = [r["stage"].strip() for r in kprof["stages"]]
     assert kstages[0].startswith("Solver.step") and any("backward" in k for k in kstages)
     assert all(0 <= r["cpu_ms_p50"] <= r["cpu_ms_p90"] for r in kprof["stages"])
+    # the step outside its compiled solves: numba rows only, a part of the step
+    assert jax_row["outside_kernel_cpu_ms"] is None
+    outside = numba_row["outside_kernel_cpu_ms"]
+    assert _ordered(outside) and 0 <= outside["p50"] <= numba_row["cpu_ms"]["max"]
+    (study,) = doc["line_search"]  # replayed as recorded, then each command held
+    held = [c["held"] for c in study["cases"]]
+    # every recorded warm solve, and only those (the profiles' replays are not recorded)
+    assert held == ["none", "v_cmd", "w_cmd"] and study["solves"] >= kprof["solves"]
+    assert study["solves"] == numba_row["recorded_solves"] - numba_row["cold_start_solves"]
+    for c in study["cases"]:
+        assert len(c["trials_per_iteration"]) == 3
+        assert c["trials_per_solve"] == pytest.approx(sum(c["trials_per_iteration"]))
+        assert 0 <= c["full_step_share"] <= 1 and 0 <= c["failed_share"] <= 1
+        assert math.isfinite(c["mean_cost"]) and c["mean_cost"] >= 0
 
 
 def test_bench_peers_smoke(tmp_path, model_cache):
