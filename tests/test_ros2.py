@@ -660,6 +660,42 @@ def test_live_an_interrupt_at_any_moment_ends_a_node_cleanly(tmp_path: Path) -> 
 
 @pytest.mark.live
 @needs_ros
+def test_live_a_recorder_on_sim_time_without_a_clock_keeps_every_message(tmp_path: Path) -> None:
+    """``use_sim_time`` and no ``/clock`` publisher: the recorder holds what arrives for
+    ``HOLD_S``, then warns and writes at stamp 0; nothing is lost, nothing waits in memory."""
+    from nnilqr.ros2.bag import HOLD_S
+
+    env = _ros_env(tmp_path)
+    pub = _start(
+        ["nnilqr.ros2.path", "--reference", str(_reference_csv(tmp_path / "ref.csv")),
+         "--ros-args", "-p", "period:=0.05"],
+        tmp_path / "path.log", env,
+    )  # fmt: skip
+    out, log = tmp_path / "bag", tmp_path / "bag.log"
+    proc = _start(
+        ["nnilqr.ros2.bag", "--topic", "/plan=nav_msgs/msg/Path", "--out", str(out),
+         "--ros-args", "-p", "use_sim_time:=true"],
+        log, env,
+    )  # fmt: skip
+    try:
+        _wait_for(pub, tmp_path / "path.log", "ready", 60)
+        _wait_for(proc, log, "ready", 60)
+        _wait_for(proc, log, "no /clock", HOLD_S + 30)
+        time.sleep(1.0)
+    finally:
+        code = _stop(proc)
+        _stop(pub)
+    text = log.read_text()
+    assert code == 0, text[-3000:]
+    stamps = [t for t, _ in _read_bag(out)["/plan"]]
+    closed = next(line for line in text.splitlines() if "closed" in line)
+    assert f"'/plan': {len(stamps)}" in closed
+    assert f"{len(stamps)} received before the first /clock, {len(stamps)} of them" in closed
+    assert len(stamps) >= 20 and all(t == 0.0 for t in stamps)
+
+
+@pytest.mark.live
+@needs_ros
 def test_live_sim_and_control_over_ros2(tmp_path: Path, request: pytest.FixtureRequest) -> None:
     from nnilqr.logs import read_log
     from nnilqr.reference import Reference
@@ -840,10 +876,14 @@ def test_live_on_sim_time_with_a_path_topic_and_a_params_file(
     cmds = [(t, m) for t, m in msgs["/cmd_vel"]]
     stamps = np.array([m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in cmds])
     recv = np.array([t for t, _ in cmds])
-    # the recorder's own clock reads 0 until its first /clock message: compare from then on
-    clocked = recv > 0.0
-    assert clocked.mean() > 0.9, f"{int((~clocked).sum())} commands before the bag's clock"
-    assert np.all(np.abs(stamps[clocked] - recv[clocked]) < 0.5)
+    # the recorder's own clock reads 0 until its first /clock message; what arrives before it
+    # is held and stamped with the first reading, so no command sits at 0 before the clock
+    assert np.all(recv > 0.0), f"{int((recv <= 0.0).sum())} commands at 0 in the bag"
+    # (the recorder's first /clock can come seconds after the controller's, a matter of
+    # discovery: 1-30 % of the commands here; the rest are on its running clock)
+    held = recv == recv.min()
+    assert (~held).sum() >= 50, f"{int(held.sum())} of {held.size} commands before the clock"
+    assert np.all(np.abs(stamps[~held] - recv[~held]) < 0.5)
     assert np.all(np.diff(stamps) >= 0)
     u = np.array([(m.twist.linear.x, m.twist.angular.z) for _, m in cmds])
     assert (

@@ -13,6 +13,13 @@ topics through ``mapping``, see :data:`GEM_MAPPING`), so a recording trains a mo
 With ``twist_stamped:=true`` (the control and sim nodes' parameter of that name) the twist
 topics are recorded as ``geometry_msgs/TwistStamped``.
 
+On simulated time the node's clock reads 0 until its first ``/clock`` message; messages that
+arrive before it are held and written stamped with the first clock reading (in their order of
+arrival), so that a bag on simulated time never has messages at 0 before its clock starts
+(rosbag2's recorder drops them instead). The closing line counts them. Past :data:`HOLD_S`
+without a ``/clock`` (``use_sim_time`` set and no clock publisher) the recorder warns and
+writes at stamp 0 until the clock starts, so nothing waits in memory.
+
 The bag is finalised (metadata written) when the node is interrupted (SIGINT / SIGTERM).
 """
 
@@ -20,9 +27,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 #: topics recorded with ``--vehicle``, by the vehicle's command interface
 #: (``VehicleDef.command_interface``): name -> message type
@@ -46,6 +56,9 @@ INTERFACE_TOPICS: dict[str, dict[str, str]] = {
         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
     },
 }
+
+#: s: on simulated time, how long messages are held for the first ``/clock`` (module docstring)
+HOLD_S = 5.0
 
 #: the message type of the twist topics with ``twist_stamped:=true``
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
@@ -114,6 +127,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     writer = Writer(args.out, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
     counts = dict.fromkeys(topics, 0)
+    before_clock = [0]  # messages received before the first /clock
+    at_zero = [0]  # of them, written at stamp 0 (no /clock within HOLD_S)
+    held: list[tuple[Any, bytes, str]] = []
     try:
         qos = declare_qos(node)
         if bool(node.declare_parameter("twist_stamped", False).value):
@@ -121,14 +137,38 @@ def main(argv: Sequence[str] | None = None) -> int:
                 n: TWIST_STAMPED if k == "geometry_msgs/msg/Twist" else k for n, k in topics.items()
             }
         clock = node.get_clock()  # wall time, or /clock with use_sim_time:=true
+        sim_time = bool(node.get_parameter("use_sim_time").value)
+        first_held = [math.inf]  # monotonic time of the first held message
+
+        def write(conn: Any, data: bytes, name: str) -> None:
+            stamp = clock.now().nanoseconds
+            if sim_time and stamp == 0:
+                before_clock[0] += 1
+                if not first_held[0] < time.monotonic() - HOLD_S:
+                    if not held:
+                        first_held[0] = time.monotonic()
+                    held.append((conn, data, name))
+                    return
+                if held:  # held for HOLD_S and still no /clock: written at 0
+                    node.get_logger().warning(
+                        f"no /clock {HOLD_S:g} s after the first message on use_sim_time: "
+                        "recording at stamp 0 until it comes"
+                    )
+                at_zero[0] += len(held) + 1
+            for h_conn, h_data, h_name in held:
+                writer.write(h_conn, stamp, h_data)
+                counts[h_name] += 1
+            held.clear()
+            writer.write(conn, stamp, data)
+            counts[name] += 1
+
         for name, kind in topics.items():
             pkg, _, cls = kind.split("/")
             msg_type = getattr(importlib.import_module(f"{pkg}.msg"), cls)
             conn = writer.add_connection(name, kind, typestore=store)
 
             def on_msg(data: bytes, conn=conn, name=name) -> None:
-                writer.write(conn, clock.now().nanoseconds, data)
-                counts[name] += 1
+                write(conn, data, name)
 
             node.create_subscription(msg_type, name, on_msg, qos, raw=True)
         node.get_logger().info(f"ready: recording {sorted(topics)} to {args.out}")
@@ -136,8 +176,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        for h_conn, h_data, h_name in held:  # interrupted before the first /clock: at 0
+            writer.write(h_conn, 0, h_data)
+            counts[h_name] += 1
+        at_zero[0] += len(held)
         writer.close()
-        print(f"nnilqr_bag: closed {args.out}: {counts}", file=sys.stderr)
+        note = ""
+        if before_clock[0]:
+            note = f"; {before_clock[0]} received before the first /clock, "
+            note += f"{at_zero[0]} of them stamped 0" if at_zero[0] else "held until it"
+        print(f"nnilqr_bag: closed {args.out}: {counts}{note}", file=sys.stderr)
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
