@@ -569,6 +569,15 @@ def _start(args: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen:
     )
 
 
+def _path_publisher(tmp_path: Path, env: dict[str, str], period: float) -> subprocess.Popen:
+    """The path node publishing the test reference on ``/plan`` every ``period`` s."""
+    return _start(
+        ["nnilqr.ros2.path", "--reference", str(_reference_csv(tmp_path / "ref.csv")),
+         "--ros-args", "-p", f"period:={period}"],
+        tmp_path / "path.log", env,
+    )  # fmt: skip
+
+
 def _wait_for(proc: subprocess.Popen, log: Path, text: str, timeout: float) -> None:
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
@@ -628,11 +637,7 @@ def test_live_an_interrupt_at_any_moment_ends_a_node_cleanly(tmp_path: Path) -> 
     messages arrive: the recorder exits 0 within a few seconds and its bag is finalised (the
     rclpy handler's races once left it hung, or exited 1 from an invalid context)."""
     env = _ros_env(tmp_path)
-    pub = _start(
-        ["nnilqr.ros2.path", "--reference", str(_reference_csv(tmp_path / "ref.csv")),
-         "--ros-args", "-p", "period:=0.01"],
-        tmp_path / "path.log", env,
-    )  # fmt: skip
+    pub = _path_publisher(tmp_path, env, period=0.01)
     try:
         _wait_for(pub, tmp_path / "path.log", "ready", 60)
         for k, (delay, sig) in enumerate(
@@ -666,11 +671,7 @@ def test_live_a_recorder_on_sim_time_without_a_clock_keeps_every_message(tmp_pat
     from nnilqr.ros2.bag import HOLD_S
 
     env = _ros_env(tmp_path)
-    pub = _start(
-        ["nnilqr.ros2.path", "--reference", str(_reference_csv(tmp_path / "ref.csv")),
-         "--ros-args", "-p", "period:=0.05"],
-        tmp_path / "path.log", env,
-    )  # fmt: skip
+    pub = _path_publisher(tmp_path, env, period=0.05)
     out, log = tmp_path / "bag", tmp_path / "bag.log"
     proc = _start(
         ["nnilqr.ros2.bag", "--topic", "/plan=nav_msgs/msg/Path", "--out", str(out),
