@@ -86,7 +86,9 @@ def parser() -> argparse.ArgumentParser:
     """The command-line options of the recorder."""
     p = argparse.ArgumentParser(
         prog="python -m nnilqr.ros2.bag",
-        description="Record ROS 2 topics to an MCAP bag with rosbags.",
+        description="Record ROS 2 topics to an MCAP bag with rosbags; Ctrl-C (SIGINT) or "
+        "SIGTERM finalises it. With --ros-args -p use_sim_time:=true messages are stamped on "
+        "/clock (those before its first message held for it, up to 5 s).",
     )
     p.add_argument("--out", type=Path, required=True, help="bag folder to create (must not exist)")
     p.add_argument("--vehicle", help="record the topic set of this vehicle (a name or a PATH.toml)")
