@@ -588,8 +588,7 @@ def profile_kernel(mpc: MPC, calls: list[tuple], repeats: int) -> dict[str, Any]
     """
     kernel = mpc._numba
     assert kernel is not None
-    warm = calls
-    picks = warm[:: max(len(warm) // max(repeats, 1), 1)][:repeats]
+    picks = calls[:: max(len(calls) // max(repeats, 1), 1)][:repeats]
     per = [_kernel_stages(kernel, args, inner=20) for args in picks]
     s = kernel.settings
     names = list(per[0]["ms"]) if per else []
@@ -621,12 +620,11 @@ def line_search_study(mpc: MPC, calls: list[tuple]) -> dict[str, Any]:
     accept the full step (alpha = 1) and that fail their search, and the mean plan cost."""
     kernel = mpc._numba
     assert kernel is not None
-    warm = calls
     names = mpc.problem.control_names
     cases: list[dict[str, Any]] = []
     for held in (None, *range(len(names))):
         trials, alpha, cost = [], [], []
-        for args in warm:
+        for args in calls:
             a = list(args)
             if held is not None:
                 U0 = np.asarray(a[9], dtype=np.float64)
@@ -649,7 +647,7 @@ def line_search_study(mpc: MPC, calls: list[tuple]) -> dict[str, Any]:
             "failed_share": float((A[searched] == 0.0).mean()) if searched.any() else math.nan,
             "mean_cost": float(np.mean(cost)),
         })  # fmt: skip
-    return {"vehicle": mpc.problem.vehicle, "solves": len(warm), "cases": cases}
+    return {"vehicle": mpc.problem.vehicle, "solves": len(calls), "cases": cases}
 
 
 # ----------------------------------------------------------------------------- main

@@ -370,6 +370,15 @@ class Projection(NamedTuple):
 # input checks
 
 
+def _finite_arc_lengths(s: Any, where: str) -> np.ndarray:
+    """``s`` as a float array; PathError naming ``where`` and the first non-finite entry."""
+    s = np.asarray(s, dtype=np.float64)
+    if not np.isfinite(s).all():
+        i = int(np.flatnonzero(~np.isfinite(s.ravel()))[0])
+        raise PathError(f"{where}: s[{i}] = {float(s.ravel()[i])} is not finite")
+    return s
+
+
 def _compiled() -> Any:
     """:mod:`nnilqr.reference_numba`, imported on first use (Numba loads only when needed)."""
     global _COMPILED
@@ -1641,10 +1650,7 @@ class Reference:
         [0, length]. Scalars and 1-D arrays are evaluated by the compiled kernel
         (:mod:`nnilqr.reference_numba`, the same spline pieces); other shapes by scipy.
         """
-        s = np.asarray(s, dtype=float)
-        if not np.all(np.isfinite(s)):
-            i = int(np.flatnonzero(~np.isfinite(s.ravel()))[0])
-            raise PathError(f"sample: s[{i}] = {float(s.ravel()[i])} is not finite")
+        s = _finite_arc_lengths(s, "sample")
         if s.ndim == 1:
             return RefSample(*_compiled().sample(self._packed, s))
         if s.ndim == 0:
@@ -1659,12 +1665,9 @@ class Reference:
         Raises:
             PathError: ``s`` is not one-dimensional, or not finite.
         """
-        s = np.asarray(s, dtype=np.float64)
+        s = _finite_arc_lengths(s, "sample_table")
         if s.ndim != 1:
             raise PathError(f"sample_table: s must be one-dimensional, got shape {s.shape}")
-        if not np.isfinite(s).all():
-            i = int(np.flatnonzero(~np.isfinite(s))[0])
-            raise PathError(f"sample_table: s[{i}] = {float(s[i])} is not finite")
         out = np.empty((s.shape[0], 6))
         out[:, 0] = s
         out[:, 1:] = _compiled().sample(self._packed, s).T

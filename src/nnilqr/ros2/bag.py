@@ -129,9 +129,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     writer = Writer(args.out, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.open()
     counts = dict.fromkeys(topics, 0)
-    before_clock = [0]  # messages received before the first /clock
-    at_zero = [0]  # of them, written at stamp 0 (no /clock within HOLD_S)
-    held: list[tuple[Any, bytes, str]] = []
+    before_clock = 0  # messages received before the first /clock
+    at_zero = 0  # of them, written at stamp 0 (no /clock within HOLD_S)
+    held: list[tuple[Any, bytes, str]] = []  # waiting for the first /clock
+    first_held = math.inf  # monotonic time of the first held message
+
+    def flush(stamp: int) -> None:
+        """Write the held messages, in their order of arrival, at ``stamp`` ns."""
+        for h_conn, h_data, h_name in held:
+            writer.write(h_conn, stamp, h_data)
+            counts[h_name] += 1
+        held.clear()
+
     try:
         qos = declare_qos(node)
         if bool(node.declare_parameter("twist_stamped", False).value):
@@ -140,15 +149,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             }
         clock = node.get_clock()  # wall time, or /clock with use_sim_time:=true
         sim_time = bool(node.get_parameter("use_sim_time").value)
-        first_held = [math.inf]  # monotonic time of the first held message
 
         def write(conn: Any, data: bytes, name: str) -> None:
+            nonlocal before_clock, at_zero, first_held
             stamp = clock.now().nanoseconds
             if sim_time and stamp == 0:
-                before_clock[0] += 1
-                if not first_held[0] < time.monotonic() - HOLD_S:
+                before_clock += 1
+                if time.monotonic() - first_held <= HOLD_S:  # (none held yet: -inf)
                     if not held:
-                        first_held[0] = time.monotonic()
+                        first_held = time.monotonic()
                     held.append((conn, data, name))
                     return
                 if held:  # held for HOLD_S and still no /clock: written at 0
@@ -156,11 +165,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         f"no /clock {HOLD_S:g} s after the first message on use_sim_time: "
                         "recording at stamp 0 until it comes"
                     )
-                at_zero[0] += len(held) + 1
-            for h_conn, h_data, h_name in held:
-                writer.write(h_conn, stamp, h_data)
-                counts[h_name] += 1
-            held.clear()
+                at_zero += len(held) + 1
+            flush(stamp)
             writer.write(conn, stamp, data)
             counts[name] += 1
 
@@ -178,15 +184,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        for h_conn, h_data, h_name in held:  # interrupted before the first /clock: at 0
-            writer.write(h_conn, 0, h_data)
-            counts[h_name] += 1
-        at_zero[0] += len(held)
+        at_zero += len(held)
+        flush(0)  # interrupted before the first /clock: at 0
         writer.close()
         note = ""
-        if before_clock[0]:
-            note = f"; {before_clock[0]} received before the first /clock, "
-            note += f"{at_zero[0]} of them stamped 0" if at_zero[0] else "held until it"
+        if before_clock:
+            note = f"; {before_clock} received before the first /clock, "
+            note += f"{at_zero} of them stamped 0" if at_zero else "held until it"
         print(f"nnilqr_bag: closed {args.out}: {counts}{note}", file=sys.stderr)
         node.destroy_node()
         if rclpy.ok():

@@ -549,11 +549,10 @@ class Pedals:
         """:meth:`command` of every row of ``U [..., m]`` in numpy (a copy)."""
         U = np.asarray(U, dtype=np.float64)
         a = self._net(U, np)
-        a = (
-            (0.0 if abs(a) < PEDAL_SNAP else a)
-            if U.ndim == 1
-            else np.where(np.abs(a) < PEDAL_SNAP, 0.0, a)
-        )
+        if U.ndim == 1:  # a float (:meth:`_net`)
+            a = 0.0 if abs(a) < PEDAL_SNAP else a
+        else:
+            a = np.where(np.abs(a) < PEDAL_SNAP, 0.0, a)
         return self._press(U, a, self.braking_from, np)
 
     def planned(self, U: ArrayLike) -> NDArray[np.float64]:
