@@ -690,14 +690,20 @@ def test_packed_model_follows_parameters_changed_in_place() -> None:
 @pytest.mark.parametrize("nm", [2, 3])
 @pytest.mark.parametrize("hidden", [(8,), (16, 16), (7, 5, 9)])
 @pytest.mark.parametrize("activation", ["relu", "tanh", "softplus"])
-def test_kernel_mlp_value_and_jacobian_match_jax(hidden, activation, nm) -> None:
+@pytest.mark.parametrize("shift", [0.0, -50.0, 50.0])
+def test_kernel_mlp_value_and_jacobian_match_jax(hidden, activation, nm, shift) -> None:
     """The kernel's MLP (one, two, three hidden layers; odd widths; two or three outputs)
-    against ``dynamics.mlp_apply`` and its JAX Jacobian, at random points."""
+    against ``dynamics.mlp_apply`` and its JAX Jacobian, at random points; with the hidden
+    biases shifted so that every ReLU unit is inactive (-50) or active (+50), the ends of the
+    kernel's active-unit loops."""
     rng = np.random.default_rng(len(hidden) * 7 + len(activation) + 100 * (nm - 2))
     m = 3
     nin = nm + m
     weights = dynamics.init_weights(jax.random.PRNGKey(3), (nin, *hidden, nm))
-    weights = tuple((W, b + 0.1 * rng.normal(size=b.shape)) for W, b in weights)
+    weights = tuple(
+        (W, b + 0.1 * rng.normal(size=b.shape) + (shift if i < len(hidden) else 0.0))
+        for i, (W, b) in enumerate(weights)
+    )
     _, nrm = random_mlp(rng, m, nm)
     mlp = ilqr_numba.pack_model((weights, nrm), m, nm)
     code = ilqr_numba._ACTIVATION_CODE[activation]
