@@ -155,3 +155,21 @@ def test_wrap_angle_range(a: float) -> None:
     w = float(wrap_angle(a))
     assert -math.pi < w <= math.pi
     assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9)
+
+
+def test_a_fix_is_weighed_by_its_own_sigma_when_it_has_one() -> None:
+    """``update_gps(x, y, sigma)``: a fix reported at 2 cm pulls the estimate almost onto
+    itself, one at the configured 0.25 m only part way; a sigma that is None, NaN, zero or
+    negative falls back to ``sigma_gps`` (the same update as without one)."""
+
+    def after(sigma: float | None) -> np.ndarray:
+        f = PoseFilter(FilterConfig())
+        f.reset(0.0, 0.0, 0.0)
+        f.update_gps(1.0, 0.0, sigma)
+        return f.state.copy()
+
+    tight, loose = after(0.02)[0], after(None)[0]
+    assert 0.99 < tight <= 1.0
+    assert 0.0 < loose < 0.9
+    for bad in (math.nan, 0.0, -1.0, math.inf):
+        np.testing.assert_array_equal(after(bad), after(None))

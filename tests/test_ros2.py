@@ -40,6 +40,8 @@ from nnilqr.ros2.core import (
     SolverThread,
     TickReport,
     controller_config,
+    filter_config,
+    fix_sigma,
     parameter_defaults,
     path_speeds,
     quaternion_to_yaw,
@@ -353,6 +355,54 @@ def test_fix_estimator_waits_for_a_fix_then_fuses() -> None:
         assert (rep.status == NO_FIX) == (t + 0.001 - 0.02 > cfg.fix_timeout)
         assert rep.safe_stop == (rep.status == NO_FIX)
     assert len(ctl.observations) > n_obs
+
+
+def test_fix_sigma_reads_the_horizontal_covariance_a_receiver_reports() -> None:
+    diag = [0.0004, 0.0, 0.0, 0.0, 0.0009, 0.0, 0.0, 0.0, 0.01]
+    assert fix_sigma(diag, 2) == pytest.approx(math.sqrt(0.5 * (0.0004 + 0.0009)))
+    assert fix_sigma(diag, 1) == fix_sigma(diag, 3) == fix_sigma(diag, 2)
+    assert fix_sigma(diag, 0) is None  # COVARIANCE_TYPE_UNKNOWN
+    for bad in (
+        [0.0] * 9,
+        [math.nan, 0, 0, 0, 0.01, 0, 0, 0, 0],
+        [-1.0, 0, 0, 0, 0.01, 0, 0, 0, 0],
+    ):
+        assert fix_sigma(bad, 2) is None
+    assert fix_sigma([0.01], 2) is None
+
+
+def test_the_fix_estimator_uses_a_reported_sigma_unless_told_not_to() -> None:
+    """The loop hands the fix's own sigma to the filter with ``fix_covariance`` (default), and
+    ``filter.sigma_gps`` without it: a 1 cm fix moves the estimate onto it, the same fix
+    weighed at 0.25 m only part of the way."""
+    from nnilqr.reference import LocalFrame
+
+    poses = {}
+    for own in (True, False):
+        ctl = ScriptedController("warthog", np.array([1.0, 0.0]))
+        cfg = LoopConfig(estimator="fix", fix_covariance=own)
+        loop = ControlLoop(ctl, cfg)
+        frame = LocalFrame(*cfg.origin)
+        loop.on_odometry(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        lat, lon = frame.to_latlon(np.array([0.0]), np.array([0.0]))
+        loop.on_fix(0.01, float(lat[0]), float(lon[0]), 0.01)
+        _cycle(loop, 0.02)  # the filter starts at the first fix
+        lat, lon = frame.to_latlon(np.array([1.0]), np.array([0.0]))
+        loop.on_odometry(0.03, 0.0, 0.0, 0.0, 0.0, 0.0)
+        loop.on_fix(0.03, float(lat[0]), float(lon[0]), 0.01)
+        _cycle(loop, 0.04)
+        poses[own] = ctl.observations[-1].pose[0]
+    assert poses[True] > 0.95
+    assert poses[False] < 0.9
+
+
+def test_filter_parameters_are_checked_and_named() -> None:
+    cfg = filter_config({"sigma_gps": 0.02, "slip": 0, "estimate_lever": False})
+    assert cfg.sigma_gps == 0.02 and cfg.slip == 0.0 and not cfg.estimate_lever
+    with pytest.raises(ValueError, match="sigma_gpz"):
+        filter_config({"sigma_gpz": 0.02})
+    with pytest.raises(ValueError, match="sigma_gps"):
+        filter_config({"sigma_gps": -0.1})
 
 
 @pytest.mark.parametrize(

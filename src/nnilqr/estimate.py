@@ -33,6 +33,7 @@ covariance ``[4, 4]`` (``[3, 3]``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,15 +193,18 @@ class PoseFilter:
         self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T  # Joseph form: stays symmetric PD
         self.P = 0.5 * (self.P + self.P.T)
 
-    def update_gps(self, x: float, y: float) -> bool:
-        """Fuse a GNSS position fix. Returns False (and counts it) when it is not finite."""
+    def update_gps(self, x: float, y: float, sigma: float | None = None) -> bool:
+        """Fuse a GNSS position fix; ``sigma`` (m per axis) is the fix's own standard deviation
+        when its receiver reports one (finite and > 0), else ``config.sigma_gps`` is used.
+        Returns False (and counts it) when the fix is not finite."""
         meas = np.array([x, y], dtype=np.float64)
         if not np.all(np.isfinite(meas)):
             self.skipped += 1
             return False
         H = np.zeros((2, self._n))
         H[0, 0] = H[1, 1] = 1.0
-        R = np.eye(2) * self.config.sigma_gps**2
+        own = sigma is not None and math.isfinite(sigma) and sigma > 0
+        R = np.eye(2) * (float(sigma) if own else self.config.sigma_gps) ** 2
         self._update(meas - self.state[:2], H, R)
         return True
 

@@ -73,7 +73,14 @@ bounds how long the executor thread waits for the GIL behind the solver thread.
 
 QoS: ``qos_depth``, ``qos_reliability``, ``qos_durability`` (see :mod:`nnilqr.ros2.qos`).
 Watchdog and estimator: :mod:`nnilqr.ros2.core` (``odom_timeout``, ``plan_timeout``,
-``estimator``, ``origin_lat``, ``origin_lon`` parameters). The odometry's age is measured from
+``estimator``, ``origin_lat``, ``origin_lon`` parameters). With ``estimator:=fix`` each fix is
+weighed by the horizontal covariance its ``NavSatFix`` reports (``fix_covariance``, default
+true; a fix whose ``position_covariance_type`` is unknown, or ``fix_covariance:=false``, by
+``filter.sigma_gps``), and the pose filter's figures are parameters ``filter.sigma_gps``,
+``filter.sigma_v``, ``filter.sigma_w``, ``filter.slip``, ``filter.sigma_heading``,
+``filter.estimate_lever``, ``filter.initial_lever_sigma``, ``filter.sigma_lever_rate``,
+``filter.max_lever`` (:class:`~nnilqr.estimate.FilterConfig`; a bad value stops the node
+naming it). The odometry's age is measured from
 its header stamp on the node's clock (publisher and controller clocks synchronized, as on one
 machine, with chrony, or both on ``/clock``), so messages that queued up in transit do not
 count as fresh. The
@@ -90,14 +97,18 @@ from pathlib import Path
 from typing import Any
 
 from nnilqr.control_config import ControllerConfig
+from nnilqr.estimate import FilterConfig
 from nnilqr.ros2.core import (
     DEFAULT_ORIGIN,
+    FILTER_PARAMETERS,
     ControlLoop,
     LoopConfig,
     PathMPC,
     SolverThread,
     TickReport,
     controller_config,
+    filter_config,
+    fix_sigma,
     load_reference,
     mpc_factory,
     parameter_defaults,
@@ -106,6 +117,11 @@ from nnilqr.ros2.core import (
     vehicle_def,
     warm_up,
 )
+
+
+def _builtin(value: Any) -> Any:
+    """A parameter default as a plain Python bool or float (a numpy float as ``float``)."""
+    return value if isinstance(value, bool) else float(value)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -273,6 +289,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             float(param(node, "origin_lat", DEFAULT_ORIGIN[0])),
             float(param(node, "origin_lon", DEFAULT_ORIGIN[1])),
         )
+        fix_covariance = bool(param(node, "fix_covariance", LoopConfig.fix_covariance))
+        defaults = FilterConfig()
+        try:
+            filt = filter_config(
+                {
+                    k: param(node, f"filter.{k}", _builtin(getattr(defaults, k)))
+                    for k in FILTER_PARAMETERS
+                }
+            )
+        except ValueError as err:
+            raise SystemExit(f"nnilqr_control: {err}") from err
         reference_topic = str(param(node, "reference_topic", args.reference_topic or ""))
         reference_speed = float(param(node, "reference_speed", 0.0))
         twist_stamped = bool(param(node, "twist_stamped", False))
@@ -296,6 +323,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             plan_timeout=plan_timeout,
             estimator=estimator,
             origin=origin,
+            filter=filt,
+            fix_covariance=fix_covariance,
         )
         # compile before going live, on the first reference or a stand-in of the same shape
         warm_ref = reference or reference_from_path(
@@ -331,15 +360,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.create_subscription(Odometry, odom_topic, on_odom, qos)
         if reference_topic:
             node.create_subscription(PathMsg, reference_topic, on_path, qos)
+
+        def on_fix(m: NavSatFix) -> None:
+            if m.status.status >= 0:  # a fix (STATUS_NO_FIX is -1)
+                sigma = fix_sigma(m.position_covariance, m.position_covariance_type)
+                loop.on_fix(clock(), m.latitude, m.longitude, sigma)
+
         if estimator == "fix":
-            node.create_subscription(
-                NavSatFix,
-                param(node, "fix_topic", "/fix"),
-                lambda m: (
-                    loop.on_fix(clock(), m.latitude, m.longitude) if m.status.status >= 0 else None
-                ),
-                qos,
-            )
+            node.create_subscription(NavSatFix, param(node, "fix_topic", "/fix"), on_fix, qos)
         spec = loop.spec
         if vdef.command_interface == "twist" and twist_stamped:
             pub = node.create_publisher(TwistStamped, param(node, "cmd_topic", "/cmd_vel"), qos)

@@ -38,7 +38,9 @@ Estimation: ``estimator="odom"`` takes the pose of the odometry message as it is
 localization stack, e.g. a GNSS/INS); ``"fix"`` runs :class:`~nnilqr.estimate.PoseFilter`:
 propagation with the odometry's speed and yaw rate, updates with fresh GNSS fixes (converted to
 the reference's local frame by :class:`~nnilqr.reference.LocalFrame`) and with the odometry's
-heading (the INS heading).
+heading (the INS heading). A fix is weighed by the horizontal covariance its receiver reports
+(:func:`fix_sigma`; ``LoopConfig.fix_covariance``), else by ``FilterConfig.sigma_gps``; the
+filter's figures are node parameters ``filter.<name>`` (:func:`filter_config`).
 
 Settings and references: :func:`controller_config` layers the vehicle's defaults, an
 ``mpc.toml``, command-line options and the node's ROS parameters into one
@@ -58,7 +60,7 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,6 +89,48 @@ NO_PLAN = "no_plan"
 STALE_PLAN = "stale_plan"
 #: status of :class:`PathMPC` before its first reference has arrived
 NO_REFERENCE = "no_reference"
+
+
+#: ``sensor_msgs/NavSatFix.position_covariance_type`` of a fix that reports no covariance
+COVARIANCE_TYPE_UNKNOWN = 0
+
+
+def fix_sigma(covariance: Sequence[float], covariance_type: int) -> float | None:
+    """The horizontal standard deviation (m per axis) a ``NavSatFix`` reports: the root of the
+    mean of its east and north variances (``position_covariance[0]`` and ``[4]``, ENU, m^2);
+    None when the type is unknown or the variances are not finite and positive."""
+    if int(covariance_type) == COVARIANCE_TYPE_UNKNOWN or len(covariance) < 5:
+        return None
+    ve, vn = float(covariance[0]), float(covariance[4])
+    var = 0.5 * (ve + vn)
+    if not (math.isfinite(ve) and math.isfinite(vn) and ve >= 0 and vn >= 0 and var > 0):
+        return None
+    return math.sqrt(var)
+
+
+#: the pose filter's settings that are node parameters (``filter.<name>``)
+FILTER_PARAMETERS = (
+    "sigma_v", "sigma_w", "slip", "sigma_gps", "sigma_heading", "estimate_lever",
+    "initial_lever_sigma", "sigma_lever_rate", "max_lever",
+)  # fmt: skip
+
+
+def filter_config(values: Mapping[str, Any]) -> FilterConfig:
+    """A :class:`FilterConfig` from ``{name: value}`` (names of :data:`FILTER_PARAMETERS`,
+    as the ``filter.<name>`` node parameters give them; the others keep their defaults).
+
+    Raises:
+        ValueError: an unknown name, or a value the filter refuses (naming the parameter).
+    """
+    unknown = sorted(set(values) - set(FILTER_PARAMETERS))
+    if unknown:
+        raise ValueError(f"unknown filter parameter(s) {unknown}; known: {FILTER_PARAMETERS}")
+    base = FilterConfig()
+    kw = {k: _coerce(v, getattr(base, k)) for k, v in values.items()}
+    try:
+        return FilterConfig(**kw)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"filter parameters {kw}: {err}") from err
 
 
 def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
@@ -482,6 +526,12 @@ class LoopConfig:
         filter: noise figures of the pose filter (``estimator="fix"``).
         fix_timeout: s, with ``estimator="fix"`` a filter that has had no fix for this long is
             treated like stale odometry (dead reckoning drifts).
+        fix_covariance: fuse each fix with the horizontal standard deviation its receiver
+            reports (``NavSatFix.position_covariance``, :func:`fix_sigma`), when it reports
+            one; False, or a fix without one: ``filter.sigma_gps``. Default True: an RTK
+            receiver's fixes are then trusted as such (a filter left at a VN-300's 0.25 m
+            leans on dead reckoning, which drifts at a car's speeds; on a slow vehicle with
+            good odometry the longer averaging can be better: ``README``, Stress).
     """
 
     odom_timeout: float = 0.3
@@ -490,6 +540,7 @@ class LoopConfig:
     origin: tuple[float, float] = DEFAULT_ORIGIN
     filter: FilterConfig = field(default_factory=FilterConfig)
     fix_timeout: float = 2.0
+    fix_covariance: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.odom_timeout) and 0 < self.odom_timeout <= 0.5):
@@ -642,7 +693,7 @@ class ControlLoop:
             self._odom: _Odom | None = None
             self._new_odom.clear()
             self._steer: tuple[float, float] | None = None  # (angle rad, rate rad/s)
-            self._fix: tuple[float, float, float] | None = None  # (t, x, y)
+            self._fix: tuple[float, float, float, float | None] | None = None  # (t, x, y, sigma)
             self._fix_used = -math.inf
             self._filter = PoseFilter(self.config.filter)
             self._t_predict: float | None = None
@@ -682,12 +733,15 @@ class ControlLoop:
         a0, r0 = self._steer if self._steer is not None else (math.nan, math.nan)
         self._steer = (a0 if angle is None else float(angle), r0 if rate is None else float(rate))
 
-    def on_fix(self, t: float, lat: float, lon: float) -> None:
-        """A GNSS fix (deg) arrived at time ``t``; converted to the reference's local frame."""
+    def on_fix(self, t: float, lat: float, lon: float, sigma: float | None = None) -> None:
+        """A GNSS fix (deg) arrived at time ``t``; converted to the reference's local frame.
+        ``sigma``: its horizontal standard deviation (m per axis) as the receiver reports it
+        (:func:`fix_sigma`), or None."""
         if not (math.isfinite(lat) and math.isfinite(lon)):
             return
         x, y = self._frame.to_local(np.array([lat]), np.array([lon]))
-        self._fix = (float(t), float(x[0]), float(y[0]))
+        own = sigma if self.config.fix_covariance else None
+        self._fix = (float(t), float(x[0]), float(y[0]), own)
 
     def wait_for_odometry(self, timeout: float) -> bool:
         """Block up to ``timeout`` s for odometry newer than the last call's; True if some
@@ -716,7 +770,7 @@ class ControlLoop:
         self._t_predict = now
         f.predict(odom.v, odom.w, dt)
         if fix is not None and fix[0] > self._fix_used:
-            f.update_gps(fix[1], fix[2])
+            f.update_gps(fix[1], fix[2], fix[3])
             self._fix_used = fix[0]
         f.update_heading(float(odom.pose[2]))
         if now - self._fix_used > self.config.fix_timeout:
