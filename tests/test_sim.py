@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from nnilqr import baselines
+from nnilqr.estimate import FilterConfig
 from nnilqr.mpc import Observation, StepRecord
 from nnilqr.reference import Reference
 from nnilqr.sensors import GpsConfig
@@ -113,6 +114,31 @@ def test_controller_sees_the_estimate_or_the_raw_gnss_pose() -> None:
         # the odometry the model reads: (v, w) of the true state plus small noise
         xm = np.array([o.model_state for o in ctrl.observations])
         assert np.abs(xm[:, 0] - log["v_true"]).max() < 0.2
+
+
+def test_the_default_filter_trusts_the_fixes_as_their_receiver_grade_allows(monkeypatch) -> None:
+    """``SimConfig.pose_filter``: the receiver's total position sigma unless a filter is given;
+    the run builds its filter from it."""
+    import nnilqr.sim as sim_module
+
+    rtk = GpsConfig(offset_sigma=0.02, white_sigma=0.01)
+    assert SimConfig().pose_filter.sigma_gps == pytest.approx(GpsConfig().position_sigma)
+    assert SimConfig(gps=rtk).pose_filter.sigma_gps == pytest.approx(math.hypot(0.02, 0.01))
+    assert SimConfig(gps=GpsConfig(offset_sigma=0.0, white_sigma=0.0)).pose_filter.sigma_gps > 0
+    given = FilterConfig(sigma_gps=0.5)
+    assert SimConfig(gps=rtk, filter=given).pose_filter is given
+    built: list[FilterConfig] = []
+
+    class Spy(sim_module.PoseFilter):
+        def __init__(self, config: FilterConfig = FilterConfig()) -> None:
+            built.append(config)
+            super().__init__(config)
+
+    monkeypatch.setattr(sim_module, "PoseFilter", Spy)
+    for filt, want in ((None, math.hypot(0.02, 0.01)), (given, 0.5)):
+        run(warthog.WarthogPlant(), Scripted(lambda k: [1.0, 0.0]), straight(), MODEL_STATES,
+            seed=0, config=short(gps=rtk, filter=filt))  # fmt: skip
+        assert built[-1].sigma_gps == pytest.approx(want)
 
 
 def test_a_vehicle_that_never_moves_ends_at_the_time_limit() -> None:

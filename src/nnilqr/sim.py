@@ -60,6 +60,10 @@ DEFAULT_ODOMETRY_SIGMA: dict[str, float] = {
 }
 
 
+#: m, the smallest GNSS noise the default pose filter assumes (a noiseless simulated receiver)
+MIN_FILTER_GPS_SIGMA = 1e-3
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Sensors, estimator and stopping rules of a closed-loop run.
@@ -68,7 +72,8 @@ class SimConfig:
         gps: the GNSS/INS model (docs/design.md: VN-300-like).
         odometry_sigma: white noise on the plant states the controller reads directly.
         estimator: fuse odometry and GNSS in a Kalman filter (True) or feed the raw GNSS pose.
-        filter: the filter's noise figures.
+        filter: the pose filter's noise figures; None (default): :class:`FilterConfig`'s
+            defaults with its GNSS noise matched to ``gps`` (:attr:`pose_filter`).
         laps: laps of a closed path to drive.
         time_limit_factor: the run stops (not completed) after
             ``factor * nominal time + time_limit_extra`` s, nominal = length / mean ref speed.
@@ -88,7 +93,7 @@ class SimConfig:
     gps: GpsConfig = field(default_factory=GpsConfig)
     odometry_sigma: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_ODOMETRY_SIGMA))
     estimator: bool = True
-    filter: FilterConfig = field(default_factory=FilterConfig)
+    filter: FilterConfig | None = None
     laps: int = 1
     time_limit_factor: float = 2.0
     time_limit_extra: float = 20.0
@@ -123,6 +128,19 @@ class SimConfig:
                 raise ValueError(
                     f"SimConfig.odometry_sigma[{k!r}] must be finite and >= 0, got {s}"
                 )
+
+    @property
+    def pose_filter(self) -> FilterConfig:
+        """The filter the run uses: ``filter``, or by default :class:`FilterConfig`'s figures
+        with the GNSS noise of the receiver, ``gps.position_sigma`` (its total position
+        standard deviation per axis, at least :data:`MIN_FILTER_GPS_SIGMA`), as the filter of
+        a real stack is set to its receiver's grade. Calibrated on the tuner's training tracks
+        (pure pursuit, RTK-class fixes, README): within 5 % of the best of 1 cm - 0.25 m on
+        both vehicles, where a filter left at a VN-300's 0.25 m behind the 2 cm receiver was
+        the worst (it leans on dead reckoning, which drifts)."""
+        if self.filter is not None:
+            return self.filter
+        return FilterConfig(sigma_gps=max(self.gps.position_sigma, MIN_FILTER_GPS_SIGMA))
 
 
 @dataclass(frozen=True)
@@ -253,7 +271,7 @@ def run(
     faults = FaultInjector(config.faults, plant, controller, seed) if config.faults else None
     gps = Gps(config.gps, seed=seed)
     rng = np.random.default_rng([seed, 2])
-    filt = PoseFilter(config.filter)
+    filt = PoseFilter(config.pose_filter)
     table = reference.table(max(reference.length / 4000, 0.05))
     mean_speed = max(float(np.mean(table.speed)), 0.5)
     total = reference.length * (config.laps if reference.closed else 1)
