@@ -54,7 +54,10 @@ class FilterConfig:
         sigma_w: yaw-rate noise, rad/s.
         slip: extra lateral/longitudinal position process noise per metre travelled, m/√m.
         sigma_gps: GNSS position noise used in the update, m (white part plus some of the
-            offset: a smaller value trusts GPS more).
+            offset: a smaller value trusts GPS more). The default, 0.25, is a VN-300's; the
+            simulation sets it to its receiver's total position sigma
+            (``sim.SimConfig.pose_filter``), a fix's own sigma overrides it
+            (:meth:`PoseFilter.update_gps`).
         sigma_heading: INS heading noise, rad (0.3° RMS).
         initial_sigma: initial (x, y, θ) standard deviation.
         estimate_lever: estimate the lateral lever ``b`` (module docstring); False: ``b = 0``.
