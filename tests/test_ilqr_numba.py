@@ -710,7 +710,7 @@ def test_kernel_mlp_value_and_jacobian_match_jax(hidden, activation, nm, shift) 
     h = max(hidden)
     z, ha, hb, gb = np.empty(nin), np.empty(h), np.empty(h), np.empty((2 * nm, h))
     Dt, y, Jm = np.empty(sum(hidden)), np.empty(nm), np.empty((nm, nin))
-    idx = np.empty(h, np.int64)
+    idx, coef = np.empty(h, np.int64), np.empty(h)
 
     def f(xu):
         return dynamics.mlp_apply(weights, nrm, xu[:nm], xu[nm:], activation=activation)
@@ -718,8 +718,8 @@ def test_kernel_mlp_value_and_jacobian_match_jax(hidden, activation, nm, shift) 
     jac = jax.jit(jax.jacfwd(f))
     for _ in range(5):
         xu = rng.normal(size=nin)
-        ilqr_numba._mlp(xu[:nm].copy(), xu[nm:].copy(), mlp, code, z, ha, hb, Dt, y, idx)
-        ilqr_numba._mlp_jacobian(Dt, mlp, code, gb, Jm, idx)
+        ilqr_numba._mlp(xu[:nm].copy(), xu[nm:].copy(), mlp, code, z, ha, hb, Dt, y, idx, coef)
+        ilqr_numba._mlp_jacobian(Dt, mlp, code, gb, Jm, idx, coef)
         np.testing.assert_allclose(y, np.asarray(f(jnp.asarray(xu))), rtol=1e-12, atol=1e-13)
         np.testing.assert_allclose(Jm, np.asarray(jac(jnp.asarray(xu))), rtol=1e-10, atol=1e-12)
 

@@ -247,39 +247,48 @@ def _active(D, off, d, idx) -> int:
 
 
 @_jit_dots
-def _dense_active(h, W, woff, d_in, d_out, out, idx):
-    """``out[j] = sum_k h[k] W[woff + k d_out + j]`` for ``j < d_out`` over the nonzero ``h[k]``
-    only (a ReLU layer's inactive units add exactly nothing to finite weights): the rows of
-    ``W`` of the active inputs added four at a time, vectorized over the outputs."""
-    cnt = _active(h, 0, d_in, idx)
-    o = out[:d_out]
-    for j in range(d_out):
+def _add_rows(R, off, width, idx, coef, cnt, out):
+    """``out[:width] = sum_q coef[q] R[off + idx[q] width : off + (idx[q] + 1) width]`` for
+    ``q < cnt``: rows of a row-major block added four at a time, vectorized along the row."""
+    o = out[:width]
+    for j in range(width):
         o[j] = 0.0
     q = 0
     while q + 3 < cnt:
         k0, k1, k2, k3 = idx[q], idx[q + 1], idx[q + 2], idx[q + 3]
-        h0, h1, h2, h3 = h[k0], h[k1], h[k2], h[k3]
-        r0 = W[woff + k0 * d_out : woff + (k0 + 1) * d_out]
-        r1 = W[woff + k1 * d_out : woff + (k1 + 1) * d_out]
-        r2 = W[woff + k2 * d_out : woff + (k2 + 1) * d_out]
-        r3 = W[woff + k3 * d_out : woff + (k3 + 1) * d_out]
-        for j in range(d_out):
-            o[j] += (h0 * r0[j] + h1 * r1[j]) + (h2 * r2[j] + h3 * r3[j])
+        c0, c1, c2, c3 = coef[q], coef[q + 1], coef[q + 2], coef[q + 3]
+        r0 = R[off + k0 * width : off + (k0 + 1) * width]
+        r1 = R[off + k1 * width : off + (k1 + 1) * width]
+        r2 = R[off + k2 * width : off + (k2 + 1) * width]
+        r3 = R[off + k3 * width : off + (k3 + 1) * width]
+        for j in range(width):
+            o[j] += (c0 * r0[j] + c1 * r1[j]) + (c2 * r2[j] + c3 * r3[j])
         q += 4
     while q < cnt:
         k0 = idx[q]
-        h0 = h[k0]
-        r0 = W[woff + k0 * d_out : woff + (k0 + 1) * d_out]
-        for j in range(d_out):
-            o[j] += h0 * r0[j]
+        c0 = coef[q]
+        r0 = R[off + k0 * width : off + (k0 + 1) * width]
+        for j in range(width):
+            o[j] += c0 * r0[j]
         q += 1
 
 
 @_jit_dots
-def _mlp(xm, u, mlp, act, z, ha, hb, Dt, y, idx):
+def _dense_active(h, W, woff, d_in, d_out, out, idx, coef):
+    """``out[j] = sum_k h[k] W[woff + k d_out + j]`` for ``j < d_out`` over the nonzero ``h[k]``
+    only (a ReLU layer's inactive units add exactly nothing to finite weights): the rows of
+    ``W`` of the active inputs (:func:`_add_rows`); ``idx``, ``coef [d_in]`` scratch."""
+    cnt = _active(h, 0, d_in, idx)
+    for q in range(cnt):
+        coef[q] = h[idx[q]]
+    _add_rows(W, woff, d_out, idx, coef, cnt, out)
+
+
+@_jit_dots
+def _mlp(xm, u, mlp, act, z, ha, hb, Dt, y, idx, coef):
     """Next model state ``y [n_m] = dynamics.mlp_apply(xm [n_m], u [m])``; keeps each hidden
     unit's activation slope in ``Dt [sum of hidden sizes]`` (what :func:`_mlp_jacobian` needs);
-    ``idx [h]`` (int) is scratch.
+    ``idx [h]`` (int) and ``coef [h]`` are scratch.
 
     ``mlp = (sizes [L+1], W (layers [in, out] row-major, flat), bias (flat), in_mean, in_std,
     out_mean, out_std, delta_mask, linT [n_m, n_m+m], WT (layers [out, in] row-major, flat))``,
@@ -312,7 +321,7 @@ def _mlp(xm, u, mlp, act, z, ha, hb, Dt, y, idx):
     for layer in range(nl - 1):  # hidden layers: a = h W + b, h = act(a)
         d_out = sizes[layer + 1]
         if layer > 0 and act == 0:
-            _dense_active(h, W, woff, d_in, d_out, hn, idx)
+            _dense_active(h, W, woff, d_in, d_out, hn, idx, coef)
         elif layer > 0:
             _dense(h, WT, woff, d_in, d_out, hn)
         if act == 0:  # relu, as a select (no branch per unit): the loop vectorizes
@@ -339,46 +348,28 @@ def _mlp(xm, u, mlp, act, z, ha, hb, Dt, y, idx):
 
 
 @_jit_dots
-def _back_active(WT, wo, d_prev, D, doff, g, p, idx, cnt):
+def _back_active(WT, wo, d_prev, D, doff, g, p, idx, cnt, coef):
     """``p[k] = sum_i W_l[k, i] D[doff + i] g[i]`` for ``k < d_prev`` over the ``cnt`` units
     ``i = idx[:cnt]`` whose slope is nonzero (:func:`_active`), ``W_l`` the layer whose
-    transpose starts at ``WT[wo]``: the rows of ``WT`` of the active units added four at a
-    time, vectorized over ``k``."""
-    o = p[:d_prev]
-    for k in range(d_prev):
-        o[k] = 0.0
-    q = 0
-    while q + 3 < cnt:
-        i0, i1, i2, i3 = idx[q], idx[q + 1], idx[q + 2], idx[q + 3]
-        c0, c1 = g[i0] * D[doff + i0], g[i1] * D[doff + i1]
-        c2, c3 = g[i2] * D[doff + i2], g[i3] * D[doff + i3]
-        r0 = WT[wo + i0 * d_prev : wo + (i0 + 1) * d_prev]
-        r1 = WT[wo + i1 * d_prev : wo + (i1 + 1) * d_prev]
-        r2 = WT[wo + i2 * d_prev : wo + (i2 + 1) * d_prev]
-        r3 = WT[wo + i3 * d_prev : wo + (i3 + 1) * d_prev]
-        for k in range(d_prev):
-            o[k] += (c0 * r0[k] + c1 * r1[k]) + (c2 * r2[k] + c3 * r3[k])
-        q += 4
-    while q < cnt:
-        i0 = idx[q]
-        c0 = g[i0] * D[doff + i0]
-        r0 = WT[wo + i0 * d_prev : wo + (i0 + 1) * d_prev]
-        for k in range(d_prev):
-            o[k] += c0 * r0[k]
-        q += 1
+    transpose starts at ``WT[wo]``: the rows of ``WT`` of the active units
+    (:func:`_add_rows`); ``coef [cnt]`` scratch."""
+    for q in range(cnt):
+        i = idx[q]
+        coef[q] = g[i] * D[doff + i]
+    _add_rows(WT, wo, d_prev, idx, coef, cnt, p)
 
 
 @_jit_dots
-def _mlp_jacobian(Dt, mlp, act, gb, Jm, idx):
+def _mlp_jacobian(Dt, mlp, act, gb, Jm, idx, coef):
     """``Jm = d y / d (xm, u) [n_m, n_m+m]`` of :func:`_mlp` at the point whose activation
     slopes ``Dt`` it kept: ``dynamics._mlp_value_and_jacobian``'s product of layer Jacobians,
     taken from the outputs (two, or three: :func:`_mlp_jacobian3`) backwards together (one pass
     over each layer's weights; through a ReLU layer after the first, over its active units only:
-    :func:`_back_active`). ``gb [2 n_m, h]`` and ``idx [h]`` (int) are scratch."""
+    :func:`_back_active`). ``gb [2 n_m, h]``, ``idx [h]`` (int) and ``coef [h]`` are scratch."""
     sizes, W, _bias, _in_mean, in_std, _out_mean, out_std, dmask, linT, WT = mlp
     nl = sizes.shape[0] - 1
     if sizes[nl] == 3:
-        _mlp_jacobian3(Dt, mlp, act, gb, Jm, idx)
+        _mlp_jacobian3(Dt, mlp, act, gb, Jm, idx, coef)
         return
     nin = sizes[0]
     wo, do_ = 0, 0
@@ -396,8 +387,8 @@ def _mlp_jacobian(Dt, mlp, act, gb, Jm, idx):
         wo -= d_prev * di
         if layer > 0 and act == 0:
             cnt = _active(Dt, do_, di, idx)
-            _back_active(WT, wo, d_prev, Dt, do_, g0, p0, idx, cnt)
-            _back_active(WT, wo, d_prev, Dt, do_, g1, p1, idx, cnt)
+            _back_active(WT, wo, d_prev, Dt, do_, g0, p0, idx, cnt, coef)
+            _back_active(WT, wo, d_prev, Dt, do_, g1, p1, idx, cnt, coef)
             g0, p0 = p0, g0
             g1, p1 = p1, g1
             di = d_prev
@@ -424,7 +415,7 @@ def _mlp_jacobian(Dt, mlp, act, gb, Jm, idx):
 
 
 @_jit_dots
-def _mlp_jacobian3(Dt, mlp, act, gb, Jm, idx):
+def _mlp_jacobian3(Dt, mlp, act, gb, Jm, idx, coef):
     """:func:`_mlp_jacobian` of a three-output MLP (``Jm [3, 3+m]``, ``gb [6, h]``): the three
     outputs backwards together."""
     sizes, W, _bias, _in_mean, in_std, _out_mean, out_std, dmask, linT, WT = mlp
@@ -446,9 +437,9 @@ def _mlp_jacobian3(Dt, mlp, act, gb, Jm, idx):
         wo -= d_prev * di
         if layer > 0 and act == 0:
             cnt = _active(Dt, do_, di, idx)
-            _back_active(WT, wo, d_prev, Dt, do_, g0, p0, idx, cnt)
-            _back_active(WT, wo, d_prev, Dt, do_, g1, p1, idx, cnt)
-            _back_active(WT, wo, d_prev, Dt, do_, g2, p2, idx, cnt)
+            _back_active(WT, wo, d_prev, Dt, do_, g0, p0, idx, cnt, coef)
+            _back_active(WT, wo, d_prev, Dt, do_, g1, p1, idx, cnt, coef)
+            _back_active(WT, wo, d_prev, Dt, do_, g2, p2, idx, cnt, coef)
             g0, p0 = p0, g0
             g1, p1 = p1, g1
             g2, p2 = p2, g2
@@ -492,7 +483,7 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
     brake_start)``: with ``pedals`` the model sees ``tracking.Pedals.command(u)``, its control
     columns chained through it."""
     z, ha, hb, gb, y, Jm, xm, G, uq = mw[:9]
-    idx = mw[11]
+    idx, coef = mw[11], mw[12]
     n, m = x.shape[0], u.shape[0]
     nz = n + m
     family, frenet, smooth = pi[0], pi[1], pi[2]
@@ -518,11 +509,11 @@ def _gamma(x, u, xn, F, jac, pi, pf, ref, mlp, act, mw, Dt):
     if jac:
         v_n, s2 = xn[6], xn[7]
         s3 = xn[8] if nm == 3 else 0.0
-        _mlp_jacobian(Dt, mlp, act, gb, Jm, idx)
+        _mlp_jacobian(Dt, mlp, act, gb, Jm, idx, coef)
     else:
         for j in range(nm):
             xm[j] = x[6 + j]
-        _mlp(xm, uq, mlp, act, z, ha, hb, Dt, y, idx)
+        _mlp(xm, uq, mlp, act, z, ha, hb, Dt, y, idx, coef)
         v_n, s2 = y[0], y[1]
         s3 = y[2] if nm == 3 else 0.0
     # rows of G: 0 v_n, 1 second model output, 2 yaw, 3 yaw_n, 4 phi_n, 5 accel, 6..11
@@ -1213,7 +1204,7 @@ def _workspace(N, n, m, sizes):
         hsum += sizes[i]
     mw = (np.empty(nin), np.empty(hmax), np.empty(hmax), np.empty((2 * nm, hmax)), np.empty(nm),
           np.empty((nm, nin)), np.empty(nm), np.zeros((15, nz)), np.empty(m), np.empty(2),
-          np.empty((2, 2)), np.empty(hmax, np.int64))  # fmt: skip
+          np.empty((2, 2)), np.empty(hmax, np.int64), np.empty(hmax))  # fmt: skip
     Dx = np.empty((N, hsum))  # the MLP's activation slopes along X, and along a trial Xn
     Dn = np.empty((N, hsum))
     Fd = np.empty((n, nz))
