@@ -25,6 +25,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from nnilqr.estimate import FilterConfig
 from nnilqr.mpc import Observation, StepRecord
 from nnilqr.ros2 import bag as rosbag_node
 from nnilqr.ros2.core import (
@@ -41,6 +42,7 @@ from nnilqr.ros2.core import (
     TickReport,
     controller_config,
     filter_config,
+    filter_parameter_defaults,
     fix_sigma,
     parameter_defaults,
     path_speeds,
@@ -397,6 +399,9 @@ def test_the_fix_estimator_uses_a_reported_sigma_unless_told_not_to() -> None:
 
 
 def test_filter_parameters_are_checked_and_named() -> None:
+    defaults = filter_parameter_defaults()
+    assert all(type(v) in (bool, float) for v in defaults.values())  # what rclpy declares
+    assert filter_config(defaults) == FilterConfig()
     cfg = filter_config({"sigma_gps": 0.02, "slip": 0, "estimate_lever": False})
     assert cfg.sigma_gps == 0.02 and cfg.slip == 0.0 and not cfg.estimate_lever
     with pytest.raises(ValueError, match="sigma_gpz"):

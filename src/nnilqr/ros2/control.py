@@ -97,10 +97,8 @@ from pathlib import Path
 from typing import Any
 
 from nnilqr.control_config import ControllerConfig
-from nnilqr.estimate import FilterConfig
 from nnilqr.ros2.core import (
     DEFAULT_ORIGIN,
-    FILTER_PARAMETERS,
     ControlLoop,
     LoopConfig,
     PathMPC,
@@ -108,6 +106,7 @@ from nnilqr.ros2.core import (
     TickReport,
     controller_config,
     filter_config,
+    filter_parameter_defaults,
     fix_sigma,
     load_reference,
     mpc_factory,
@@ -117,11 +116,6 @@ from nnilqr.ros2.core import (
     vehicle_def,
     warm_up,
 )
-
-
-def _builtin(value: Any) -> Any:
-    """A parameter default as a plain Python bool or float (a numpy float as ``float``)."""
-    return value if isinstance(value, bool) else float(value)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -290,13 +284,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             float(param(node, "origin_lon", DEFAULT_ORIGIN[1])),
         )
         fix_covariance = bool(param(node, "fix_covariance", LoopConfig.fix_covariance))
-        defaults = FilterConfig()
         try:
             filt = filter_config(
-                {
-                    k: param(node, f"filter.{k}", _builtin(getattr(defaults, k)))
-                    for k in FILTER_PARAMETERS
-                }
+                {k: param(node, f"filter.{k}", v) for k, v in filter_parameter_defaults().items()}
             )
         except ValueError as err:
             raise SystemExit(f"nnilqr_control: {err}") from err

@@ -115,6 +115,17 @@ FILTER_PARAMETERS = (
 )  # fmt: skip
 
 
+def filter_parameter_defaults() -> dict[str, bool | float]:
+    """What the control node declares for the pose filter: ``{name: default}`` for each of
+    :data:`FILTER_PARAMETERS` (``filter.<name>``), as plain Python bools and floats."""
+    base = FilterConfig()
+    out: dict[str, bool | float] = {}
+    for k in FILTER_PARAMETERS:
+        v = getattr(base, k)
+        out[k] = v if isinstance(v, bool) else float(v)
+    return out
+
+
 def filter_config(values: Mapping[str, Any]) -> FilterConfig:
     """A :class:`FilterConfig` from ``{name: value}`` (names of :data:`FILTER_PARAMETERS`,
     as the ``filter.<name>`` node parameters give them; the others keep their defaults).
