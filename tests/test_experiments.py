@@ -4,6 +4,7 @@ models, the real-log ablation's data path and the comparison arithmetic."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -501,3 +502,48 @@ def test_models_trained_on_simulated_driving_carry_their_coverage() -> None:
     assert np.mean(scores <= 1.0) > 0.9  # the training data lies inside its own coverage
     far = cov.score(ds.x[:5] + 50.0, ds.u[:5])
     assert np.all(far > 1.0)
+
+
+def _warthog_model(seed: int):  # -> dynamics.MLPModel
+    """A random Warthog-shaped MLP (v, w) <- (v_cmd, w_cmd): what a cache must not confuse."""
+    from nnilqr import dynamics
+
+    spec = get_vehicle("warthog").spec
+    layers = dynamics.init_weights(jax.random.PRNGKey(seed), (4, 8, 2))
+    norm = dynamics.Normalizer(
+        jnp.zeros(4), jnp.ones(4), jnp.zeros(2), jnp.ones(2), jnp.ones(2), jnp.zeros((4, 2))
+    )
+    return dynamics.MLPModel(layers, norm, spec.state_names, spec.control_names, dt=spec.dt)
+
+
+def test_problem_cache_reuses_only_the_same_problem() -> None:
+    """A cached problem serves a controller only when weights, window and model are the ones it
+    was built from: other weights, another window or another model build another problem."""
+    from nnilqr.mpc import MPCConfig
+    from nnilqr.reference import Reference
+
+    vdef = get_vehicle("warthog")
+    x = np.linspace(0.0, 40.0, 40)
+    ref = Reference.from_xy(x, np.zeros_like(x), np.full(x.size, 2.0))
+    a, b = _warthog_model(0), _warthog_model(1)
+    heavy = dataclasses.replace(vdef.default_weights, speed=5.0 * vdef.default_weights.speed)
+    cache: dict = {}
+
+    def problem(model, weights=None, points=128):
+        mpc = experiments.make_mpc(
+            "warthog", model, ref, cache=cache, weights=weights,
+            config=MPCConfig(horizon=20, window_points=points),
+        )  # fmt: skip
+        return mpc.problem, mpc.trained_params
+
+    p0, params0 = problem(a)
+    assert problem(a)[0] is p0  # the same inputs: reused
+    p_heavy = problem(a, heavy)[0]
+    assert p_heavy is not p0 and p_heavy.weights == heavy
+    assert problem(a, points=64)[0] is not p0
+    p_b, params_b = problem(b)
+    assert p_b is not p0
+    got = jax.tree_util.tree_leaves(params_b)
+    want = jax.tree_util.tree_leaves(params0)
+    assert any(not np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert problem(a)[0] is p0 and problem(b)[0] is p_b  # both kept

@@ -378,8 +378,9 @@ def make_mpc(
         model: the learned model (``nnilqr``: trained on simulated driving; ``ilqr-real``: on
             the real log); unused (may be None) for ``ilqr-nominal``.
         iterations: iLQR iterations per step (ignored when ``config`` is given).
-        cache: reuses problems (and so compiled solvers) across tracks, keyed by
-            ``(vehicle, controller, formulation)``.
+        cache: reuses problems (and so compiled solvers) across tracks, keyed by what
+            builds them: vehicle, controller, formulation, window points, ``weights`` and
+            the model (the same object).
         config: the receding-horizon settings (default: the vehicle's horizon, ``iterations``).
         weights: cost weights (``TrackingWeights``; default the vehicle's).
         ensemble: the model file's ensemble members (``dynamics.load_ensemble``, member 0 =
@@ -394,9 +395,17 @@ def make_mpc(
     vdef = vehicles.get(vehicle)
     if config is None:
         config = MPCConfig(horizon=vdef.default_horizon, iterations=iterations)
-    key = (vdef.name, controller, formulation)
-    if cache is not None and key in cache:
-        problem, params = cache[key]
+    # everything the problem is built from: a cached problem of other weights, window or
+    # model is another problem (the model by identity, kept alive in the entry)
+    key = (vdef.name, controller, formulation, config.window_points, weights,
+           None if controller == NOMINAL or model is None else id(model))  # fmt: skip
+    try:
+        hash(key)
+    except TypeError:  # weights that cannot be a key: no reuse
+        cache = None
+    hit = cache.get(key) if cache is not None else None
+    if hit is not None and (controller == NOMINAL or hit[2] is model):
+        problem, params = hit[0], hit[1]
     else:
         if controller == NOMINAL:
             problem, params = vdef.nominal_problem(config.window_points, formulation, weights)
@@ -407,7 +416,7 @@ def make_mpc(
                 model, config.window_points, formulation, weights
             )
         if cache is not None:
-            cache[key] = (problem, params)
+            cache[key] = (problem, params, model)
     coverage = None
     if controller != NOMINAL and model is not None and "coverage" in model.metadata:
         coverage = Coverage.from_dict(model.metadata["coverage"])
