@@ -827,6 +827,34 @@ def test_speed_cap_keeps_a_slow_or_straight_path_and_a_slow_recorded_speed() -> 
     assert np.array_equal(cap_speed(s, kappa, v, **none), v)
 
 
+def test_speed_cap_ramps_the_given_speed_when_asked() -> None:
+    """``ramp_given``: a start from rest and a step down in the given speed speed up and brake
+    within the limits too; the bends' cap and everything already within the limits stay."""
+    s, kappa, v = _bend()
+    v = v.copy()
+    v[:5] = 0.0  # a start from rest
+    v[s > 80.0] = 1.0  # a step down on the last straight
+    kept = cap_speed(s, kappa, v, **_LIMITS)
+    ramped = cap_speed(s, kappa, v, **_LIMITS, ramp_given=True)
+    assert np.all(ramped <= kept) and np.all(ramped <= v)
+    dv2 = np.diff(ramped**2) / np.diff(s)
+    assert dv2.max() <= 2 * 0.5 + 1e-9 and dv2.min() >= -2 * 1.0 - 1e-9
+    dv2_kept = np.diff(kept**2) / np.diff(s)
+    assert dv2_kept.max() > 2 * 0.5 and dv2_kept.min() < -2 * 1.0  # the steps, as given
+    bend = (s >= 50.0) & (s <= 60.0)
+    assert np.allclose(ramped[bend], kept[bend])
+    # from rest at 0.5 m/s^2: v^2 = 2 a (s - s_0) until the given 3.2 m/s
+    s0 = s[4]
+    up = (s > s0) & (s < s0 + 3.2**2 / (2 * 0.5) - 0.1)
+    assert np.allclose(ramped[up], np.sqrt(2 * 0.5 * (s[up] - s0)), atol=1e-9)
+    # braking at 1 m/s^2 into the step: v^2 = 1 + 2 a (80 - s)
+    s1 = s[s > 80.0][0]  # the first point of the step
+    down = (s < s1) & (s > s1 - (3.2**2 - 1.0) / (2 * 1.0) + 0.1)
+    assert np.allclose(ramped[down], np.sqrt(1.0 + 2 * 1.0 * (s1 - s[down])), atol=1e-9)
+    calm = np.full_like(s, 1.0)  # already within every limit: unchanged either way
+    assert np.array_equal(cap_speed(s, kappa, calm, **_LIMITS, ramp_given=True), calm)
+
+
 def test_speed_cap_averages_a_kink_over_the_vehicle_length() -> None:
     """A kink: 1 rad of heading within 0.2 m (kappa 5 1/m). Averaged over 1 m, the vehicle
     turns through it at 1 rad/m, and the cap is that of a 1 m radius."""

@@ -66,6 +66,9 @@ def test_bad_configuration_is_one_clear_error() -> None:
         stress.Scenario("x", "sensing", "x", sensors="dgps")
     with pytest.raises(ValueError, match="speed_scale"):
         stress.Scenario("x", "speed", "x", speed_scale=-1.0)
+    for bad in (0.0, -0.1, math.nan, math.inf):
+        with pytest.raises(ValueError, match="grip must be positive"):
+            stress.Scenario("x", "friction", "x", grip=bad)
 
 
 _REF = stress.short_reference("gem", 8.0)
@@ -89,6 +92,25 @@ def test_speed_scenario_raises_the_reference_speed() -> None:
     assert ref2.speed.max() > 1.5 * _REF.speed.max()
     np.testing.assert_array_equal(ref2.x, _REF.x)
     assert stress.scenario("nominal-rtk").reference(_REF, 11.0) is _REF
+
+
+def test_ice_slow_reference_keeps_to_the_grip() -> None:
+    """The slowed ice reference: the same path, never faster than the paper's, and within
+    0.1 g in its bends and along it (speeding up and braking), where the paper's is not."""
+    ref = stress.base_reference("gem", stress.StressConfig(vehicles=("gem",), seeds=2))
+    sc = stress.scenario("ice-slow")
+    assert sc.fault == "friction-change" and sc.magnitude == 0.2
+    slow = sc.reference(ref, 11.0)
+    np.testing.assert_array_equal(slow.x, ref.x)
+    np.testing.assert_array_equal(slow.y, ref.y)
+    assert np.all(slow.speed <= ref.speed + 1e-12)
+    a = 0.1 * stress.G
+    lateral = slow.speed**2 * np.abs(slow.curvature)
+    assert lateral.max() <= a * (1 + 1e-9) < (ref.speed**2 * np.abs(ref.curvature)).max()
+    along = np.abs(np.diff(slow.speed**2)) / (2.0 * np.diff(slow.s))
+    assert along.max() <= a * (1 + 1e-9)
+    assert slow.speed.max() > 0.5 * ref.speed.max()  # slowed where the ground needs it only
+    assert stress.scenario("ice").reference(ref, 11.0) is ref
 
 
 def test_interval_is_the_student_t_interval() -> None:

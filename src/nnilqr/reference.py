@@ -997,6 +997,7 @@ def cap_speed(
     max_decel: float,
     closed: bool = False,
     length: float = 0.0,
+    ramp_given: bool = False,
 ) -> np.ndarray:
     """Speeds [K] that the vehicle can drive round the path's bends.
 
@@ -1017,6 +1018,10 @@ def cap_speed(
         max_accel, max_decel: m/s^2, > 0 and finite.
         closed: the path is a loop whose last point repeats the first: the passes wrap round.
         length: m, >= 0, the window the curvature is averaged over (0: none).
+        ramp_given: the given speed's own changes are limited too (the passes run over
+            ``min(speed, c)``): a start, stop or step in ``speed`` then also speeds up and
+            brakes at most at ``max_accel`` / ``max_decel`` (e.g. a reference slowed for
+            slippery ground). False (default): kept as given.
 
     Returns:
         [K] capped speed (m/s), <= ``speed`` everywhere.
@@ -1051,6 +1056,8 @@ def cap_speed(
     ak = np.abs(kappa)
     with np.errstate(divide="ignore"):
         cap = np.minimum(np.sqrt(a_lat / ak), w_max / ak)  # inf where straight
+    if ramp_given:
+        cap = np.minimum(cap, v)
     if closed:
         # three laps, the middle one kept: the ramps wrap across the seam
         cap = np.concatenate([cap[:-1]] * 3 + [cap[-1:]])
@@ -1723,10 +1730,12 @@ class Reference:
         max_accel: float,
         max_decel: float,
         length: float = 0.0,
+        ramp_given: bool = False,
     ) -> tuple[Reference, SpeedCap]:
         """This path with its speed [K] capped by :func:`cap_speed` on its own grid (limits in
-        m/s^2 and rad/s; inf: none; ``length`` m: the curvature's averaging window), and what
-        was cut. The geometry is unchanged."""
+        m/s^2 and rad/s; inf: none; ``length`` m: the curvature's averaging window;
+        ``ramp_given``: the speed's own changes ramped too), and what was cut. The geometry
+        is unchanged."""
         v = cap_speed(
             self.s,
             self.curvature,
@@ -1737,6 +1746,7 @@ class Reference:
             max_decel=max_decel,
             closed=self.closed,
             length=length,
+            ramp_given=ramp_given,
         )
         cut = self.speed - v
         lowered = cut > 1e-6

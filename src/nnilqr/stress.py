@@ -10,7 +10,10 @@ paper's conditions (the paper's track and speeds, good ground, the default senso
 - ``friction``: the ground's friction scaled (``friction-change`` fault from t = 0: wet 0.6,
   ice 0.2), or the plant started on another of its terrains (``terrain``: the Warthog's sand
   and gravel, calibrated to the shared DRIVE logs); a terrain scenario applies to the vehicles
-  whose plant knows that terrain (``VehicleDef.terrains``);
+  whose plant knows that terrain (``VehicleDef.terrains``). ``ice`` keeps the paper's speeds,
+  which ice cannot carry through the GEM's bends; ``ice-slow`` slows the reference as a
+  driver would for the ground (``grip``: bends, acceleration and braking at most 0.1 g,
+  ``Reference.with_speed_cap``), so that it measures control on ice, not physics;
 - ``actuation``: an extra first-order command lag of the vehicle's own actuator time constant
   (``actuator-lag`` fault; the sum of the lags' time constants doubles: "lag x2"), a payload of
   +50 % of the mass (``payload`` fault);
@@ -75,8 +78,10 @@ from nnilqr.faults import make_fault
 from nnilqr.reference import Reference
 from nnilqr.sensors import GpsConfig
 
+#: m/s^2, standard gravity (``Scenario.grip`` is in g)
+G = 9.81
 #: m/s^2, lateral acceleration the speed scenarios do not exceed (0.5 g)
-LATERAL_LIMIT = 0.5 * 9.81
+LATERAL_LIMIT = 0.5 * G
 #: RTK-class GNSS/INS: 2 cm offset (1 sigma per axis) and 1 cm white noise; heading and speed
 #: noise as the VN-300-class default (estimates of a dual-antenna RTK INS)
 RTK = GpsConfig(offset_sigma=0.02, white_sigma=0.01)
@@ -107,6 +112,9 @@ class Scenario:
         magnitudes: per-vehicle overrides of ``magnitude``: ``((vehicle, value), ...)``.
         terrain: the terrain the plant starts on, or None (its default); the scenario then
             applies only to vehicles whose plant knows it.
+        grip: the reference slowed for the ground, in g: its speed capped for at most
+            ``grip * g`` of lateral acceleration in bends, speeding up and braking at most as
+            much (after ``speed_scale``); None (default): not slowed.
     """
 
     name: str
@@ -118,6 +126,7 @@ class Scenario:
     magnitude: float | None = None
     magnitudes: tuple[tuple[str, float], ...] = ()
     terrain: str | None = None
+    grip: float | None = None
 
     def __post_init__(self) -> None:
         if not self.name or not self.family:
@@ -131,6 +140,8 @@ class Scenario:
                 f"Scenario {self.name}: sensors must be one of {tuple(SENSORS)}, "
                 f"got {self.sensors!r}"
             )
+        if self.grip is not None and not (math.isfinite(self.grip) and self.grip > 0):
+            raise ValueError(f"Scenario {self.name}: grip must be positive (g), got {self.grip}")
         if self.fault is not None:
             make_fault(self.fault, 0.0, **self._fault_kw(None))  # validates kind and magnitude
 
@@ -161,10 +172,17 @@ class Scenario:
         )  # fmt: skip
 
     def reference(self, ref: Reference, top_speed: float) -> Reference:
-        """``ref`` with its speed scaled by ``speed_scale`` and capped (module docstring)."""
-        if self.speed_scale == 1.0:
-            return ref
-        return dataclasses.replace(ref, speed=scaled_speed(ref, self.speed_scale, top_speed))
+        """``ref`` with its speed scaled by ``speed_scale`` and capped (module docstring), then
+        slowed for ``grip``."""
+        if self.speed_scale != 1.0:
+            ref = dataclasses.replace(ref, speed=scaled_speed(ref, self.speed_scale, top_speed))
+        if self.grip is not None:
+            a = self.grip * G
+            ref = ref.with_speed_cap(
+                max_lateral_accel=a, max_yaw_rate=math.inf, max_accel=a, max_decel=a,
+                ramp_given=True,
+            )[0]  # fmt: skip
+        return ref
 
 
 def scaled_speed(ref: Reference, scale: float, top_speed: float) -> np.ndarray:
@@ -193,6 +211,8 @@ SCENARIOS: tuple[Scenario, ...] = (
              magnitude=0.6),
     Scenario("ice", "friction", "ground friction x0.2 (ice)", fault="friction-change",
              magnitude=0.2),
+    Scenario("ice-slow", "friction", "ground friction x0.2, reference slowed to 0.1 g",
+             fault="friction-change", magnitude=0.2, grip=0.1),
     Scenario("gravel", "friction", "plant on its gravel terrain", terrain="gravel"),
     Scenario("sand", "friction", "plant on its sand terrain", terrain="sand"),
     Scenario("lag-2x", "actuation", "extra first-order command lag of the actuators' own",
