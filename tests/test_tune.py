@@ -272,3 +272,56 @@ def test_track_cli_runs_a_baseline_on_its_tuned_file(tmp_path, monkeypatch) -> N
                             "--reference", str(csv), "--params", str(folder),
                             "--out", str(tmp_path / "r3")])  # fmt: skip
     assert r.exit_code == 2 and "--mpc-config" in r.output
+
+
+@pytest.mark.parametrize(
+    ("controller", "vehicle"),
+    [("nnilqr", "gem"), ("nnilqr", "warthog"), ("stanley", "gem"), ("lqr", "warthog")],
+)
+def test_values_from_file_inverts_the_file_written(tmp_path, controller, vehicle) -> None:
+    space = tune.search_space(controller, vehicle)
+    values = {p.name: p.low + 0.37 * (p.high - p.low) for p in space}  # not the defaults
+    values = {p.name: round(values[p.name]) if p.integer else values[p.name] for p in space}
+    path = tmp_path / f"{controller}.toml"
+    path.write_text(tune.config_toml(controller, vehicle, values))
+    back = tune.values_from_file(controller, vehicle, path)
+    assert back.keys() == values.keys()
+    assert back == pytest.approx(values, rel=1e-12)
+    # the same settings again, through the controller's own build
+    assert tune.build(controller, vehicle, back) == tune.build(controller, vehicle, values)
+
+
+def test_values_from_file_clips_into_the_search_space(tmp_path) -> None:
+    p = {q.name: q for q in tune.search_space("lqr", "gem")}["q_e"]
+    path = tmp_path / "lqr.toml"
+    path.write_text(tune.config_toml("lqr", "gem", {"q_e": 100.0 * p.high}))
+    assert tune.values_from_file("lqr", "gem", path)["q_e"] == p.high
+    # a rate penalty that is off reads as the range's floor (off)
+    path = tmp_path / "nnilqr.toml"
+    path.write_text(tune.config_toml("nnilqr", "warthog", {"control_rate.0": tune.RATE_OFF}))
+    got = tune.values_from_file("nnilqr", "warthog", path)
+    assert got["control_rate.0"] == tune.RATE_OFF
+
+
+def test_start_is_the_second_trial_and_a_bad_start_is_refused(tmp_path) -> None:
+    space = tune.search_space("pure-pursuit", "gem")
+    values = {p.name: p.low + 0.6 * (p.high - p.low) for p in space}
+    start = tmp_path / "pure-pursuit.toml"
+    start.write_text(tune.config_toml("pure-pursuit", "gem", values))
+    cfg = tune.TuneConfig(
+        "gem", "pure-pursuit", trials=2, train_tracks=("s-curve:3",),
+        eval_tracks=("s-curve:4",), start=start, progress=False,
+    )  # fmt: skip
+    res = tune.tune(cfg)
+    assert res["trials"][1]["values"] == pytest.approx(values)
+    assert res["config"]["start_values"] == pytest.approx(values)
+    with pytest.raises(ValueError, match="trials must be >= 2"):
+        tune.TuneConfig("gem", "pure-pursuit", trials=1, start=start)
+    with pytest.raises(ValueError, match="stanley"):  # another controller's file
+        tune.TuneConfig("gem", "stanley", trials=3, start=start)
+    with pytest.raises(FileNotFoundError):
+        tune.TuneConfig("gem", "pure-pursuit", trials=3, start=tmp_path / "none.toml")
+    out = CliRunner().invoke(
+        app, ["tune", "--vehicle", "warthog", "--controller", "lqr", "--start", str(start)]
+    )
+    assert out.exit_code != 0 and "pure-pursuit.toml" in out.output

@@ -1898,6 +1898,15 @@ def tune_cmd(
         Path | None, typer.Option("--model", "-m", help="Learned model (.npz); nnilqr only.")
     ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the runs and the sampler.")] = 0,
+    start: Annotated[
+        Path | None,
+        typer.Option(
+            "--start",
+            help="A CONTROLLER.toml this tuner wrote (e.g. the shipped one): its parameters "
+            "are the second trial, after the defaults, so a re-tune keeps them unless it "
+            "finds better.",
+        ),
+    ] = None,
     force: ForceOpt = False,
 ) -> None:
     """Tune one controller's own parameters with Optuna's TPE sampler (iLQR: cost weights and
@@ -1917,6 +1926,8 @@ def tune_cmd(
         nnilqr tune --vehicle gem --controller nnilqr --model gem.npz --trials 30
 
         nnilqr tune --vehicle gem --controller lqr --scenarios nominal-rtk,speed-1.5x
+
+        nnilqr tune --vehicle gem --controller lqr --start tuned/gem/lqr.toml --force
     """
     console = _console()
     with _user_errors():
@@ -1925,7 +1936,7 @@ def tune_cmd(
         config = tune.TuneConfig(
             vehicle=vehicle, controller=controller, trials=trials,
             train_tracks=_split(train) or (), eval_tracks=_split(evaluate) or (),
-            seed=seed, model=model,
+            seed=seed, model=model, start=start,
             **({"scenarios": tuple(_split(scenarios))} if scenarios else {}),
         )  # fmt: skip
         paths = [out / f"{controller}.toml", out / f"{controller}-tune.json"]

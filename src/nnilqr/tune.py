@@ -21,8 +21,11 @@ Objective (lower is better), over the training tracks, one run each under each s
 ``nominal-rtk`` and ``speed-1.5x``), seed ``seed``:
 ``mean(true ACE) + MVE_WEIGHT x mean(true MVE)`` in metres; a run that does not complete
 scores :data:`FAIL_SCORE` (never averaged as if it had). The defaults are the first trial,
-so a tuned set is never worse than the defaults on the training tracks. The same number of
-trials (``trials``) is the budget of every controller.
+so a tuned set is never worse than the defaults on the training tracks; with ``start`` (a file
+this tuner wrote, e.g. the one a controller ships with) its parameters are the second
+(:func:`values_from_file`), so re-tuning after a change of the simulation keeps the old set
+unless the search finds a better one. The same number of trials (``trials``, the enqueued ones
+included) is the budget of every controller.
 
 Tracks: names of ``tracks.load_reference``, or ``s-curve:SECONDS`` for the short S-curve of
 ``stress.short_reference`` (tests). Training and evaluation tracks must be disjoint.
@@ -107,6 +110,8 @@ class TuneConfig:
             reflects the controller, not the receiver). The objective and the evaluation
             average over every (track, scenario) pair.
         model: the learned model (.npz) for ``nnilqr``.
+        start: a tuned file of this controller and vehicle (``<controller>.toml``) whose
+            parameters are the second trial (module docstring), or None.
         progress: show a progress bar.
     """
 
@@ -118,6 +123,7 @@ class TuneConfig:
     seed: int = 0
     scenarios: tuple[str, ...] = ("nominal-rtk",)
     model: Path | None = None
+    start: Path | None = None
     progress: bool = True
     _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
 
@@ -152,6 +158,10 @@ class TuneConfig:
             if not sc.applies(vdef.name):
                 raise ValueError(f"TuneConfig.scenarios: {name} cannot run on the {vdef.name}")
         object.__setattr__(self, "scenarios", names)
+        if self.start is not None:
+            if self.trials < 2:
+                raise ValueError("TuneConfig: start is the second trial; trials must be >= 2")
+            values_from_file(self.controller, vdef.name, self.start)  # its errors, now
         if self.controller == experiments.NNILQR:
             if self.model is None or not Path(self.model).is_file():
                 raise ValueError(f"TuneConfig.model: nnilqr needs a model file, got {self.model}")
@@ -217,6 +227,38 @@ def build(controller: str, vehicle: str, values: Mapping[str, float]) -> dict[st
     base = baselines.default_params(controller, vdef)
     names = {f.name for f in dataclasses.fields(base)}
     return {"params": dataclasses.replace(base, **{k: v for k, v in values.items() if k in names})}
+
+
+def values_from_file(controller: str, vehicle: str, path: str | Path) -> dict[str, float]:
+    """The search-space values (:func:`search_space`) of the tuned file ``path``, read by the
+    controller's own loader (``control_config.effective``, ``baselines.load_params``): the
+    inverse of :func:`build` and :func:`config_toml`, each value clipped into its range (an
+    integer rounded; a command-rate weight that is off reads as :data:`RATE_OFF`).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: a file of another controller or vehicle, or a bad value (the loader's
+            message, naming the file).
+    """
+    vdef = vehicles.get(vehicle)
+    if controller == experiments.NNILQR:
+        from nnilqr.control_config import effective
+
+        cc = effective(vdef, path)
+        w = cc.weights
+        given: dict[str, float] = {k: float(getattr(w, k)) for k in WEIGHT_FIELDS}
+        given.update({f"control.{i}": float(c) for i, c in enumerate(w.control)})
+        rate = w.control_rate or (0.0,) * len(w.control)
+        given.update({f"control_rate.{i}": max(float(r), RATE_OFF) for i, r in enumerate(rate)})
+        given["horizon"] = float(cc.mpc.horizon)
+    else:
+        p = baselines.load_params(controller, vdef, path)
+        given = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
+    out: dict[str, float] = {}
+    for prm in search_space(controller, vehicle):
+        v = min(max(float(given[prm.name]), prm.low), prm.high)
+        out[prm.name] = round(v) if prm.integer else v
+    return out
 
 
 def load_track(name: str, vehicle: str) -> Reference:
@@ -308,6 +350,10 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     sampler = optuna.samplers.TPESampler(seed=config.seed)
     study = optuna.create_study(direction="minimize", sampler=sampler)
     study.enqueue_trial({p.name: (int(p.default) if p.integer else p.default) for p in space})
+    start = None
+    if config.start is not None:
+        start = values_from_file(config.controller, config.vehicle, config.start)
+        study.enqueue_trial(start)
     bar = Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         console=console, disable=not config.progress,
@@ -331,7 +377,7 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     cfg.pop("_tracks", None)
     cfg.update(
         train_tracks=list(config.training), eval_tracks=list(config.evaluation),
-        scenarios=list(config.scenarios),
+        scenarios=list(config.scenarios), start_values=start,
     )  # fmt: skip
     return {
         "config": cfg,
