@@ -307,3 +307,69 @@ def test_tuned_nnilqr_file_sets_the_mpc_of_the_suite(tmp_path, monkeypatch) -> N
     assert seen["config"].horizon == 33 and seen["weights"].cross_track == 2.75
     assert seen["formulation"] == "frenet" and seen["model"] == "a model"
     assert seen["ensemble"] == ("a model", "another")  # every member: the step's spread
+
+
+def test_baseline_params_add_each_baselines_other_file_as_its_own_row(tmp_path) -> None:
+    """A second folder: each baseline with a file there runs again on it, as the row
+    'name (label)', with the same seeds; the MPC is not repeated, a baseline without a file
+    there is not either, and the verdict takes the best over every file."""
+    from nnilqr import tune
+
+    main = _tuned_dir(tmp_path)  # pure pursuit's file; LQR keeps its defaults
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "pure-pursuit.toml").write_text(
+        tune.config_toml("pure-pursuit", "gem", {"min_lookahead": 2.0, "k_lookahead": 0.25})
+    )
+    config = stress.StressConfig.quick(
+        scenarios=("nominal-rtk",), params=main, baseline_params=(("alt", other),), seeds=2,
+    )  # fmt: skip
+    tasks = stress.plan(config)
+    assert [t.label for t in tasks] == ["pure-pursuit"] * 2 + ["lqr"] * 2 + [
+        "pure-pursuit (alt)"
+    ] * 2
+    assert [t.seed for t in tasks[-2:]] == [0, 1] and [t.index for t in tasks] == list(range(6))
+    settings, sources = stress.tuned(config)
+    assert sources["gem"]["pure-pursuit (alt)"] == str(other / "pure-pursuit.toml")
+    assert settings[("gem", "pure-pursuit (alt)")].min_lookahead == 2.0
+    assert settings[("gem", "pure-pursuit")].min_lookahead == 4.5
+    row = stress.run_one(tasks[-1], config, None, settings[("gem", "pure-pursuit (alt)")])
+    assert row["controller"] == "pure-pursuit (alt)" and row["variant"] == "alt"
+    assert row["completed"]
+    # the verdict picks the best baseline over both files
+    base = {"vehicle": "gem", "scenario": "nominal-rtk", "status": "ok", "mve": 0.5}
+    table = [
+        {**base, "controller": "nnilqr", "ace": 0.05, "ace_lo": 0.04, "ace_hi": 0.06},
+        {**base, "controller": "pure-pursuit", "ace": 0.20, "ace_lo": 0.19, "ace_hi": 0.21},
+        {**base, "controller": "pure-pursuit (alt)", "ace": 0.06, "ace_lo": 0.055, "ace_hi": 0.07},
+    ]
+    (v,) = stress.verdicts(table)
+    assert v["best_baseline"] == "pure-pursuit (alt)" and v["verdict"] == "tie"
+    for bad in ((("", other),), (("a(b", other),), (("a", tmp_path / "none"),),
+                (("a", other), ("a", main))):  # fmt: skip
+        with pytest.raises(ValueError, match="baseline_params"):
+            stress.StressConfig.quick(baseline_params=bad)
+
+
+def test_cli_baseline_params(tmp_path) -> None:
+    from nnilqr import tune
+
+    main, other = _tuned_dir(tmp_path), tmp_path / "other"
+    other.mkdir()
+    (other / "lqr.toml").write_text(tune.config_toml("lqr", "gem", {"q_e": 0.9}))
+    out = tmp_path / "out"
+    args = ["stress", "--quick", "--scenarios", "nominal-rtk", "--jobs", "1",
+            "--params", str(main), "--baseline-params", f"speed-tuned={other}",
+            "--out", str(out)]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    back = json.loads((out / "stress.json").read_text())
+    assert [row["controller"] for row in back["table"]] == [
+        "pure-pursuit",
+        "lqr",
+        "lqr (speed-tuned)",
+    ]
+    assert back["params"]["gem"]["lqr (speed-tuned)"] == str(other / "lqr.toml")
+    assert back["config"]["baseline_params"] == [["speed-tuned", str(other)]]
+    r = CliRunner().invoke(app, [*args[:-2], "--baseline-params", "x", "--out", str(out)])
+    assert r.exit_code != 0 and "LABEL=DIR" in r.output

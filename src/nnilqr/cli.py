@@ -1741,13 +1741,16 @@ def _split(text: str | None) -> tuple[str, ...] | None:
     return None if text is None else tuple(t.strip() for t in text.split(",") if t.strip())
 
 
-def _pairs(items: Sequence[str], option: str, what: str) -> dict[str, str]:
-    """``["gem=a.npz"]`` -> ``{"gem": "a.npz"}``; ValueError naming the option otherwise."""
-    out = {}
+def _pairs(items: Sequence[str], option: str, what: str, name: str = "VEHICLE") -> dict[str, str]:
+    """``["gem=a.npz"]`` -> ``{"gem": "a.npz"}``; ValueError naming the option for an item
+    that is not ``NAME=WHAT`` or a name given twice."""
+    out: dict[str, str] = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.strip() or not value.strip():
-            raise ValueError(f"{option} {item!r}: expected VEHICLE={what}")
+            raise ValueError(f"{option} {item!r}: expected {name}={what}")
+        if key.strip() in out:
+            raise ValueError(f"{option}: {key.strip()} given twice")
         out[key.strip()] = value.strip()
     return out
 
@@ -1800,6 +1803,15 @@ def stress_cmd(
         int | None, typer.Option(min=2, help="Seeds per run (default 5; quick 2).")
     ] = None,
     params: ParamsDirOpt = None,
+    baseline_params: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--baseline-params",
+            help="LABEL=DIR: every baseline with a file in DIR runs once more on it, as the "
+            "row 'BASELINE (LABEL)' (repeat); the verdict takes the best baseline over all "
+            "its files. E.g. speed-tuned=tuned/gem-speed.",
+        ),
+    ] = None,
     jobs: Annotated[
         int | None,
         typer.Option("--jobs", "-j", min=1, help="Worker processes (default: the CPU cores)."),
@@ -1825,6 +1837,8 @@ def stress_cmd(
         nnilqr stress --vehicle gem --model gem=runs/paper/gem/model.npz --seeds 5
 
         nnilqr stress --vehicle gem --params runs/tune   # tuned files from `nnilqr tune`
+
+        nnilqr stress --vehicle gem --params tuned --baseline-params speed-tuned=tuned/gem-speed
     """
     from nnilqr import stress
 
@@ -1851,6 +1865,9 @@ def stress_cmd(
             kw["jobs"] = jobs
         if params is not None:
             kw["params"] = params
+        if baseline_params:
+            pairs = _pairs(baseline_params, "--baseline-params", "DIR", name="LABEL")
+            kw["baseline_params"] = tuple((k, Path(d)) for k, d in pairs.items())
         config = (stress.StressConfig.quick if quick else stress.StressConfig)(**kw)
         families = list(dict.fromkeys(stress.scenario(s).family for s in config.scenarios))
         there = [p.name for p in stress.output_paths(out, families).values() if p.exists()]

@@ -31,6 +31,10 @@ plant, reference, sensors and seed. ``StressConfig.params`` (``nnilqr stress --p
 replaces the defaults by ``nnilqr tune``'s ``<controller>.toml`` files
 (``experiments.tuned_file``: ``DIR/<vehicle>/<controller>.toml`` or ``DIR/<controller>.toml``);
 a controller without a file keeps its defaults, and the results say which file each used.
+``StressConfig.baseline_params`` (``--baseline-params LABEL=DIR``, repeatable) runs every
+baseline once more on each further folder's file, as its own row ``<baseline> (LABEL)`` (a
+baseline without a file there is not repeated): the verdict then takes the best baseline over
+all of its files, the baselines' best case.
 A seed seeds the plant, the sensors and the odometry noise of a run (``sim.run``); the
 reference is the paper's recorded one (seed 0).
 
@@ -256,6 +260,8 @@ class StressConfig:
         progress: show progress bars.
         params: a folder of ``nnilqr tune``'s ``<controller>.toml`` files (module docstring),
             or None: every controller keeps its defaults.
+        baseline_params: ``((label, folder), ...)``: each baseline also runs on its file in
+            each folder, as the controller ``"<baseline> (<label>)"`` (module docstring).
     """
 
     vehicles: tuple[str, ...] = ("gem", "warthog")
@@ -271,6 +277,7 @@ class StressConfig:
     jobs: int | None = None
     progress: bool = True
     params: Path | None = None
+    baseline_params: tuple[tuple[str, Path], ...] = ()
 
     def __post_init__(self) -> None:
         if not self.vehicles:
@@ -302,6 +309,19 @@ class StressConfig:
             raise ValueError(f"StressConfig.jobs must be an integer >= 1 or None, got {j!r}")
         if self.params is not None and not Path(self.params).is_dir():
             raise ValueError(f"StressConfig.params: {self.params} is not a folder")
+        labels = [str(label) for label, _ in self.baseline_params]
+        for label, folder in self.baseline_params:
+            if not str(label).strip() or any(ch in str(label) for ch in "()="):
+                raise ValueError(
+                    f"StressConfig.baseline_params: label {label!r} must be a non-empty name "
+                    "without parentheses or '='"
+                )
+            if not Path(folder).is_dir():
+                raise ValueError(
+                    f"StressConfig.baseline_params[{label!r}]: {folder} is not a folder"
+                )
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"StressConfig.baseline_params: labels must be unique, got {labels}")
 
     @classmethod
     def quick(cls, **over: Any) -> StressConfig:
@@ -326,13 +346,20 @@ class StressConfig:
 
 @dataclass(frozen=True)
 class RunTask:
-    """One run of the suite."""
+    """One run of the suite; ``variant``: the label of the ``baseline_params`` folder whose
+    file a baseline runs on ("": ``params``)."""
 
     vehicle: str
     scenario: str
     controller: str
     seed: int
     index: int
+    variant: str = ""
+
+    @property
+    def label(self) -> str:
+        """The row's controller name: ``controller``, or ``"controller (variant)"``."""
+        return f"{self.controller} ({self.variant})" if self.variant else self.controller
 
 
 def plan(config: StressConfig) -> list[RunTask]:
@@ -348,6 +375,14 @@ def plan(config: StressConfig) -> list[RunTask]:
                     continue
                 for s in range(config.seeds):
                     out.append(RunTask(v, name, c, s, len(out)))
+            for label, folder in config.baseline_params:
+                for c in config.controllers:
+                    if c == experiments.NNILQR or not experiments.supports(c, v):
+                        continue
+                    if experiments.tuned_file(folder, v, c) is None:
+                        continue
+                    for s in range(config.seeds):
+                        out.append(RunTask(v, name, c, s, len(out), variant=str(label)))
     return out
 
 
@@ -382,20 +417,23 @@ def base_reference(vehicle: str, config: StressConfig) -> Reference:
 
 
 def tuned(config: StressConfig) -> tuple[dict[tuple[str, str], Any], dict[str, dict[str, str]]]:
-    """The settings of every (vehicle, controller) of the plan from ``config.params``
-    (``experiments.tuned_settings``): ``({(vehicle, controller): settings or None}, {vehicle:
-    {controller: file or "defaults"}})``.
+    """The settings of every (vehicle, row) of the plan, a row being a task's ``label``, from
+    ``config.params`` or its ``baseline_params`` folder (``experiments.tuned_settings``):
+    ``({(vehicle, label): settings or None}, {vehicle: {label: file or "defaults"}})``.
 
     Raises:
         ValueError: a bad file (naming it and the key).
     """
+    folders = {"": config.params, **{str(k): Path(f) for k, f in config.baseline_params}}
     settings: dict[tuple[str, str], Any] = {}
     sources: dict[str, dict[str, str]] = {}
     for t in plan(config):
-        key = (t.vehicle, t.controller)
+        key = (t.vehicle, t.label)
         if key not in settings:
-            settings[key], source = experiments.tuned_settings(config.params, *key)
-            sources.setdefault(t.vehicle, {})[t.controller] = source
+            settings[key], source = experiments.tuned_settings(
+                folders[t.variant], t.vehicle, t.controller
+            )
+            sources.setdefault(t.vehicle, {})[t.label] = source
     return settings, sources
 
 
@@ -430,6 +468,7 @@ def run_one(
     result = sc.run(task.vehicle, ctrl, ref, task.seed)
     m = result.metrics.to_dict()
     row: dict[str, Any] = asdict(task)
+    row["controller"] = task.label
     row.update(
         completed=bool(result.completed),
         reason=result.reason,
@@ -605,7 +644,7 @@ def run_suite(
     if not tasks:
         raise ValueError("stress: no scenario applies to the selected vehicles and controllers")
     settings, sources = tuned(config)
-    if config.params is not None:
+    if config.params is not None or config.baseline_params:
         for v, used in sources.items():
             for c, source in used.items():
                 console.print(f"{v} {c} parameters: {source}", soft_wrap=True)
@@ -630,7 +669,7 @@ def run_suite(
                 futs = {
                     pool.submit(
                         run_one, t, config, models.get(t.vehicle),
-                        settings[(t.vehicle, t.controller)],
+                        settings[(t.vehicle, t.label)],
                     ): t.index
                     for t in tasks
                 }  # fmt: skip
