@@ -853,6 +853,14 @@ def test_speed_cap_ramps_the_given_speed_when_asked() -> None:
     assert np.allclose(ramped[down], np.sqrt(1.0 + 2 * 1.0 * (s1 - s[down])), atol=1e-9)
     calm = np.full_like(s, 1.0)  # already within every limit: unchanged either way
     assert np.array_equal(cap_speed(s, kappa, calm, **_LIMITS, ramp_given=True), calm)
+    # a loop whose given speed stops at the seam (its last point is its first): braked into
+    # and started from the stop on both sides of the seam
+    loop = np.full_like(s, 3.0)
+    loop[-1] = 0.0
+    out = cap_speed(s, np.zeros_like(s), loop, **_LIMITS, closed=True, ramp_given=True)
+    assert out[0] == out[-1] == 0.0
+    dv2 = np.diff(out**2) / np.diff(s)
+    assert dv2.max() <= 2 * 0.5 + 1e-9 and dv2.min() >= -2 * 1.0 - 1e-9
 
 
 def test_speed_cap_averages_a_kink_over_the_vehicle_length() -> None:

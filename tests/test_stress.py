@@ -346,9 +346,16 @@ def test_baseline_params_add_each_baselines_other_file_as_its_own_row(tmp_path) 
     (v,) = stress.verdicts(table)
     assert v["best_baseline"] == "pure-pursuit (alt)" and v["verdict"] == "tie"
     for bad in ((("", other),), (("a(b", other),), (("a", tmp_path / "none"),),
-                (("a", other), ("a", main))):  # fmt: skip
+                (("a", other), ("a", main)), ("x",)):  # fmt: skip
         with pytest.raises(ValueError, match="baseline_params"):
             stress.StressConfig.quick(baseline_params=bad)
+    only_mpc = tmp_path / "only-mpc"  # no baseline's file: a mistake, said so
+    only_mpc.mkdir()
+    (only_mpc / "nnilqr.toml").write_text(tune.config_toml("nnilqr", "gem", {"horizon": 40}))
+    with pytest.raises(ValueError, match="holds no file of a selected baseline"):
+        stress.StressConfig.quick(baseline_params=(("mpc", only_mpc),))
+    padded = stress.StressConfig.quick(baseline_params=((" alt ", other),))
+    assert padded.baseline_params == (("alt", other),)
 
 
 def test_cli_baseline_params(tmp_path) -> None:
@@ -373,3 +380,6 @@ def test_cli_baseline_params(tmp_path) -> None:
     assert back["config"]["baseline_params"] == [["speed-tuned", str(other)]]
     r = CliRunner().invoke(app, [*args[:-2], "--baseline-params", "x", "--out", str(out)])
     assert r.exit_code != 0 and "LABEL=DIR" in r.output
+    twice = [*args[:-2], "--baseline-params", f"speed-tuned={main}", "--out", str(out)]
+    r = CliRunner().invoke(app, twice)
+    assert r.exit_code != 0 and "speed-tuned given twice" in " ".join(r.output.split())

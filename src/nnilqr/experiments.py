@@ -364,7 +364,7 @@ def make_mpc(
     formulation: str = "frenet",
     *,
     iterations: int = 3,
-    cache: dict[tuple[str, ...], Any] | None = None,
+    cache: dict[Any, Any] | None = None,
     controller: str = NNILQR,
     config: MPCConfig | None = None,
     weights: Any = None,
@@ -416,7 +416,7 @@ def make_mpc(
                 model, config.window_points, formulation, weights
             )
         if cache is not None:
-            cache[key] = (problem, params, model)
+            cache[key] = (problem, params, None if controller == NOMINAL else model)
     coverage = None
     if controller != NOMINAL and model is not None and "coverage" in model.metadata:
         coverage = Coverage.from_dict(model.metadata["coverage"])
@@ -435,7 +435,7 @@ def make_controller(
     model: dynamics.MLPModel | None = None,
     formulation: str = "frenet",
     iterations: int = 3,
-    cache: dict[tuple[str, ...], Any] | None = None,
+    cache: dict[Any, Any] | None = None,
     config: MPCConfig | None = None,
     weights: Any = None,
     params: Any = None,

@@ -1058,6 +1058,8 @@ def cap_speed(
         cap = np.minimum(np.sqrt(a_lat / ak), w_max / ak)  # inf where straight
     if ramp_given:
         cap = np.minimum(cap, v)
+        if closed:  # the last point repeats the first: one speed there
+            cap[0] = cap[-1] = min(cap[0], cap[-1])
     if closed:
         # three laps, the middle one kept: the ramps wrap across the seam
         cap = np.concatenate([cap[:-1]] * 3 + [cap[-1:]])

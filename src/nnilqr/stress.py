@@ -309,16 +309,37 @@ class StressConfig:
             raise ValueError(f"StressConfig.jobs must be an integer >= 1 or None, got {j!r}")
         if self.params is not None and not Path(self.params).is_dir():
             raise ValueError(f"StressConfig.params: {self.params} is not a folder")
-        labels = [str(label) for label, _ in self.baseline_params]
-        for label, folder in self.baseline_params:
-            if not str(label).strip() or any(ch in str(label) for ch in "()="):
+        try:
+            pairs = tuple(
+                (str(label).strip(), Path(folder)) for label, folder in self.baseline_params
+            )
+        except (TypeError, ValueError):
+            raise ValueError(
+                "StressConfig.baseline_params must be ((label, folder), ...), got "
+                f"{self.baseline_params!r}"
+            ) from None
+        object.__setattr__(self, "baseline_params", pairs)
+        labels = [label for label, _ in pairs]
+        for label, folder in pairs:
+            if not label or any(ch in label for ch in "()="):
                 raise ValueError(
                     f"StressConfig.baseline_params: label {label!r} must be a non-empty name "
                     "without parentheses or '='"
                 )
-            if not Path(folder).is_dir():
+            if not folder.is_dir():
                 raise ValueError(
                     f"StressConfig.baseline_params[{label!r}]: {folder} is not a folder"
+                )
+            has = any(
+                experiments.tuned_file(folder, v, c) is not None
+                for v in self.vehicles for c in self.controllers if c in experiments.BASELINES
+            )  # fmt: skip
+            if not has:
+                chosen = [c for c in self.controllers if c in experiments.BASELINES]
+                raise ValueError(
+                    f"StressConfig.baseline_params[{label!r}]: {folder} holds no file of a "
+                    f"selected baseline ({', '.join(chosen) or 'none selected'}) for the "
+                    "selected vehicles (an nnilqr.toml there is not used)"
                 )
         if len(set(labels)) != len(labels):
             raise ValueError(f"StressConfig.baseline_params: labels must be unique, got {labels}")
@@ -364,7 +385,8 @@ class RunTask:
 
 def plan(config: StressConfig) -> list[RunTask]:
     """Every run in table order (vehicle, scenario, controller, seed), skipping scenarios and
-    controllers a vehicle cannot take."""
+    controllers a vehicle cannot take; per scenario, after the controllers, each baseline
+    again for each ``baseline_params`` folder that has its file (``RunTask.variant``)."""
     out: list[RunTask] = []
     for v in config.vehicles:
         for name in config.scenarios:
@@ -377,7 +399,7 @@ def plan(config: StressConfig) -> list[RunTask]:
                     out.append(RunTask(v, name, c, s, len(out)))
             for label, folder in config.baseline_params:
                 for c in config.controllers:
-                    if c == experiments.NNILQR or not experiments.supports(c, v):
+                    if c not in experiments.BASELINES or not experiments.supports(c, v):
                         continue
                     if experiments.tuned_file(folder, v, c) is None:
                         continue
@@ -636,7 +658,8 @@ def run_suite(
         "timings"}``.
 
     Raises:
-        ValueError: no run applies, or a bad settings file in ``config.params``.
+        ValueError: no run applies, or a bad settings file in ``config.params`` or a
+            ``config.baseline_params`` folder.
         KeyboardInterrupt: on Ctrl-C, after the workers were stopped.
     """
     console = console or Console()

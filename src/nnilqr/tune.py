@@ -23,9 +23,9 @@ Objective (lower is better), over the training tracks, one run each under each s
 scores :data:`FAIL_SCORE` (never averaged as if it had). The defaults are the first trial,
 so a tuned set is never worse than the defaults on the training tracks; with ``start`` (a file
 this tuner wrote, e.g. the one a controller ships with) its parameters are the second
-(:func:`values_from_file`), so re-tuning after a change of the simulation keeps the old set
-unless the search finds a better one. The same number of trials (``trials``, the enqueued ones
-included) is the budget of every controller.
+(:func:`values_from_file`, clipped into the search space), so re-tuning after a change of the
+simulation keeps the old set unless the search finds a better one. The same number of
+trials (``trials``, the enqueued ones included) is the budget of every controller.
 
 Tracks: names of ``tracks.load_reference``, or ``s-curve:SECONDS`` for the short S-curve of
 ``stress.short_reference`` (tests). Training and evaluation tracks must be disjoint.
@@ -353,7 +353,7 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     start = None
     if config.start is not None:
         start = values_from_file(config.controller, config.vehicle, config.start)
-        study.enqueue_trial(start)
+        study.enqueue_trial(start, skip_if_exists=True)  # not twice when it is the defaults
     bar = Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         console=console, disable=not config.progress,
