@@ -330,11 +330,7 @@ class StressConfig:
                 raise ValueError(
                     f"StressConfig.baseline_params[{label!r}]: {folder} is not a folder"
                 )
-            has = any(
-                experiments.tuned_file(folder, v, c) is not None
-                for v in self.vehicles for c in self.controllers if c in experiments.BASELINES
-            )  # fmt: skip
-            if not has:
+            if not any(_baselines_with_file(self.controllers, folder, v) for v in self.vehicles):
                 chosen = [c for c in self.controllers if c in experiments.BASELINES]
                 raise ValueError(
                     f"StressConfig.baseline_params[{label!r}]: {folder} holds no file of a "
@@ -365,6 +361,14 @@ class StressConfig:
         return experiments.worker_count(self.jobs)
 
 
+def _baselines_with_file(controllers: Sequence[str], folder: Path, vehicle: str) -> list[str]:
+    """The baselines among ``controllers`` with a tuned file for ``vehicle`` in ``folder``."""
+    return [
+        c for c in controllers
+        if c in experiments.BASELINES and experiments.tuned_file(folder, vehicle, c) is not None
+    ]  # fmt: skip
+
+
 @dataclass(frozen=True)
 class RunTask:
     """One run of the suite; ``variant``: the label of the ``baseline_params`` folder whose
@@ -389,6 +393,11 @@ def plan(config: StressConfig) -> list[RunTask]:
     again for each ``baseline_params`` folder that has its file (``RunTask.variant``)."""
     out: list[RunTask] = []
     for v in config.vehicles:
+        variants = [
+            (label, [c for c in _baselines_with_file(config.controllers, folder, v)
+                     if experiments.supports(c, v)])
+            for label, folder in config.baseline_params
+        ]  # fmt: skip
         for name in config.scenarios:
             if not scenario(name).applies(v):
                 continue
@@ -397,14 +406,10 @@ def plan(config: StressConfig) -> list[RunTask]:
                     continue
                 for s in range(config.seeds):
                     out.append(RunTask(v, name, c, s, len(out)))
-            for label, folder in config.baseline_params:
-                for c in config.controllers:
-                    if c not in experiments.BASELINES or not experiments.supports(c, v):
-                        continue
-                    if experiments.tuned_file(folder, v, c) is None:
-                        continue
+            for label, chosen in variants:
+                for c in chosen:
                     for s in range(config.seeds):
-                        out.append(RunTask(v, name, c, s, len(out), variant=str(label)))
+                        out.append(RunTask(v, name, c, s, len(out), variant=label))
     return out
 
 
@@ -446,7 +451,7 @@ def tuned(config: StressConfig) -> tuple[dict[tuple[str, str], Any], dict[str, d
     Raises:
         ValueError: a bad file (naming it and the key).
     """
-    folders = {"": config.params, **{str(k): Path(f) for k, f in config.baseline_params}}
+    folders = {"": config.params, **dict(config.baseline_params)}
     settings: dict[tuple[str, str], Any] = {}
     sources: dict[str, dict[str, str]] = {}
     for t in plan(config):

@@ -126,6 +126,7 @@ class TuneConfig:
     start: Path | None = None
     progress: bool = True
     _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
+    _start_values: dict[str, float] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         vdef = vehicles.get(self.vehicle)
@@ -161,7 +162,8 @@ class TuneConfig:
         if self.start is not None:
             if self.trials < 2:
                 raise ValueError("TuneConfig: start is the second trial; trials must be >= 2")
-            values_from_file(self.controller, vdef.name, self.start)  # its errors, now
+            values = values_from_file(self.controller, vdef.name, self.start)  # errors now
+            object.__setattr__(self, "_start_values", values)
         if self.controller == experiments.NNILQR:
             if self.model is None or not Path(self.model).is_file():
                 raise ValueError(f"TuneConfig.model: nnilqr needs a model file, got {self.model}")
@@ -350,9 +352,8 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     sampler = optuna.samplers.TPESampler(seed=config.seed)
     study = optuna.create_study(direction="minimize", sampler=sampler)
     study.enqueue_trial({p.name: (int(p.default) if p.integer else p.default) for p in space})
-    start = None
-    if config.start is not None:
-        start = values_from_file(config.controller, config.vehicle, config.start)
+    start = config._start_values  # read when the config was made
+    if start is not None:
         study.enqueue_trial(start, skip_if_exists=True)  # not twice when it is the defaults
     bar = Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -375,6 +376,7 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     }  # fmt: skip
     cfg = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()}
     cfg.pop("_tracks", None)
+    cfg.pop("_start_values", None)
     cfg.update(
         train_tracks=list(config.training), eval_tracks=list(config.evaluation),
         scenarios=list(config.scenarios), start_values=start,
