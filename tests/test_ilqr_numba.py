@@ -305,6 +305,27 @@ def test_error_state_matches_problem_error_state() -> None:
             np.testing.assert_allclose(got, np.asarray(want), rtol=1e-13, atol=1e-13)
 
 
+def test_finish_is_the_pedal_projection_and_the_shift_bit_for_bit() -> None:
+    """``Solver.finish``: the plan on the pedal line exactly as ``Pedals.project_numpy`` (both
+    pedals pressed, released, out of their bounds) and that plan advanced one period, its last
+    row repeated, as the MPC's numpy path; without pedals the plan itself."""
+    from nnilqr.mpc import _shift
+
+    rng = np.random.default_rng(5)
+    for family, formulation, smooth, pedals in VARIANTS:
+        problem = make_problem(family, formulation, smooth, pedals=pedals)
+        solver = ilqr_numba.Solver(problem, SETTINGS)
+        for n in (1, 2, N):
+            U = rng.uniform(-0.5, 1.5, size=(n, problem.m))
+            plan, nxt = solver.finish(U)
+            want = U if problem.pedals is None else problem.pedals.project_numpy(U)
+            np.testing.assert_array_equal(plan, want)
+            np.testing.assert_array_equal(nxt, _shift(want, 1))
+            assert plan is not U and not np.shares_memory(plan, nxt)
+        with pytest.raises(ValueError, match="finish: U must be"):
+            solver.finish(np.zeros((N, problem.m + 1)))
+
+
 # ----------------------------------------------------------------------------- contract
 
 _BAD = st.sampled_from([math.nan, math.inf, -math.inf, 1e6, -1e6, 1e300])

@@ -104,6 +104,26 @@ def test_the_sample_table_holds_s_and_the_samples(name, s) -> None:
         ref.sample_table(np.array([0.0, np.nan]))
 
 
+@settings(max_examples=80, deadline=None)
+@given(
+    name=st.sampled_from(sorted(PATHS)),
+    s0=st.floats(-20.0, 400.0),
+    gaps=st.lists(
+        st.one_of(st.floats(0.0, 0.2), st.floats(0.2, 30.0), st.floats(-5.0, 0.0)), max_size=90
+    ),
+)
+def test_a_window_table_is_the_samples_bit_for_bit(name, s0, gaps) -> None:
+    """A window's rows ascend a cell or two apart (the table walks on from the last row's
+    interval): every row is exactly ``sample``'s, also across a closed path's seam, past an
+    open path's ends, after jumps of many cells and where the arc lengths fall back."""
+    ref = PATHS[name]
+    s = s0 + np.concatenate([[0.0], np.cumsum(gaps)])
+    table = ref.sample_table(s)
+    np.testing.assert_array_equal(table[:, 0], s)
+    for c, column in enumerate(ref.sample(s), start=1):
+        np.testing.assert_array_equal(table[:, c], column)
+
+
 def test_samples_at_grid_points_are_the_tables() -> None:
     """At the grid's own arc lengths the splines give the tables back (exact interpolation)."""
     for ref in PATHS.values():

@@ -31,7 +31,9 @@ Contract (as :mod:`nnilqr.ilqr`)
 - :func:`solve` mirrors ``ilqr.solve(problem.dynamics, problem.cost, problem.terminal_cost,
   x0, U0, params, lower, upper, settings, mu0=...)`` and returns an :class:`ilqr.Solution`
   (numpy arrays). :class:`Solver` is the MPC's per-step entry: error state, params and solve
-  from the raw observation, as ``mpc.fused_step`` does in JAX.
+  from the raw observation, as ``mpc.fused_step`` does in JAX, and the solved plan's pedal
+  projection and shift for the next warm start (:meth:`Solver.finish`), compiled too, so
+  that only the MPC's checks and records stay in Python.
 
 Where the time goes (``benchmarks/bench_mpc.py`` profiles each pass)
 --------------------------------------------------------------------
@@ -1364,6 +1366,77 @@ def _solve_kernel(
     out_i[0], out_i[1], out_i[2] = it, status, reg_total
 
 
+@_jit
+def _error_state_kernel(pose, xm, point, steer, accel, u_prev, lever, pi, wheelbase, x0) -> int:
+    """``problem.error_state`` into ``x0``: ``psi_0`` from ``pose [3]``, ``model_state
+    xm [n_m]``, the projection ``point [6]`` and ``u_prev [m]`` (:meth:`Solver.error_state`);
+    returns the entries written (the caller checks it against ``x0``'s size)."""
+    px, py, pth = pose[0], pose[1], pose[2]
+    s, xr, yr, h, kappa, vr = point[0], point[1], point[2], point[3], point[4], point[5]
+    family, frenet, smooth = pi[0], pi[1], pi[2]
+    nm = xm.shape[0]
+    dx, dy = px - xr, py - yr
+    d = -math.sin(h) * dx + math.cos(h) * dy
+    th = math.pi - (math.pi - (pth - h)) % (2.0 * math.pi)
+    v = xm[0]
+    if family == _BICYCLE:
+        yaw = v * math.tan(steer) / wheelbase
+    else:
+        yaw = xm[2] if family == _SINGLE_TRACK else xm[1]
+    side = xm[1] + lever * yaw if family == _SINGLE_TRACK else lever * yaw
+    if frenet:
+        along = v * math.cos(th) - side * math.sin(th)
+        dth = yaw - kappa * (along / max(1.0 - kappa * d, _FLOOR))
+    else:
+        dth = yaw
+    dd = v * math.sin(th) + side * math.cos(th)
+    k = 0
+    for val in (d, th, v - vr, dd, dth, accel):
+        if k < x0.shape[0]:
+            x0[k] = val
+        k += 1
+    for c in range(nm):
+        if k < x0.shape[0]:
+            x0[k] = xm[c]
+        k += 1
+    if family == _BICYCLE:
+        if k < x0.shape[0]:
+            x0[k] = steer
+        k += 1
+    if frenet:
+        if k < x0.shape[0]:
+            x0[k] = s
+        k += 1
+    if smooth:
+        for c in range(u_prev.shape[0]):
+            if k < x0.shape[0]:
+                x0[k] = u_prev[c]
+            k += 1
+    return k
+
+
+@_jit
+def _finish_plan(U, pi, pf, projected, shifted):
+    """The solved plan ``U [N, m]`` on the pedal line (``tracking.Pedals.project_numpy``, when
+    the problem has pedals: ``pi[5]``) into ``projected [N, m]``, and that plan advanced one
+    period, its last row repeated (``mpc._shift(projected, 1)``), into ``shifted [N, m]``."""
+    N, m = U.shape
+    for t in range(N):
+        for j in range(m):
+            projected[t, j] = U[t, j]
+    if pi[5] != 0:
+        it, ib = pi[6], pi[7]
+        idle, tmax, bmin, bmax = pf[4], pf[5], pf[6], pf[7]
+        for t in range(N):
+            a = _up(U[t, it] - idle) / (tmax - idle) - (U[t, ib] - bmin) / (bmax - bmin)
+            projected[t, it] = idle + _up(a) * (tmax - idle)
+            projected[t, ib] = bmin + _down(a) * (bmax - bmin) if a < 0.0 else bmin
+    for t in range(N):
+        src = t + 1 if t + 1 < N else N - 1
+        for j in range(m):
+            shifted[t, j] = projected[src, j]
+
+
 # ----------------------------------------------------------------------------- Python side
 
 
@@ -1520,6 +1593,8 @@ class Solver:
             pedals.overlap_weight, pedals.braking_from,
         )  # fmt: skip
         self._dt = float(problem.dt)
+        #: the kernel's float parameters (geometry, lever, pedals); the lever is set per solve
+        self._pf = np.array([*self._geometry, 0.0, *self._pedals], dtype=np.float64)
         self._model_leaves: list[Any] | None = None  # the packed parameters' arrays, kept
         self._model_copies: list[tuple[int, NDArray]] = []  # copies of the mutable ones
         self._model: tuple[NDArray, ...] | None = None
@@ -1600,7 +1675,8 @@ class Solver:
         N, m = U0.shape
         n = x0.shape[0]
         I = self.settings.max_iterations
-        pf = np.array([*self._geometry, lever, *self._pedals], dtype=np.float64)
+        pf = self._pf.copy()
+        pf[3] = lever
         X = np.empty((N + 1, n))
         U = np.empty((N, m))
         K = np.empty((N, m, n))
@@ -1649,38 +1725,35 @@ class Solver:
         [n_m]`` and the projection ``point [6] = (s, x, y, heading, curvature, speed)``
         (``steer`` read by the bicycle only)."""
         p = self.problem
-        px, py, pth = (float(v) for v in np.asarray(pose, dtype=np.float64))
-        xm = np.asarray(model_state, dtype=np.float64)
-        s, xr, yr, h, kappa, vr = (float(v) for v in np.asarray(point, dtype=np.float64))
-        family = self._pi[0]
+        pose, xm, point = _f64(pose), _f64(model_state), _f64(point)
+        u_prev = _f64(u_prev).reshape(-1)  # read with the control-rate penalty only
+        if pose.shape != (3,) or point.shape != (6,):
+            raise ValueError(
+                f"error_state: pose has shape {pose.shape} and point {point.shape}, need (3,)"
+                " and (6,)"
+            )
         if xm.shape != (self._nm,):
             raise ValueError(f"error_state: model_state has shape {xm.shape}, need ({self._nm},)")
-        vs = [float(c) for c in xm] + ([float(steer)] if family == _BICYCLE else [])
-        dx, dy = px - xr, py - yr
-        d = -math.sin(h) * dx + math.cos(h) * dy
-        th = math.pi - (math.pi - (pth - h)) % (2.0 * math.pi)
-        v = vs[0]
-        b = float(lever)
-        if family == _BICYCLE:
-            yaw = v * math.tan(vs[2]) / self._geometry[1]
-        else:
-            yaw = vs[2] if family == _SINGLE_TRACK else vs[1]
-        side = vs[1] + b * yaw if family == _SINGLE_TRACK else b * yaw
-        if self._pi[1]:
-            along = v * math.cos(th) - side * math.sin(th)
-            dth = yaw - kappa * (along / max(1.0 - kappa * d, _FLOOR))
-        else:
-            dth = yaw
-        dd = v * math.sin(th) + side * math.cos(th)
-        parts = [d, th, v - vr, dd, dth, float(accel), *vs]
-        if self._pi[1]:
-            parts.append(s)
-        if self._pi[2]:
-            parts.extend(float(c) for c in np.asarray(u_prev, dtype=np.float64))
-        x0 = np.asarray(parts, dtype=np.float64)
-        if x0.shape != (p.n,):
-            raise ValueError(f"error_state: got {x0.shape[0]} entries, the problem has {p.n}")
+        x0 = np.empty(p.n)
+        k = _error_state_kernel(
+            pose, xm, point, float(steer), float(accel), u_prev, float(lever), self._pi,
+            self._geometry[1], x0,
+        )  # fmt: skip
+        if k != p.n:
+            raise ValueError(f"error_state: got {k} entries, the problem has {p.n}")
         return x0
+
+    def finish(self, U: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """A solved plan ``U [N, m]`` for the MPC: ``(plan, next)``, ``plan`` on the pedal line
+        (``tracking.Pedals.project_numpy``, bit for bit; ``U``'s values without pedals) and
+        ``next`` that plan advanced one period, its last row repeated (the next step's warm
+        start); two new ``[N, m]`` arrays."""
+        U = _f64(U)
+        if U.ndim != 2 or U.shape[1] != self.problem.m or U.shape[0] < 1:
+            raise ValueError(f"finish: U must be [N, {self.problem.m}], got shape {U.shape}")
+        plan, nxt = np.empty_like(U), np.empty_like(U)
+        _finish_plan(U, self._pi, self._pf, plan, nxt)
+        return plan, nxt
 
     def step(
         self,

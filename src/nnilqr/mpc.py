@@ -1147,13 +1147,18 @@ class MPC:
         if status not in USABLE or not math.isfinite(cost):
             self.mu = float(self._settings.mu_init)
             return self._fallback(proj, t0, status.name.lower())
-        U = np.asarray(out.U)
-        if self.problem.pedals is not None:  # plans stay on the pedal line (one pedal)
-            U = self.problem.pedals.project_numpy(U)
+        # plans stay on the pedal line (one pedal); the next warm start is the plan shifted
+        if self._numba is not None:
+            U, shifted = self._numba.finish(out.U)
+        else:
+            U = np.asarray(out.U)
+            if self.problem.pedals is not None:
+                U = self.problem.pedals.project_numpy(U)
+            shifted = _shift(U, 1)
         self.failures = 0
         self.started = True
         u = self._emit(self._sent(U[0]))
-        self.plan = _shift(U, 1)
+        self.plan = shifted
         spread = math.nan if self.ensemble is None else self.ensemble(xm, u)
         ms = (time.perf_counter() - t0) * 1e3
         return u, self._record(

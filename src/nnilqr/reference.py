@@ -1677,10 +1677,7 @@ class Reference:
         s = _finite_arc_lengths(s, "sample_table")
         if s.ndim != 1:
             raise PathError(f"sample_table: s must be one-dimensional, got shape {s.shape}")
-        out = np.empty((s.shape[0], 6))
-        out[:, 0] = s
-        out[:, 1:] = _compiled().sample(self._packed, s).T
-        return out
+        return _compiled().table(self._packed, s)
 
     def _sample_scipy(self, s: np.ndarray) -> RefSample:
         """:meth:`sample` by scipy's splines (any shape of finite s): the kernel's oracle."""

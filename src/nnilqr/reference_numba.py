@@ -43,7 +43,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["PackedPath", "pack", "project", "sample"]
+__all__ = ["PackedPath", "pack", "project", "sample", "table"]
 
 _TWO_PI = 2.0 * math.pi
 _ROOT_TOL = 1e-12  # m, the foot point's tolerance (brentq's xtol in Reference._refine)
@@ -202,6 +202,45 @@ def _sample_kernel(
 
 
 @numba.njit(cache=True)
+def _table_kernel(
+    grid: NDArray[np.float64], c: NDArray[np.float64], scalars: NDArray[np.float64], s: NDArray
+) -> NDArray[np.float64]:
+    """``[W, 6]`` rows ``(s, x, y, heading, curvature, speed)`` at the arc lengths ``s [W]``:
+    :func:`_sample_into` of each, its interval found by walking at most 8 cells on from the
+    last row's when the wrapped arc lengths ascend (a window's rows are a cell or two apart),
+    by bisection otherwise (the same interval: the largest ``i`` with ``grid[i] <= s``,
+    clipped to ``[0, K - 2]``)."""
+    out = np.empty((s.size, 6))
+    length, turning, trend = scalars[0], scalars[2], scalars[3]
+    closed = scalars[4] != 0.0
+    last = grid.size - 2
+    i = 0
+    sw_prev = -np.inf
+    for j in range(s.size):
+        sj = s[j]
+        if closed:
+            lap = math.floor(sj / length)
+            sw = min(max(sj - lap * length, 0.0), length)
+        else:
+            lap = 0.0
+            sw = min(max(sj, 0.0), length)
+        steps = 0
+        if sw >= sw_prev:  # a few cells on from the last row's interval, else bisection
+            while i < last and grid[i + 1] <= sw and steps < 8:
+                i += 1
+                steps += 1
+        if sw < sw_prev or (steps == 8 and i < last and grid[i + 1] <= sw):
+            i = _interval(grid, sw)
+        sw_prev = sw
+        z = sw - grid[i]
+        out[j, 0] = sj
+        for q in range(5):
+            out[j, 1 + q] = _poly(c, q, i, z)
+        out[j, 3] += trend * sw + turning * lap
+    return out
+
+
+@numba.njit(cache=True)
 def _foot_terms(
     grid: NDArray[np.float64],
     c: NDArray[np.float64],
@@ -350,6 +389,14 @@ def sample(path: PackedPath, s: NDArray[np.float64]) -> NDArray[np.float64]:
     heading, curvature, speed)`` (m, m, rad, 1/m, m/s), as ``Reference.sample``."""
     s = np.ascontiguousarray(s, dtype=np.float64)
     return _sample_kernel(path.s, path.c, path.scalars, s)
+
+
+def table(path: PackedPath, s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The reference at finite arc lengths ``s [W]`` (m) as one table ``[W, 6]`` of columns
+    ``(s, x, y, heading, curvature, speed)``: the rows of :func:`sample`, bit for bit, with
+    ``s`` as given (``Reference.sample_table``)."""
+    s = np.ascontiguousarray(s, dtype=np.float64)
+    return _table_kernel(path.s, path.c, path.scalars, s)
 
 
 def project(
