@@ -103,6 +103,24 @@ def test_tiny_study_end_to_end(tmp_path) -> None:
         tune.write(res, tmp_path)
 
 
+def test_a_trials_runs_side_by_side_make_the_same_study() -> None:
+    """``jobs``: each trial's runs (here two scenarios) in two worker processes; the trials,
+    their runs, the best set and the evaluation are those of one process."""
+    kw = dict(
+        trials=3, train_tracks=("s-curve:3",), eval_tracks=("s-curve:4",),
+        scenarios=("nominal-rtk", "speed-1.5x"), progress=False,
+    )  # fmt: skip
+    one = tune.tune(tune.TuneConfig("gem", "pure-pursuit", jobs=1, **kw))
+    two = tune.tune(tune.TuneConfig("gem", "pure-pursuit", jobs=2, **kw))
+    assert (one["workers"], two["workers"]) == (1, 2)
+    assert len(two["trials"]) == 3 and two["trials"] == one["trials"]
+    assert [r["scenario"] for r in two["trials"][0]["runs"]] == ["nominal-rtk", "speed-1.5x"]
+    assert two["best"] == one["best"] and two["evaluation"] == one["evaluation"]
+    for bad in (0, True, 1.5):
+        with pytest.raises(ValueError, match="TuneConfig.jobs"):
+            tune.TuneConfig("gem", "pure-pursuit", jobs=bad)
+
+
 def test_scenarios_are_validated() -> None:
     with pytest.raises(ValueError, match="unknown stress scenario 'fog'"):
         tune.TuneConfig("gem", "lqr", scenarios=("fog",))

@@ -1924,6 +1924,16 @@ def tune_cmd(
             "finds better.",
         ),
     ] = None,
+    jobs: Annotated[
+        int | None,
+        typer.Option(
+            "--jobs",
+            "-j",
+            min=1,
+            help="Worker processes for each trial's runs (tracks x scenarios side by side; "
+            "default: the CPU cores). The study is the same for any number.",
+        ),
+    ] = None,
     force: ForceOpt = False,
 ) -> None:
     """Tune one controller's own parameters with Optuna's TPE sampler (iLQR: cost weights and
@@ -1953,7 +1963,7 @@ def tune_cmd(
         config = tune.TuneConfig(
             vehicle=vehicle, controller=controller, trials=trials,
             train_tracks=_split(train) or (), eval_tracks=_split(evaluate) or (),
-            seed=seed, model=model, start=start,
+            seed=seed, model=model, start=start, jobs=jobs,
             **({"scenarios": tuple(_split(scenarios))} if scenarios else {}),
         )  # fmt: skip
         paths = [out / f"{controller}.toml", out / f"{controller}-tune.json"]
@@ -1966,7 +1976,8 @@ def tune_cmd(
     ev = results["evaluation"]
     console.print(
         f"best training objective {results['best']['objective']:.3f} m in {trials} trials "
-        f"({results['wall_s']:.0f} s); evaluation objective: defaults "
+        f"({results['wall_s']:.0f} s, {results['workers']} worker(s)); evaluation objective: "
+        f"defaults "
         f"{ev['default']['objective']:.3f}, tuned {ev['tuned']['objective']:.3f}"
     )
     console.print(f"wrote {written['toml']}, {written['json']}")

@@ -43,9 +43,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import os
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -112,6 +114,10 @@ class TuneConfig:
         model: the learned model (.npz) for ``nnilqr``.
         start: a tuned file of this controller and vehicle (``<controller>.toml``) whose
             parameters are the second trial (module docstring), or None.
+        jobs: worker processes for each trial's runs (its tracks x scenarios, run side by
+            side in a spawned pool; None: the CPU cores, at most the runs of a trial). The
+            trials stay in order and every run is the one a single process makes, so the
+            study is the same for any ``jobs``.
         progress: show a progress bar.
     """
 
@@ -124,6 +130,7 @@ class TuneConfig:
     scenarios: tuple[str, ...] = ("nominal-rtk",)
     model: Path | None = None
     start: Path | None = None
+    jobs: int | None = None
     progress: bool = True
     _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
     _start_values: dict[str, float] | None = field(default=None, repr=False, compare=False)
@@ -139,6 +146,9 @@ class TuneConfig:
             raise ValueError(f"TuneConfig: {self.controller} cannot drive the {vdef.name}")
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
             raise ValueError(f"TuneConfig.trials must be an integer >= 1, got {self.trials!r}")
+        j = self.jobs
+        if j is not None and (isinstance(j, bool) or not isinstance(j, int) or j < 1):
+            raise ValueError(f"TuneConfig.jobs must be an integer >= 1 or None, got {j!r}")
         train, evl = DEFAULT_TRACKS.get(vdef.name, ((), ()))
         train = tuple(self.train_tracks) or train
         evl = tuple(self.eval_tracks) or evl
@@ -270,6 +280,67 @@ def load_track(name: str, vehicle: str) -> Reference:
     return tracks.load_reference(name, vehicle=vehicle, seed=0)
 
 
+def _run(
+    vehicle: str,
+    controller: str,
+    settings: Mapping[str, Any],
+    track: str,
+    scenario_name: str,
+    seed: int,
+    refs: dict[str, Reference],
+    cache: dict[Any, Any],
+    model: dynamics.MLPModel | None,
+) -> dict[str, Any]:
+    """One run of the controller with ``settings`` on ``track`` under ``scenario_name``: its
+    row (true ACE, MVE, completion, measured ACE). ``refs`` and ``cache`` (the MPC's problems,
+    valid for one ``settings``) are kept by the caller between runs."""
+    vdef = vehicles.get(vehicle)
+    if track not in refs:
+        refs[track] = load_track(track, vehicle)
+    sc = stress.scenario(scenario_name)
+    ref = sc.reference(refs[track], float(vdef.top_speed))
+    if controller == experiments.NNILQR:
+        key = (settings["horizon"], settings["weights"])
+        if cache.get("settings") != key:  # the weights are part of the problem
+            cache.clear()
+            cache["settings"] = key
+        ctrl = experiments.make_mpc(
+            vdef, model, ref, config=MPCConfig(horizon=settings["horizon"]),
+            weights=settings["weights"], cache=cache.setdefault("problems", {}),
+        )  # fmt: skip
+    else:
+        ctrl = baselines.make_baseline(controller, vdef, ref, params=settings["params"])
+    result = sc.run(vehicle, ctrl, ref, seed)
+    m = result.metrics.to_dict()
+    return {
+        "track": track, "scenario": scenario_name, "completed": bool(result.completed),
+        "ace": float(m["ace"]), "mve": float(m["mve"]), "ace_measured": float(m["ace_measured"]),
+    }  # fmt: skip
+
+
+#: a pool worker's tracks, problems and models, kept between the runs it is given
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_run(
+    vehicle: str,
+    controller: str,
+    model_path: str | None,
+    settings: Mapping[str, Any],
+    track: str,
+    scenario_name: str,
+    seed: int,
+) -> dict[str, Any]:
+    """:func:`_run` in a pool worker, its tracks, problems and model kept in :data:`_WORKER`."""
+    models = _WORKER.setdefault("models", {})
+    if model_path is not None and model_path not in models:
+        models[model_path] = dynamics.load(model_path)
+    model = None if model_path is None else models[model_path]
+    refs = _WORKER.setdefault("refs", {})
+    cache = _WORKER.setdefault("cache", {})
+    return _run(vehicle, controller, settings, track, scenario_name, seed, refs, cache, model)
+
+
 def evaluate(
     config: TuneConfig,
     settings: Mapping[str, Any],
@@ -277,38 +348,28 @@ def evaluate(
     refs: dict[str, Reference],
     cache: dict[Any, Any],
     model: dynamics.MLPModel | None,
+    pool: ProcessPoolExecutor | None = None,
 ) -> dict[str, Any]:
     """Run the controller with ``settings`` (:func:`build`) once per track and scenario
     (``config.scenarios``): per-run true ACE, MVE, completion, and the objective (module
-    docstring)."""
-    vdef = vehicles.get(config.vehicle)
-    rows = []
-    for name in track_names:
-        if name not in refs:
-            refs[name] = load_track(name, config.vehicle)
-        for sc_name in config.scenarios:
-            sc = stress.scenario(sc_name)
-            ref = sc.reference(refs[name], float(vdef.top_speed))
-            if config.controller == experiments.NNILQR:
-                key = (settings["horizon"], settings["weights"])
-                if cache.get("settings") != key:  # the weights are part of the problem
-                    cache.clear()
-                    cache["settings"] = key
-                ctrl = experiments.make_mpc(
-                    vdef, model, ref, config=MPCConfig(horizon=settings["horizon"]),
-                    weights=settings["weights"], cache=cache.setdefault("problems", {}),
-                )  # fmt: skip
-            else:
-                ctrl = baselines.make_baseline(
-                    config.controller, vdef, ref, params=settings["params"]
-                )
-            result = sc.run(config.vehicle, ctrl, ref, config.seed)
-            m = result.metrics.to_dict()
-            rows.append(
-                {"track": name, "scenario": sc_name, "completed": bool(result.completed),
-                 "ace": float(m["ace"]), "mve": float(m["mve"]),
-                 "ace_measured": float(m["ace_measured"])}
-            )  # fmt: skip
+    docstring). ``pool``: run them side by side in its workers (the same rows, in the same
+    order)."""
+    pairs = [(name, sc_name) for name in track_names for sc_name in config.scenarios]
+    if pool is None:
+        rows = [
+            _run(config.vehicle, config.controller, settings, name, sc_name, config.seed, refs,
+                 cache, model)
+            for name, sc_name in pairs
+        ]  # fmt: skip
+    else:
+        path = None if config.model is None else str(config.model)
+        with experiments.interrupts_ignored():  # workers spawned here ignore Ctrl-C
+            futures = [
+                pool.submit(_worker_run, config.vehicle, config.controller, path, settings,
+                            name, sc_name, config.seed)
+                for name, sc_name in pairs
+            ]  # fmt: skip
+        rows = [f.result() for f in futures]
     done = [r for r in rows if r["completed"]]
     if len(done) < len(rows):
         score = FAIL_SCORE
@@ -319,9 +380,23 @@ def evaluate(
     return {"runs": rows, "objective": score}
 
 
+def _pool(config: TuneConfig) -> tuple[ProcessPoolExecutor | None, int]:
+    """The study's worker pool and its size: ``config.jobs`` workers (None: the CPU cores), at
+    most the runs of one trial; no pool when that is one (the runs stay in this process)."""
+    runs = len(config.scenarios) * max(len(config.training), len(config.evaluation))
+    jobs = min(experiments.worker_count(config.jobs), runs)
+    if jobs <= 1:
+        return None, 1
+    ctx = multiprocessing.get_context("spawn")  # JAX is not fork-safe
+    with experiments._worker_environment():
+        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=experiments._worker_init)
+    return pool, jobs
+
+
 def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     """Run the study (module docstring); returns ``{"config", "space", "trials", "best",
-    "evaluation": {"default", "tuned"}, "wall_s"}``."""
+    "evaluation": {"default", "tuned"}, "wall_s", "workers"}`` (``workers``: the processes
+    the runs used, 1 when they ran in this one)."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -331,6 +406,8 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     refs: dict[str, Reference] = {}
     cache: dict[Any, Any] = {}
     trials: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    pool, workers = _pool(config)
 
     def objective(trial: optuna.Trial) -> float:
         values: dict[str, float] = {}
@@ -344,11 +421,36 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
         except ValueError as err:
             trials.append({"values": values, "objective": FAIL_SCORE, "rejected": str(err)})
             return FAIL_SCORE
-        res = evaluate(config, settings, config.training, refs, cache, model)
+        res = evaluate(config, settings, config.training, refs, cache, model, pool)
         trials.append({"values": values, **res})
         return res["objective"]
 
-    t0 = time.perf_counter()
+    try:
+        out = _study(config, console, space, objective, pool, refs, cache, model, trials)
+    except BaseException:
+        if pool is not None:
+            experiments.stop_pool(pool)
+        raise
+    if pool is not None:
+        pool.shutdown(wait=True)
+    return {**out, "wall_s": time.perf_counter() - t0, "workers": workers}
+
+
+def _study(
+    config: TuneConfig,
+    console: Console,
+    space: list[Param],
+    objective: Any,
+    pool: ProcessPoolExecutor | None,
+    refs: dict[str, Reference],
+    cache: dict[Any, Any],
+    model: dynamics.MLPModel | None,
+    trials: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """The Optuna study of :func:`tune`, then the evaluation of the defaults and the best set
+    (without the wall time)."""
+    import optuna
+
     sampler = optuna.samplers.TPESampler(seed=config.seed)
     study = optuna.create_study(direction="minimize", sampler=sampler)
     study.enqueue_trial({p.name: (int(p.default) if p.integer else p.default) for p in space})
@@ -370,9 +472,9 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     defaults = {p.name: p.default for p in space}
     evaluation = {
         "default": evaluate(config, build(config.controller, config.vehicle, defaults),
-                            config.evaluation, refs, cache, model),
+                            config.evaluation, refs, cache, model, pool),
         "tuned": evaluate(config, build(config.controller, config.vehicle, best),
-                          config.evaluation, refs, cache, model),
+                          config.evaluation, refs, cache, model, pool),
     }  # fmt: skip
     cfg = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(config).items()}
     cfg.pop("_tracks", None)
@@ -387,7 +489,6 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
         "trials": trials,
         "best": {"values": best, "objective": float(study.best_value)},
         "evaluation": evaluation,
-        "wall_s": time.perf_counter() - t0,
     }
 
 
