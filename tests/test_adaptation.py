@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +15,7 @@ from hypothesis import strategies as st
 import nnilqr  # noqa: F401  (float64)
 from nnilqr import dynamics as dyn
 from nnilqr import validation as val
-from nnilqr.adaptation import AdaptationConfig, RLSAdapter, hidden_features
+from nnilqr.adaptation import AdaptationConfig, RLSAdapter, YawGain, hidden_features
 
 
 def random_model(seed: int = 0, n: int = 2, m: int = 2, hidden=(16, 16)) -> dyn.MLPModel:
@@ -413,3 +414,68 @@ def test_mpc_adaptation_needs_an_mlp_and_checks_its_config() -> None:
         MPCConfig(adaptation=True, adaptation_forgetting=0.0)
     with pytest.raises(ValueError, match=r"MPCConfig\.adaptation must be True or False"):
         MPCConfig(adaptation=1)
+
+
+# ----------------------------------------------------------------------------- the yaw gain
+
+
+def _turn(gain: YawGain, ratio: float, seconds: float, v: float, steer: float, t0: float = 0.0,
+          h0: float = 0.0, dt: float = 1 / 30) -> tuple[float, float]:  # fmt: skip
+    """Drive ``seconds`` at ``v`` and ``steer`` with a yaw rate ``ratio`` times the kinematic
+    one (wheelbase ``gain.wheelbase``); returns the last (t, heading)."""
+    w = ratio * v * math.tan(steer) / gain.wheelbase
+    t, h = t0, h0
+    for _ in range(round(seconds / dt)):
+        t, h = t + dt, h + w * dt
+        gain.update(t, math.remainder(h, 2 * math.pi), v, steer)
+    return t, h
+
+
+def test_the_yaw_gain_finds_the_measured_over_the_kinematic_yaw_rate() -> None:
+    """In a bend the gain is the ratio of the yaw rates (0.8: the car turns less than its
+    geometry says), across the heading's wrap; on a straight, where the kinematic yaw rate says
+    nothing, it returns to 1 (the geometry) as the bend is forgotten."""
+    for ratio in (0.8, 1.0, 1.2):
+        g = YawGain(wheelbase=2.5, memory=2.0)
+        assert g.gain == 1.0
+        t, h = _turn(g, ratio, 6.0, v=8.0, steer=0.12)  # ~0.39 rad/s: 2.3 rad, wraps
+        assert g.gain == pytest.approx(ratio, abs=0.01)
+        _turn(g, ratio, 2.0, v=8.0, steer=0.0, t0=t, h0=h)
+        assert g.gain == pytest.approx(ratio, abs=0.02)  # a short straight: still remembered
+        _turn(g, ratio, 20.0, v=8.0, steer=0.0, t0=t + 2.0, h0=h)
+        assert g.gain == pytest.approx(1.0, abs=0.01)
+        assert g.skipped == 0
+    g = YawGain(wheelbase=2.5)
+    _turn(g, 0.2, 6.0, v=8.0, steer=0.12)
+    assert g.gain == 0.5  # clipped to its bounds
+    g.reset()
+    assert (g.gain, g.skipped) == (1.0, 0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.lists(
+        st.tuples(
+            st.floats(-1.0, 2.0), st.floats(allow_nan=True, allow_infinity=True),
+            st.floats(allow_nan=True, allow_infinity=True), st.floats(-1.5, 1.5),
+        ),
+        max_size=40,
+    )
+)  # fmt: skip
+def test_the_yaw_gain_stays_finite_and_bounded_whatever_it_is_fed(rows) -> None:
+    """Any times, headings, speeds and angles (NaN, inf, time running back, gaps, glitches):
+    the gain is finite and within its bounds; what cannot be a period is counted, not fitted."""
+    g = YawGain(wheelbase=1.75, bounds=(0.6, 1.4))
+    t = 0.0
+    for dt, h, v, steer in rows:
+        t += dt
+        out = g.update(t, h, v, steer)
+        assert math.isfinite(out) and 0.6 <= out <= 1.4 and out == g.gain
+
+
+def test_yaw_gain_arguments_are_checked() -> None:
+    for kw in ({"wheelbase": 0.0}, {"wheelbase": 2.0, "memory": math.nan},
+               {"wheelbase": 2.0, "bounds": (1.1, 1.5)}, {"wheelbase": 2.0, "bounds": (0.0, 1.0)},
+               {"wheelbase": 2.0, "prior_weight": -1.0}):  # fmt: skip
+        with pytest.raises(ValueError, match="YawGain"):
+            YawGain(**kw)

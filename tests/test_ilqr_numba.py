@@ -225,7 +225,9 @@ def test_matches_jax_on_warm_closed_loop_problems(family, formulation, smooth, p
         model = problem_mlp(rng, problem)
         window = random_window(rng)
         lever = float(rng.choice([0.0, rng.uniform(-1.0, 1.5)]))
-        params = problem.make_params(window, model, lever=lever)
+        # the bicycle's yaw rate scaled (MPCConfig.yaw_gain); other families ignore it
+        gain = float(rng.uniform(0.6, 1.3)) if family == "bicycle" and case % 2 else 1.0
+        params = problem.make_params(window, model, lever=lever, yaw_gain=gain)
         x0 = random_state(rng, problem, window)
         # a rough initial plan (partly outside the bounds: clipped by both solvers)
         U0 = warm(problem, rng.uniform(problem.lower - 0.2, problem.upper + 0.2, (N, problem.m)))
@@ -296,13 +298,20 @@ def test_error_state_matches_problem_error_state() -> None:
             steer = float(rng.uniform(-0.5, 0.5))
             u_prev = rng.uniform(problem.lower, problem.upper)
             lever, accel = float(rng.uniform(-1, 1)), float(rng.normal())
+            gain = float(rng.uniform(0.6, 1.3))
             proj = dict(zip(("s", "x", "y", "heading", "curvature", "speed"), point, strict=True))
             want = problem.error_state(
                 pose, xm, proj, steer=steer if family == "bicycle" else None, accel=accel,
-                u_prev=u_prev if smooth else None, lever=lever,
+                u_prev=u_prev if smooth else None, lever=lever, yaw_gain=gain,
             )  # fmt: skip
-            got = solver.error_state(pose, xm, point, steer, accel, u_prev, lever)
+            got = solver.error_state(pose, xm, point, steer, accel, u_prev, lever, gain)
             np.testing.assert_allclose(got, np.asarray(want), rtol=1e-13, atol=1e-13)
+            if family == "bicycle" and formulation == "paper":  # the heading error's rate
+                yaw = gain * xm[0] * math.tan(steer) / problem._kinematics.wheelbase
+                assert got[4] == pytest.approx(yaw, rel=1e-12, abs=1e-15)
+            elif family != "bicycle":  # a learned yaw rate: the gain is ignored
+                plain = solver.error_state(pose, xm, point, steer, accel, u_prev, lever)
+                np.testing.assert_array_equal(got, plain)
 
 
 def test_finish_is_the_pedal_projection_and_the_shift_bit_for_bit() -> None:

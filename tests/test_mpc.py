@@ -663,3 +663,50 @@ def test_a_car_with_a_pedal_dead_band_leaves_rest_on_a_reference_from_rest() -> 
     moving = res.log.t[res.log.v_true > 0.3]
     assert len(moving) and float(moving.iloc[0]) < 2.0
     assert res.out_of_bounds == 0
+
+
+def test_the_yaw_gain_is_fitted_from_the_observations_and_planned_with() -> None:
+    """``MPCConfig.yaw_gain``: a GEM that turns at 0.8 times its kinematic yaw rate (observed
+    along a circle it follows exactly); the MPC's records carry the fitted gain, which reaches
+    0.8, and its commands stay in bounds; off, the records carry NaN; on a vehicle whose yaw
+    rate is learned, the option is refused."""
+    from nnilqr import experiments, vehicles
+
+    gem = vehicles.get("gem")
+    L = gem.geometry["wheelbase"]
+    v, steer, ratio = 5.0, 0.12, 0.8
+    w = ratio * v * math.tan(steer) / L
+    radius = v / w
+    th = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    ref = Reference.from_xy(
+        radius * np.sin(th), radius * (1 - np.cos(th)), np.full(th.size, v), closed=True
+    )
+    dt = gem.spec.dt
+
+    def records(config: MPCConfig) -> list:
+        ctrl = experiments.make_controller("ilqr-nominal", "gem", ref, config=config)
+        out = []
+        for k in range(round(4.0 / dt)):
+            t = k * dt
+            pose = np.array([radius * math.sin(w * t), radius * (1 - math.cos(w * t)), w * t])
+            obs = Observation(t, pose, np.array([v, 0.0]), steer=steer)
+            u, rec = ctrl.step(obs)
+            assert np.all(np.isfinite(u)) and _in_bounds_of(u, gem.spec)
+            out.append(rec)
+        return out
+
+    on = records(MPCConfig(yaw_gain=True))
+    gains = np.array([r.yaw_gain for r in on if r.iterations > 0])
+    assert gains.size > 60 and np.all((gains >= 0.5) & (gains <= 1.5))
+    assert gains[-1] == pytest.approx(ratio, abs=0.02)
+    assert not any(r.safe_stop for r in on)
+    off = records(MPCConfig())
+    assert all(math.isnan(r.yaw_gain) for r in off)
+    with pytest.raises(ValueError, match="yaw_gain"):
+        make_mpc(circle(), config=dataclasses.replace(CONFIG, yaw_gain=True))
+    with pytest.raises(ValueError, match="yaw_gain_memory"):
+        MPCConfig(yaw_gain=True, yaw_gain_memory=0.0)
+
+
+def _in_bounds_of(u: np.ndarray, spec: VehicleSpec) -> bool:
+    return bool(np.all(u >= spec.lower_array - 1e-12) and np.all(u <= spec.upper_array + 1e-12))

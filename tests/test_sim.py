@@ -64,7 +64,7 @@ LOG_COLUMNS = {
     "v_meas", "gps_valid", "x_est", "y_est", "heading_est", "s_true", "cte_true",
     "heading_err_true", "v_ref", "cte_meas", "v_ref_meas", "s_ctrl", "cte_ctrl", "status",
     "iterations", "cost", "solve_ms", "fallback", "safe_stop", "step_ms", "u_v_cmd", "u_w_cmd",
-    "ood", "spread",
+    "ood", "spread", "yaw_gain",
 }  # fmt: skip
 
 

@@ -117,7 +117,7 @@ def test_a_trials_runs_side_by_side_make_the_same_study() -> None:
     assert [r["scenario"] for r in two["trials"][0]["runs"]] == ["nominal-rtk", "speed-1.5x"]
     assert two["best"] == one["best"] and two["evaluation"] == one["evaluation"]
     for bad in (0, True, 1.5):
-        with pytest.raises(ValueError, match="TuneConfig.jobs"):
+        with pytest.raises(ValueError, match=r"TuneConfig\.jobs"):
             tune.TuneConfig("gem", "pure-pursuit", jobs=bad)
 
 

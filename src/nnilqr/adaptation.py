@@ -41,6 +41,16 @@ Only the values of the last layer (and of the skip term) change, so the adapted
 ``(weights, normalizer)`` have the trained model's shapes and every solver backend takes them
 unchanged.
 
+The kinematic part adapts too (:class:`YawGain`). A vehicle whose yaw rate is not learned but
+follows from its steering geometry (the kinematic bicycle: ``v tan(phi) / L``) turns less than
+that at high lateral acceleration (its tyres slip: it understeers), and the MPC, planning on
+the geometry, then runs wide in every fast bend. :class:`YawGain` fits the ratio ``g`` of the
+measured yaw rate (the heading's change between two observations) to the kinematic one, a
+scalar least-squares fit with the same regularized forgetting as above (the prior ``g_0 = 1``,
+the geometry, never forgotten: on a straight, where the kinematic yaw rate is near zero and
+says nothing, ``g`` returns to 1); the MPC scales the kinematic yaw rate of its problem by it
+(``TrackingProblem.make_params(yaw_gain=...)``, ``MPCConfig.yaw_gain``).
+
 This module works on arrays only (numpy, scipy), and imports nothing of ``nnilqr``.
 """
 
@@ -55,7 +65,10 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["PARAMETERS", "AdaptationConfig", "AdaptationStats", "RLSAdapter", "hidden_features"]
+__all__ = [
+    "PARAMETERS", "AdaptationConfig", "AdaptationStats", "RLSAdapter", "YawGain",
+    "hidden_features",
+]  # fmt: skip
 
 
 PARAMETERS = ("bias", "last_layer", "all")
@@ -372,3 +385,89 @@ class RLSAdapter:
         x = np.asarray(x, np.float64)
         r = self.features(x, u) @ self.theta + self._fixed(x, u)
         return self._delta * x + r * self._out_std + self._out_mean
+
+
+class YawGain:
+    """Online fit of the measured over the kinematic yaw rate of a bicycle (module docstring).
+
+    Each :meth:`update` with a new observation (time, heading, speed, steering angle) adds the
+    period since the last one: the measured yaw rate ``w = wrap(heading - heading_prev) / dt``
+    against the kinematic ``k = v_mean tan(phi_mean) / wheelbase`` (means of the period's two
+    ends), as one row of the least squares ``w = g k``, in information form with regularized
+    forgetting (``lambda = exp(-dt / memory)``, per second of driving, whatever the period):
+
+        I_t = lambda I_{t-1} + k^2 + (1 - lambda) prior_weight,
+        e_t = lambda e_{t-1} + k w + (1 - lambda) prior_weight,        g = e_t / I_t
+
+    so ``g`` is 1 until the vehicle turns (``prior_weight``, (rad/s)^2, is what the prior
+    weighs against the data: a bend at 0.3 rad/s outweighs it within a period, a straight at
+    0.01 rad/s never does), and the gain returned is clipped to ``bounds``.
+
+    Whatever the inputs, the gain is finite and within ``bounds``: a non-finite value, a
+    period that is not positive or longer than ``max_gap`` s (a pause in the observations: no
+    rate is taken across it), or a measured yaw rate beyond ``max_yaw_rate`` (a heading
+    glitch) adds no row (:attr:`skipped` counts them).
+
+    Args:
+        wheelbase: ``L``, m (> 0).
+        memory: s (> 0), the forgetting's time constant. Default 2 s: a bend's worth.
+        prior_weight: (rad/s)^2 (> 0), default 0.05.
+        bounds: ``(low, high)`` of the gain, ``0 < low <= 1 <= high``; default (0.5, 1.5).
+        max_gap: s, default 0.5.
+        max_yaw_rate: rad/s, default 3.
+    """
+
+    def __init__(
+        self,
+        wheelbase: float,
+        memory: float = 2.0,
+        prior_weight: float = 0.05,
+        bounds: tuple[float, float] = (0.5, 1.5),
+        max_gap: float = 0.5,
+        max_yaw_rate: float = 3.0,
+    ) -> None:
+        for name, v in (
+            ("wheelbase", wheelbase), ("memory", memory), ("prior_weight", prior_weight),
+            ("max_gap", max_gap), ("max_yaw_rate", max_yaw_rate),
+        ):  # fmt: skip
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"YawGain.{name} must be finite and > 0, got {v!r}")
+        lo, hi = (float(b) for b in bounds)
+        if not (0.0 < lo <= 1.0 <= hi and math.isfinite(hi)):
+            raise ValueError(f"YawGain.bounds must satisfy 0 < low <= 1 <= high, got {bounds!r}")
+        self.wheelbase, self.memory, self.prior_weight = float(wheelbase), memory, prior_weight
+        self.bounds, self.max_gap, self.max_yaw_rate = (lo, hi), max_gap, max_yaw_rate
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every observation: the gain is 1 (the geometry)."""
+        self._info, self._eta = self.prior_weight, self.prior_weight
+        self._last: tuple[float, float, float, float] | None = None
+        self.gain = 1.0
+        self.skipped = 0
+
+    def update(self, t: float, heading: float, speed: float, steer: float) -> float:
+        """Add the period since the last observation (class docstring); returns the gain."""
+        now = (float(t), float(heading), float(speed), float(steer))
+        last, self._last = self._last, now
+        if not all(map(math.isfinite, now)):
+            self._last = None  # no rate across a bad observation either
+            self.skipped += 1
+            return self.gain
+        if last is None:
+            return self.gain
+        dt = now[0] - last[0]
+        w = math.remainder(now[1] - last[1], 2.0 * math.pi) / dt if dt > 0 else math.nan
+        if not (0.0 < dt <= self.max_gap) or not abs(w) <= self.max_yaw_rate:
+            self.skipped += 1
+            return self.gain
+        k = 0.5 * (now[2] + last[2]) * math.tan(0.5 * (now[3] + last[3])) / self.wheelbase
+        lam = math.exp(-dt / self.memory)
+        prior = (1.0 - lam) * self.prior_weight
+        info, eta = lam * self._info + k * k + prior, lam * self._eta + k * w + prior
+        if not (math.isfinite(info) and math.isfinite(eta) and info > 0.0):
+            self.skipped += 1
+            return self.gain
+        self._info, self._eta = info, eta
+        self.gain = min(max(eta / info, self.bounds[0]), self.bounds[1])
+        return self.gain

@@ -13,6 +13,8 @@ Layout (every key optional; what is left out keeps the vehicle's default)::
     bounds = "box"                  # or "clamp" (the paper's)
     adaptation = true               # fit the model's last layer online (default false)
     adaptation_forgetting = 0.995   # RLS forgetting factor, memory 1 / (1 - f) steps
+    yaw_gain = true                 # bicycle: scale its kinematic yaw rate by the measured
+                                    # over the kinematic one, fitted online (default false)
 
     [weights]                       # any field of nnilqr.vehicles.tracking.TrackingWeights
                                     # (also accepted as [mpc.weights], as in a vehicle file)
@@ -64,6 +66,7 @@ UNITS: Mapping[str, str] = {
     "mpc.stale_pose_after": "s",
     "mpc.stale_pose_speed": "m/s",
     "mpc.launch_speed": "m/s",
+    "mpc.yaw_gain_memory": "s",
     "mpc.risk_weight": "per unit of spread (whitened)",
     "mpc.adaptation_max_deviation": "whitened units",
     "mpc.adaptation_prior_variance": "whitened units^2",

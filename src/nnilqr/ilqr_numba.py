@@ -1669,13 +1669,23 @@ class Solver:
         w = (_f64(params["q"]), _f64(params["q_terminal"]), _f64(params["r"]),
              _f64(params["r_rate"]))  # fmt: skip
         lever = float(np.asarray(params["lever"]))
-        return self._run(x0, U0, lo, hi, mu, ref, w, lever, self.model(params["model"]))
+        gain = float(np.asarray(params.get("yaw_gain", 1.0)))
+        return self._run(
+            x0, U0, lo, hi, mu, ref, w, lever, self.model(params["model"]), gain
+        )  # fmt: skip
 
-    def _run(self, x0, U0, lo, hi, mu, ref, w, lever, mlp) -> ilqr.Solution:
+    def _wheelbase(self, yaw_gain: float) -> float:
+        """The bicycle's wheelbase for the kernel: ``L / yaw_gain`` (its yaw rate ``v tan(phi)
+        / L`` scaled by the gain, ``TrackingProblem.make_params``); other families: 1."""
+        L = self._geometry[1]
+        return L / yaw_gain if self._pi[0] == _BICYCLE else L
+
+    def _run(self, x0, U0, lo, hi, mu, ref, w, lever, mlp, yaw_gain=1.0) -> ilqr.Solution:
         N, m = U0.shape
         n = x0.shape[0]
         I = self.settings.max_iterations
         pf = self._pf.copy()
+        pf[1] = self._wheelbase(yaw_gain)
         pf[3] = lever
         X = np.empty((N + 1, n))
         U = np.empty((N, m))
@@ -1720,10 +1730,11 @@ class Solver:
         accel: float,
         u_prev: ArrayLike,
         lever: float,
+        yaw_gain: float = 1.0,
     ) -> NDArray[np.float64]:
         """``problem.error_state`` in numpy: ``psi_0 [n]`` from ``pose [3]``, ``model_state
         [n_m]`` and the projection ``point [6] = (s, x, y, heading, curvature, speed)``
-        (``steer`` read by the bicycle only)."""
+        (``steer`` and ``yaw_gain`` read by the bicycle only)."""
         p = self.problem
         pose, xm, point = _f64(pose), _f64(model_state), _f64(point)
         u_prev = _f64(u_prev).reshape(-1)  # read with the control-rate penalty only
@@ -1737,7 +1748,7 @@ class Solver:
         x0 = np.empty(p.n)
         k = _error_state_kernel(
             pose, xm, point, float(steer), float(accel), u_prev, float(lever), self._pi,
-            self._geometry[1], x0,
+            self._wheelbase(float(yaw_gain)), x0,
         )  # fmt: skip
         if k != p.n:
             raise ValueError(f"error_state: got {k} entries, the problem has {p.n}")
@@ -1770,10 +1781,11 @@ class Solver:
         mu0: float,
         lower: ArrayLike,
         upper: ArrayLike,
+        yaw_gain: float = 1.0,
     ) -> ilqr.Solution:
         """One MPC solve, the arguments of ``mpc.fused_step`` (``window [K, 6]``, ``U0 [N, m]``,
         ``lower``/``upper`` ``[m]`` or ``[N, m]``), with the problem's default weights."""
-        x0 = self.error_state(pose, model_state, point, steer, accel, u_prev, lever)
+        x0 = self.error_state(pose, model_state, point, steer, accel, u_prev, lever, yaw_gain)
         U0 = np.asarray(U0, dtype=np.float64)
         N, m = U0.shape
         key = (id(lower), id(upper), N)
@@ -1788,7 +1800,7 @@ class Solver:
         ref = (_f64(win[:, 0]), _f64(win[:, 4]), _f64(win[:, 5]))
         return self._run(
             x0, U0, lo, hi, float(mu0), ref, self._default_weights, float(lever),
-            self.model(model_params),
+            self.model(model_params), float(yaw_gain),
         )  # fmt: skip
 
 

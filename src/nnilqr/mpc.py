@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nnilqr import ilqr, ilqr_numba
-from nnilqr.adaptation import AdaptationConfig, RLSAdapter
+from nnilqr.adaptation import AdaptationConfig, RLSAdapter, YawGain
 from nnilqr.coverage import Coverage
 from nnilqr.dynamics import MLPModel, Normalizer
 from nnilqr.reference import PathError, Reference, progress_window
@@ -128,6 +128,8 @@ class StepRecord:
             model's outputs of the members' standard deviation of the one-step prediction, in
             member 0's whitened output units) at (current model state, the command emitted);
             NaN without an ensemble of two or more members, and on steps that did not solve.
+        yaw_gain: the yaw gain the step planned with (``MPCConfig.yaw_gain``); NaN when off
+            and on steps that did not solve.
     """
 
     status: str
@@ -142,6 +144,7 @@ class StepRecord:
     v_ref: float
     ood: float = math.nan
     spread: float = math.nan
+    yaw_gain: float = math.nan
 
 
 class StartupWait:
@@ -416,6 +419,13 @@ class MPCConfig:
             the bound of the covariance, whitened units (default 0.01).
         adaptation_max_deviation: the largest change of any adapted parameter from the trained
             one, whitened units; beyond it the adapter falls back to the trained model.
+        yaw_gain: scale the kinematic bicycle's yaw rate ``v tan(phi) / L`` by the measured
+            over the kinematic yaw rate, fitted online on the observations so far
+            (:class:`~nnilqr.adaptation.YawGain`: past data only, 1 on straights, clipped to
+            [0.5, 1.5]), so that a car that understeers in fast bends is planned as one.
+            Default False (the geometry, as in the paper). Bicycle problems only (other
+            families learn their yaw rate). ``StepRecord.yaw_gain`` records it.
+        yaw_gain_memory: s (> 0), the fit's forgetting time constant (default 2 s).
         launch_speed: m/s. A reference recorded or planned from rest has a speed near zero at
             its start, and the error state tracks the reference speed at the vehicle's own
             progress: at rest the target stays near zero, the speed error too small for the
@@ -469,6 +479,8 @@ class MPCConfig:
     adaptation_parameters: str = "bias"
     adaptation_prior_variance: float = 0.01
     adaptation_max_deviation: float = 5.0
+    yaw_gain: bool = False
+    yaw_gain_memory: float = 2.0
     launch_speed: float = 1.0
     risk_weight: float = 0.0
     mu_carry_max: float = 1e3
@@ -488,6 +500,8 @@ class MPCConfig:
             )
         if not isinstance(self.adaptation, bool):
             raise ValueError(f"MPCConfig.adaptation must be True or False, got {self.adaptation!r}")
+        if not isinstance(self.yaw_gain, bool):
+            raise ValueError(f"MPCConfig.yaw_gain must be True or False, got {self.yaw_gain!r}")
         try:
             _ = self.adaptation_config
         except ValueError as exc:  # "AdaptationConfig.X ..." names MPCConfig.adaptation_X
@@ -535,6 +549,7 @@ class MPCConfig:
             "resume_after",
             "stale_pose_after",
             "stale_pose_speed",
+            "yaw_gain_memory",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -577,6 +592,7 @@ def solve_inputs(
     lever: jax.Array,
     window: jax.Array,
     model_params: Any,
+    yaw_gain: Any = 1.0,
 ) -> tuple[jax.Array, dict[str, Any]]:
     """The solver's ``(x0 [n], params)`` of one MPC step (traceable; :func:`fused_step`'s first
     half, arguments as there)."""
@@ -589,8 +605,11 @@ def solve_inputs(
         accel=accel,
         u_prev=u_prev if problem.weights.smooth else None,
         lever=lever,
+        yaw_gain=yaw_gain,
     )
-    return x0, problem.make_params(window, model_params, check=False, lever=lever)
+    return x0, problem.make_params(
+        window, model_params, check=False, lever=lever, yaw_gain=yaw_gain
+    )
 
 
 def _fused_step(
@@ -609,10 +628,12 @@ def _fused_step(
     mu0: jax.Array,
     lower: jax.Array,
     upper: jax.Array,
+    yaw_gain: Any = 1.0,
 ) -> StepOutput:
     x0, params = solve_inputs(
-        problem, pose, model_state, point, steer, accel, u_prev, lever, window, model_params
-    )
+        problem, pose, model_state, point, steer, accel, u_prev, lever, window, model_params,
+        yaw_gain,
+    )  # fmt: skip
     sol = ilqr.solve_pure(
         problem.dynamics,
         problem.cost,
@@ -635,7 +656,8 @@ by identity, so one compilation per problem object and settings).
 Args: ``(problem, settings, pose [3], model_state [n_m], point [6] = (s, x, y, heading,
 curvature, speed) of the projection, steer [] (ignored without a steering state), accel [],
 u_prev [m] (ignored without a control-rate penalty), lever [], window [K, 6], model_params,
-U0 [N, m], mu0 [], lower [N, m], upper [N, m])``. Returns a :class:`StepOutput`.
+U0 [N, m], mu0 [], lower [N, m], upper [N, m], yaw_gain [] = 1 (the kinematic bicycle's yaw
+rate scaled by it: ``TrackingProblem.make_params``))``. Returns a :class:`StepOutput`.
 """
 
 
@@ -823,6 +845,16 @@ class MPC:
                     f"MPC: MPCConfig.adaptation needs a learned MLP model "
                     f"(model_params = (weights, normalizer)): {exc}"
                 ) from None
+        #: the online yaw gain (None unless config.yaw_gain)
+        self.yaw: YawGain | None = None
+        if config.yaw_gain:
+            kin = problem._kinematics
+            if kin.family != "bicycle":
+                raise ValueError(
+                    f"MPC: MPCConfig.yaw_gain scales the kinematic bicycle's yaw rate; the "
+                    f"{spec.name}'s problem is {kin.family!r} (its yaw rate is learned)"
+                )
+            self.yaw = YawGain(kin.wheelbase, memory=config.yaw_gain_memory)
         self.reference = reference
         self.spec = spec
         self.config = config
@@ -901,6 +933,8 @@ class MPC:
         self._adapt_prev: tuple[float, NDArray[np.float64]] | None = None
         if self.adapter is not None:
             self.adapter.reset()
+        if self.yaw is not None:
+            self.yaw.reset()
 
     # -- helpers --------------------------------------------------------------------------
     def _adapt(self, t: float, xm: NDArray[np.float64]) -> None:
@@ -1105,6 +1139,7 @@ class MPC:
         if abs(v) < self.config.launch_speed:  # leaving rest (config: launch_speed)
             launch_floor(point, window, self.config.launch_speed)
         steer = 0.0 if obs.steer is None else float(obs.steer)
+        gain = 1.0 if self.yaw is None else self.yaw.update(obs.t, pose[2], v, steer)
         U0 = self.plan
         u_prev = self._planned_last()
         repeats = 1 if self.started else self.config.cold_start_solves
@@ -1114,7 +1149,7 @@ class MPC:
             if self._numba is not None:  # the compiled CPU kernel (ilqr_numba)
                 out = self._numba.step(
                     pose, xm, point, steer, self._accel, u_prev, float(obs.lever), window,
-                    self.model_params, U0, self.mu, self.lower, self.upper,
+                    self.model_params, U0, self.mu, self.lower, self.upper, gain,
                 )  # fmt: skip
             else:
                 out = jax.device_get(
@@ -1134,6 +1169,7 @@ class MPC:
                         self.mu,
                         self._lower_N,
                         self._upper_N,
+                        gain,
                     )
                 )
             status = ilqr.Status(int(out.status))
@@ -1163,7 +1199,7 @@ class MPC:
         ms = (time.perf_counter() - t0) * 1e3
         return u, self._record(
             status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms,
-            spread=spread,
+            spread=spread, yaw_gain=math.nan if self.yaw is None else gain,
         )  # fmt: skip
 
 

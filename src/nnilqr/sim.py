@@ -26,7 +26,8 @@ true position ``s_true, cte_true, heading_err_true, v_ref`` and of the GNSS posi
 cte_ctrl`` (its own projection of the estimated pose), ``status, iterations, cost, solve_ms,
 fallback, safe_stop, ood`` (the OOD score against the model's training coverage, NaN
 without one), ``spread`` (the ensemble's predictive spread, ``StepRecord.spread``: NaN without
-an ensemble and on steps that did not solve); and ``step_ms`` (estimator + controller).
+an ensemble and on steps that did not solve), ``yaw_gain`` (``StepRecord.yaw_gain``: NaN unless
+the MPC fits one); and ``step_ms`` (estimator + controller).
 """
 
 from __future__ import annotations
@@ -411,6 +412,7 @@ def run(
                 "safe_stop": rec.safe_stop,
                 "ood": rec.ood,
                 "spread": rec.spread,
+                "yaw_gain": rec.yaw_gain,
                 "step_ms": step_ms,
             }
             for name, val in zip(spec.control_names, u, strict=True):

@@ -759,6 +759,9 @@ def _propagate(
         accel = (v_next - v) / dt
         b = params["lever"]
         yaw, yaw_next = kin.yaw_rate(vs), kin.yaw_rate(vs_next)
+        if kin.family == "bicycle":  # the measured over the kinematic yaw rate (make_params)
+            g = params.get("yaw_gain", 1.0)
+            yaw, yaw_next = g * yaw, g * yaw_next
         side, side_next = _side_velocity(kin, vs, b, yaw), _side_velocity(kin, vs_next, b, yaw_next)
         d_next = d + dd * dt
         th_next = wrap_angle(th + dth * dt)
@@ -885,6 +888,7 @@ class TrackingProblem:
         weights: TrackingWeights | None = None,
         check: bool = True,
         lever: Any = 0.0,
+        yaw_gain: Any = 1.0,
     ) -> dict[str, Any]:
         """The ``params`` pytree for one solve (fixed shapes: no retrace between MPC steps).
 
@@ -903,11 +907,16 @@ class TrackingProblem:
                 MPC may check on its first step only).
             lever: ``b`` in m, the tracked point's lateral velocity per unit yaw rate (the
                 state estimator's lever, ``estimate.PoseFilter.lever``; module docstring).
+            yaw_gain: the kinematic bicycle's yaw rate ``v tan(phi) / L`` is scaled by it: the
+                vehicle's measured yaw rate over the kinematic one (below 1: it turns less
+                than its geometry says, as a car understeers at high lateral acceleration;
+                ``adaptation.YawGain`` estimates it online). Default 1: the geometry. Other
+                families learn their yaw rate and ignore it.
 
         Returns:
             ``{"model", "ref_s" [K], "ref_curvature" [K], "ref_speed" [K], "q" [6],
-            "q_terminal" [6], "r" [m], "r_rate" [m], "lever" []}`` (``r_rate`` zeros without a
-            rate penalty).
+            "q_terminal" [6], "r" [m], "r_rate" [m], "lever" [], "yaw_gain" []}`` (``r_rate``
+            zeros without a rate penalty). A ``params`` without ``yaw_gain`` reads as 1.
 
         Raises:
             ValueError: a window of the wrong size, non-finite, with non-increasing ``s`` or
@@ -957,6 +966,7 @@ class TrackingProblem:
             "r": jnp.asarray(w.control, dtype=jnp.float64),
             "r_rate": jnp.asarray(rate, dtype=jnp.float64),
             "lever": jnp.asarray(lever, dtype=jnp.float64),
+            "yaw_gain": jnp.asarray(yaw_gain, dtype=jnp.float64),
         }
 
     def error_state(
@@ -969,6 +979,7 @@ class TrackingProblem:
         accel: ArrayLike = 0.0,
         u_prev: ArrayLike | None = None,
         lever: ArrayLike = 0.0,
+        yaw_gain: ArrayLike = 1.0,
     ) -> jax.Array:
         """The initial error state ``psi_0 [n]`` from a pose and its projection on the path.
 
@@ -988,6 +999,7 @@ class TrackingProblem:
             u_prev: the command applied last ``[m]``; required when the weights carry a
                 control-rate penalty.
             lever: ``b`` in m (as in :meth:`make_params`; pass the same value).
+            yaw_gain: as in :meth:`make_params` (pass the same value).
 
         Returns:
             ``psi_0`` with ``d_e`` positive left of the path and ``theta_e`` in (-pi, pi].
@@ -1031,6 +1043,8 @@ class TrackingProblem:
         v = vs[0]
         b = jnp.asarray(lever, dtype=jnp.float64)
         yaw = kin.yaw_rate(vs)
+        if kin.family == "bicycle":
+            yaw = jnp.asarray(yaw_gain, dtype=jnp.float64) * yaw
         side = _side_velocity(kin, vs, b, yaw)
         if self.formulation == "frenet":
             along = v * jnp.cos(th) - side * jnp.sin(th)
