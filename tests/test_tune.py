@@ -63,6 +63,26 @@ def test_nnilqr_file_is_read_back_by_control_config(tmp_path) -> None:
     assert cc.mpc.horizon == 45
     assert cc.weights.cross_track == 2.5 and cc.weights.heading == 1.5
     assert cc.weights.control[0] == pytest.approx(0.07)
+    # fixed MPC settings of every trial (TuneConfig.mpc_options) are kept in the file
+    path.write_text(tune.config_toml("nnilqr", "gem", values, {"yaw_gain": True}))
+    cc = control_config.effective(vehicles.get("gem"), path)
+    assert cc.mpc.yaw_gain is True and cc.mpc.horizon == 45
+    assert tune.values_from_file("nnilqr", "gem", path)["horizon"] == 45
+
+
+def test_fixed_mpc_options_are_checked(tmp_path) -> None:
+    model = tmp_path / "m.npz"
+    model.write_bytes(b"")
+    with pytest.raises(ValueError, match="only nnilqr"):
+        tune.TuneConfig("gem", "lqr", mpc_options={"yaw_gain": True})
+    with pytest.raises(ValueError, match="horizon is searched"):
+        tune.TuneConfig("gem", "nnilqr", model=model, mpc_options={"horizon": 40})
+    with pytest.raises(ValueError, match="mpc_options"):
+        tune.TuneConfig("gem", "nnilqr", model=model, mpc_options={"no_such_knob": 1})
+    with pytest.raises(ValueError, match=r"mpc_options.*yaw_gain"):
+        tune.TuneConfig("gem", "nnilqr", model=model, mpc_options={"yaw_gain": "yes"})
+    cfg = tune.TuneConfig("gem", "nnilqr", model=model, mpc_options={"yaw_gain": True})
+    assert cfg.mpc_options == {"yaw_gain": True}
 
 
 def test_bad_configuration_is_one_clear_error(tmp_path) -> None:

@@ -114,6 +114,9 @@ class TuneConfig:
         model: the learned model (.npz) for ``nnilqr``.
         start: a tuned file of this controller and vehicle (``<controller>.toml``) whose
             parameters are the second trial (module docstring), or None.
+        mpc_options: ``nnilqr`` only: fixed ``MPCConfig`` settings of every trial (say
+            ``{"yaw_gain": True}``), written into the tuned file's ``[mpc]`` beside the
+            horizon; the horizon itself is the search's.
         jobs: worker processes for each trial's runs (its tracks x scenarios, run side by
             side in a spawned pool; None: the CPU cores, at most the runs of a trial). The
             trials stay in order and every run is the one a single process makes, so the
@@ -130,6 +133,7 @@ class TuneConfig:
     scenarios: tuple[str, ...] = ("nominal-rtk",)
     model: Path | None = None
     start: Path | None = None
+    mpc_options: Mapping[str, Any] = field(default_factory=dict)
     jobs: int | None = None
     progress: bool = True
     _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
@@ -146,6 +150,16 @@ class TuneConfig:
             raise ValueError(f"TuneConfig: {self.controller} cannot drive the {vdef.name}")
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
             raise ValueError(f"TuneConfig.trials must be an integer >= 1, got {self.trials!r}")
+        opts = dict(self.mpc_options)
+        if opts and self.controller != experiments.NNILQR:
+            raise ValueError(f"TuneConfig.mpc_options: only nnilqr has them, not {self.controller}")
+        if "horizon" in opts:
+            raise ValueError("TuneConfig.mpc_options: the horizon is searched, not fixed")
+        try:
+            MPCConfig(**opts)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"TuneConfig.mpc_options: {err}") from None
+        object.__setattr__(self, "mpc_options", opts)
         j = self.jobs
         if j is not None and (isinstance(j, bool) or not isinstance(j, int) or j < 1):
             raise ValueError(f"TuneConfig.jobs must be an integer >= 1 or None, got {j!r}")
@@ -290,10 +304,12 @@ def _run(
     refs: dict[str, Reference],
     cache: dict[Any, Any],
     model: dynamics.MLPModel | None,
+    mpc_options: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """One run of the controller with ``settings`` on ``track`` under ``scenario_name``: its
-    row (true ACE, MVE, completion, measured ACE). ``refs`` and ``cache`` (the MPC's problems,
-    valid for one ``settings``) are kept by the caller between runs."""
+    """One run of the controller with ``settings`` (and, ``nnilqr``, the fixed ``mpc_options``)
+    on ``track`` under ``scenario_name``: its row (true ACE, MVE, completion, measured ACE).
+    ``refs`` and ``cache`` (the MPC's problems, valid for one ``settings``) are kept by the
+    caller between runs."""
     vdef = vehicles.get(vehicle)
     if track not in refs:
         refs[track] = load_track(track, vehicle)
@@ -305,7 +321,8 @@ def _run(
             cache.clear()
             cache["settings"] = key
         ctrl = experiments.make_mpc(
-            vdef, model, ref, config=MPCConfig(horizon=settings["horizon"]),
+            vdef, model, ref,
+            config=MPCConfig(horizon=settings["horizon"], **(mpc_options or {})),
             weights=settings["weights"], cache=cache.setdefault("problems", {}),
         )  # fmt: skip
     else:
@@ -330,6 +347,7 @@ def _worker_run(
     track: str,
     scenario_name: str,
     seed: int,
+    mpc_options: Mapping[str, Any],
 ) -> dict[str, Any]:
     """:func:`_run` in a pool worker, its tracks, problems and model kept in :data:`_WORKER`."""
     models = _WORKER.setdefault("models", {})
@@ -338,7 +356,9 @@ def _worker_run(
     model = None if model_path is None else models[model_path]
     refs = _WORKER.setdefault("refs", {})
     cache = _WORKER.setdefault("cache", {})
-    return _run(vehicle, controller, settings, track, scenario_name, seed, refs, cache, model)
+    return _run(
+        vehicle, controller, settings, track, scenario_name, seed, refs, cache, model, mpc_options
+    )
 
 
 def evaluate(
@@ -358,7 +378,7 @@ def evaluate(
     if pool is None:
         rows = [
             _run(config.vehicle, config.controller, settings, name, sc_name, config.seed, refs,
-                 cache, model)
+                 cache, model, config.mpc_options)
             for name, sc_name in pairs
         ]  # fmt: skip
     else:
@@ -366,7 +386,7 @@ def evaluate(
         with experiments.interrupts_ignored():  # workers spawned here ignore Ctrl-C
             futures = [
                 pool.submit(_worker_run, config.vehicle, config.controller, path, settings,
-                            name, sc_name, config.seed)
+                            name, sc_name, config.seed, config.mpc_options)
                 for name, sc_name in pairs
             ]  # fmt: skip
         rows = [f.result() for f in futures]
@@ -492,11 +512,16 @@ def _study(
     }
 
 
-def config_toml(controller: str, vehicle: str, values: Mapping[str, float]) -> str:
+def config_toml(
+    controller: str,
+    vehicle: str,
+    values: Mapping[str, float],
+    mpc_options: Mapping[str, Any] | None = None,
+) -> str:
     """The tuned settings as TOML (module docstring, "Outputs"): ``controller`` and
-    ``vehicle`` keys, then ``[mpc]`` and ``[weights]`` (``nnilqr``, read by
-    ``control_config.effective``) or ``[params]`` (a baseline, read by
-    ``baselines.load_params``)."""
+    ``vehicle`` keys, then ``[mpc]`` (the horizon and the fixed ``mpc_options``) and
+    ``[weights]`` (``nnilqr``, read by ``control_config.effective``) or ``[params]`` (a
+    baseline, read by ``baselines.load_params``)."""
     settings = build(controller, vehicle, values)
     data: dict[str, Any] = {"controller": controller, "vehicle": vehicles.get(vehicle).name}
     if controller == experiments.NNILQR:
@@ -505,7 +530,7 @@ def config_toml(controller: str, vehicle: str, values: Mapping[str, float]) -> s
         weights["control"] = [float(c) for c in w.control]
         if w.control_rate is not None:
             weights["control_rate"] = [float(c) for c in w.control_rate]
-        data.update(mpc={"horizon": settings["horizon"]}, weights=weights)
+        data.update(mpc={"horizon": settings["horizon"], **(mpc_options or {})}, weights=weights)
     else:
         p = settings["params"]
         data["params"] = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)
@@ -529,7 +554,9 @@ def write(results: Mapping[str, Any], out_dir: Path, force: bool = False) -> dic
             raise FileExistsError(f"{', '.join(there)} exist(s): pass --force to overwrite")
     out_dir.mkdir(parents=True, exist_ok=True)
     texts = {
-        "toml": config_toml(c, v, results["best"]["values"]),
+        "toml": config_toml(
+            c, v, results["best"]["values"], results["config"].get("mpc_options") or None
+        ),
         "json": json.dumps(stress._no_nan(dict(results)), indent=2) + "\n",
     }
     for k, text in texts.items():
