@@ -140,21 +140,23 @@ def test_the_diagnostics_carry_the_plans_ood_score_and_ensemble_spread() -> None
     class Scored(ScriptedController):
         def step(self, obs: Observation) -> tuple[np.ndarray, StepRecord]:
             u, rec = super().step(obs)
-            return u, dataclasses.replace(rec, ood=0.4, spread=0.07)
+            return u, dataclasses.replace(rec, ood=0.4, spread=0.07, yaw_gain=0.93)
 
     loop = ControlLoop(Scored("warthog", np.array([1.0, 0.0])), LoopConfig())
     _, rep = loop.tick(0.0)
     assert math.isnan(rep.spread) and math.isnan(rep.ood)  # no plan yet
+    assert math.isnan(rep.yaw_gain)
     loop.on_odometry(0.01, 0.0, 0.0, 0.0, 0.5, 0.0)
     plan = loop.solve(0.02)
     assert plan is not None and plan.spread == 0.07 and plan.ood == 0.4
+    assert plan.yaw_gain == 0.93
     _, rep = loop.tick(0.03)
-    assert rep.spread == 0.07 and rep.ood == 0.4
+    assert rep.spread == 0.07 and rep.ood == 0.4 and rep.yaw_gain == 0.93
     # a controller whose records carry no spread (a baseline's): NaN
     loop = ControlLoop(ScriptedController("warthog", np.array([1.0, 0.0])), LoopConfig())
     loop.on_odometry(0.01, 0.0, 0.0, 0.0, 0.5, 0.0)
     _, rep = _cycle(loop, 0.02)
-    assert math.isnan(rep.spread)
+    assert math.isnan(rep.spread) and math.isnan(rep.yaw_gain)
 
 
 def test_stale_odometry_latches_safe_stop_until_reset() -> None:

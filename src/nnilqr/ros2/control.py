@@ -60,9 +60,10 @@ Publications:
   ``nnilqr/control`` per tick: level OK / WARN (fallback) / ERROR (safe stop), message the
   status, values ``status, safe_stop, latched, solve_ms, cross_track, odom_age,
   deadline_misses, ticks, fallback, iterations, tick_ms, plan_age, advanced, solves,
-  solve_overruns, late_ticks, ood, spread`` (:class:`~nnilqr.ros2.core.TickReport`; ``ood`` is
-  the OOD score against the model's training coverage, NaN without one; ``spread`` the model
-  ensemble's predictive spread, NaN without an ensemble).
+  solve_overruns, late_ticks, ood, spread, yaw_gain`` (:class:`~nnilqr.ros2.core.TickReport`;
+  ``ood`` is the OOD score against the model's training coverage, NaN without one; ``spread``
+  the model ensemble's predictive spread, NaN without an ensemble; ``yaw_gain`` the fitted yaw
+  gain the plan used, NaN unless ``mpc.yaw_gain``).
 
 Threads: the MPC runs in its own solver thread (:class:`~nnilqr.ros2.core.SolverThread`, one
 solve per fresh odometry message); a ``SingleThreadedExecutor`` runs the subscriptions and the
@@ -237,6 +238,7 @@ def _status_msg(rep: TickReport, stamp):  # -> DiagnosticArray
         "solves": str(rep.solves),
         "ood": f"{rep.ood:.3f}",
         "spread": f"{rep.spread:.4f}",
+        "yaw_gain": f"{rep.yaw_gain:.4f}",
         "solve_overruns": str(rep.solve_overruns),
         "late_ticks": str(rep.late_ticks),
     }

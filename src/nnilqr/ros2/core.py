@@ -589,6 +589,8 @@ class Plan:
         ood: the controller's OOD score of the state it solved from (NaN when it has none).
         spread: the controller's ensemble spread of the solve (``StepRecord.spread``; NaN
             without an ensemble or when the step did not solve).
+        yaw_gain: the yaw gain the solve planned with (``StepRecord.yaw_gain``; NaN unless
+            ``MPCConfig.yaw_gain``).
     """
 
     t: float
@@ -602,6 +604,7 @@ class Plan:
     seq: int
     ood: float = math.nan
     spread: float = math.nan
+    yaw_gain: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -634,6 +637,8 @@ class TickReport:
         spread: the ensemble's predictive spread of the latest plan (``StepRecord.spread``,
             whitened output units; NaN without an ensemble, before the first plan, or when
             that solve failed).
+        yaw_gain: the latest plan's yaw gain (``StepRecord.yaw_gain``; NaN unless
+            ``MPCConfig.yaw_gain``, and before the first plan).
     """
 
     status: str
@@ -654,6 +659,7 @@ class TickReport:
     late_ticks: int = 0
     ood: float = math.nan
     spread: float = math.nan
+    yaw_gain: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -843,6 +849,7 @@ class ControlLoop:
                 seq=self.solves,
                 ood=float(getattr(rec, "ood", math.nan)),
                 spread=float(getattr(rec, "spread", math.nan)),
+                yaw_gain=float(getattr(rec, "yaw_gain", math.nan)),
             )
             self._plan = plan
             return plan
@@ -890,6 +897,7 @@ class ControlLoop:
             late_ticks=self.late_ticks,
             ood=math.nan if plan is None else plan.ood,
             spread=math.nan if plan is None else plan.spread,
+            yaw_gain=math.nan if plan is None else plan.yaw_gain,
         )
 
     def tick(self, now: float | None = None) -> tuple[NDArray[np.float64], TickReport]:
