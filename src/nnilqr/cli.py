@@ -104,6 +104,18 @@ TimeOpt = Annotated[
 ForceOpt = Annotated[bool, typer.Option("--force", help="Overwrite the output file if it exists.")]
 
 
+def _jobs_option(note: str = "") -> Any:
+    """The ``--jobs/-j`` option of a command that runs closed loops in a worker pool (default:
+    the CPU cores); ``note`` is appended to its help."""
+    return Annotated[
+        int | None,
+        typer.Option(
+            "--jobs", "-j", min=1,
+            help=f"Worker processes (default: the CPU cores).{' ' + note if note else ''}",
+        ),
+    ]  # fmt: skip
+
+
 def _vehicle(text: str) -> Any:
     """The :class:`~nnilqr.vehicles.definition.VehicleDef` of ``--vehicle``."""
     from nnilqr import vehicles
@@ -1567,16 +1579,7 @@ def paper(
         Path | None,
         typer.Option("--real-data", help="Folder of the real logs (default ../shared/data/real)."),
     ] = None,
-    jobs: Annotated[
-        int | None,
-        typer.Option(
-            "--jobs",
-            "-j",
-            min=1,
-            help="Worker processes for the trainings and runs (default: the CPU cores). "
-            "Results do not depend on it.",
-        ),
-    ] = None,
+    jobs: _jobs_option("The trainings and runs share them; results do not depend on it.") = None,
     force: Annotated[
         bool,
         typer.Option("--force", help="Replace OUT if it exists (once the new run is complete)."),
@@ -1674,10 +1677,7 @@ def faults_cmd(
     seeds: Annotated[
         int | None, typer.Option(min=1, help="Seeds per run (default 5; quick 1).")
     ] = None,
-    jobs: Annotated[
-        int | None,
-        typer.Option("--jobs", "-j", min=1, help="Worker processes (default: the CPU cores)."),
-    ] = None,
+    jobs: _jobs_option() = None,
     list_kinds: Annotated[
         bool, typer.Option("--list", help="List the fault kinds with what each models.")
     ] = False,
@@ -1812,10 +1812,7 @@ def stress_cmd(
             "its files. E.g. speed-tuned=tuned/gem-speed.",
         ),
     ] = None,
-    jobs: Annotated[
-        int | None,
-        typer.Option("--jobs", "-j", min=1, help="Worker processes (default: the CPU cores)."),
-    ] = None,
+    jobs: _jobs_option() = None,
     list_scenarios: Annotated[
         bool, typer.Option("--list", help="List the scenarios with what each changes.")
     ] = False,
@@ -1924,16 +1921,9 @@ def tune_cmd(
             "finds better.",
         ),
     ] = None,
-    jobs: Annotated[
-        int | None,
-        typer.Option(
-            "--jobs",
-            "-j",
-            min=1,
-            help="Worker processes for each trial's runs (tracks x scenarios side by side; "
-            "default: the CPU cores). The study is the same for any number.",
-        ),
-    ] = None,
+    jobs: _jobs_option(
+        "Each trial's runs (tracks x scenarios) side by side; the study is the same for any number."
+    ) = None,
     mpc_config: Annotated[
         Path | None,
         typer.Option(
