@@ -447,9 +447,25 @@ def test_the_yaw_gain_finds_the_measured_over_the_kinematic_yaw_rate() -> None:
         assert g.skipped == 0
     g = YawGain(wheelbase=2.5)
     _turn(g, 0.2, 6.0, v=8.0, steer=0.12)
-    assert g.gain == 0.5  # clipped to its bounds
+    assert g.gain == 0.7  # clipped to its bounds
     g.reset()
     assert (g.gain, g.skipped) == (1.0, 0)
+
+
+def test_the_yaw_gain_ignores_a_steering_offset_and_the_observation_rate() -> None:
+    """A straight driven with the steering sensor 0.01 rad off zero (measured yaw rate 0), at
+    5 and at 10 m/s: not a turn, so the gain stays at the geometry's 1; and a bend observed
+    at 30 Hz and at 100 Hz gives the same gain (each row weighs its share of the memory)."""
+    for v in (5.0, 10.0):
+        g = YawGain(wheelbase=1.75)
+        _turn(g, 0.0, 10.0, v=v, steer=0.01)
+        assert g.gain == 1.0
+    gains = []
+    for hz in (30, 100):
+        g = YawGain(wheelbase=1.75)
+        _turn(g, 0.85, 1.5, v=6.0, steer=0.05, dt=1 / hz)  # 0.17 rad/s: the prior still counts
+        gains.append(g.gain)
+    assert 0.85 < gains[0] < 0.95 and gains[1] == pytest.approx(gains[0], abs=0.005)
 
 
 @settings(max_examples=60, deadline=None)

@@ -697,7 +697,7 @@ def test_the_yaw_gain_is_fitted_from_the_observations_and_planned_with() -> None
 
     on = records(MPCConfig(yaw_gain=True))
     gains = np.array([r.yaw_gain for r in on if r.iterations > 0])
-    assert gains.size > 60 and np.all((gains >= 0.5) & (gains <= 1.5))
+    assert gains.size > 60 and np.all((gains >= 0.7) & (gains <= 1.3))
     assert gains[-1] == pytest.approx(ratio, abs=0.02)
     assert not any(r.safe_stop for r in on)
     off = records(MPCConfig())

@@ -83,6 +83,29 @@ def test_fixed_mpc_options_are_checked(tmp_path) -> None:
         tune.TuneConfig("gem", "nnilqr", model=model, mpc_options={"yaw_gain": "yes"})
     cfg = tune.TuneConfig("gem", "nnilqr", model=model, mpc_options={"yaw_gain": True})
     assert cfg.mpc_options == {"yaw_gain": True}
+    with pytest.raises(ValueError, match="kinematic bicycle"):
+        tune.TuneConfig("warthog", "nnilqr", model=model, mpc_options={"yaw_gain": True})
+    # a start file's fixed settings are kept by a re-tune that names none, and must agree
+    values = {"cross_track": 2.5, "horizon": 45}
+    start = tmp_path / "nnilqr.toml"
+    start.write_text(tune.config_toml("nnilqr", "gem", values, {"yaw_gain": True}))
+    assert tune.mpc_options_from_file("gem", start) == {"yaw_gain": True}
+    cfg = tune.TuneConfig("gem", "nnilqr", model=model, trials=3, start=start)
+    assert cfg.mpc_options == {"yaw_gain": True}
+    with pytest.raises(ValueError, match="fixes"):
+        tune.TuneConfig("gem", "nnilqr", model=model, trials=3, start=start,
+                        mpc_options={"yaw_gain": False})  # fmt: skip
+    # what the settings loader refuses, the options refuse: another vehicle, a baseline's file
+    with pytest.raises(ValueError, match="gem"):
+        tune.mpc_options_from_file("warthog", start)
+    other = tmp_path / "stanley.toml"
+    other.write_text(tune.config_toml("stanley", "gem", {}))
+    with pytest.raises(ValueError):
+        tune.mpc_options_from_file("gem", other)
+    paper = tmp_path / "paper.toml"
+    paper.write_text('formulation = "paper"\n[mpc]\nyaw_gain = true\n')
+    with pytest.raises(ValueError, match="frenet"):
+        tune.mpc_options_from_file("gem", paper)
 
 
 def test_bad_configuration_is_one_clear_error(tmp_path) -> None:

@@ -394,14 +394,21 @@ class YawGain:
     period since the last one: the measured yaw rate ``w = wrap(heading - heading_prev) / dt``
     against the kinematic ``k = v_mean tan(phi_mean) / wheelbase`` (means of the period's two
     ends), as one row of the least squares ``w = g k``, in information form with regularized
-    forgetting (``lambda = exp(-dt / memory)``, per second of driving, whatever the period):
+    forgetting over time (``lambda = exp(-dt / memory)``, ``a = 1 - lambda``: each row weighs
+    its share of the memory, so the fit does not depend on the observation rate):
 
-        I_t = lambda I_{t-1} + k^2 + (1 - lambda) prior_weight,
-        e_t = lambda e_{t-1} + k w + (1 - lambda) prior_weight,        g = e_t / I_t
+        I_t = lambda I_{t-1} + a (prior_weight + k^2),
+        e_t = lambda e_{t-1} + a (prior_weight + k w),        g = e_t / I_t
 
-    so ``g`` is 1 until the vehicle turns (``prior_weight``, (rad/s)^2, is what the prior
-    weighs against the data: a bend at 0.3 rad/s outweighs it within a period, a straight at
-    0.01 rad/s never does), and the gain returned is clipped to ``bounds``.
+    A row counts only while the vehicle steers (``|phi_mean| >= min_steer`` rad) at
+    ``|v_mean| >= min_speed`` m/s: near the straight-ahead angle the steering sensor's zero
+    offset ``phi_0`` is as large as the angle itself, and a straight driven with it would drag
+    the gain toward 0; there the data term is left out (the prior still pulls the gain back to
+    1 over the memory). In a bend at ``phi`` such an offset still biases the gain by about
+    ``phi_0 / phi`` (a 0.005 rad offset: 5 % at 0.1 rad), so the steering zero is worth
+    calibrating. ``prior_weight``, (rad/s)^2, is the squared kinematic yaw rate at which the
+    prior weighs as much as the data (at 0.3 rad/s a bend's data outweighs the default 100
+    times). The gain returned is clipped to ``bounds``.
 
     Whatever the inputs, the gain is finite and within ``bounds``: a non-finite value, a
     period that is not positive or longer than ``max_gap`` s (a pause in the observations: no
@@ -411,8 +418,12 @@ class YawGain:
     Args:
         wheelbase: ``L``, m (> 0).
         memory: s (> 0), the forgetting's time constant. Default 2 s: a bend's worth.
-        prior_weight: (rad/s)^2 (> 0), default 0.05.
-        bounds: ``(low, high)`` of the gain, ``0 < low <= 1 <= high``; default (0.5, 1.5).
+        prior_weight: (rad/s)^2 (> 0), default 0.001.
+        bounds: ``(low, high)`` of the gain, ``0 < low <= 1 <= high``; default (0.7, 1.3):
+            the MPC never plans a turn more than 1.4 times or less than 0.77 times the
+            geometry's.
+        min_steer: rad (> 0), default 0.03 (three times a 0.01 rad sensor zero offset).
+        min_speed: m/s (> 0), default 1.
         max_gap: s, default 0.5.
         max_yaw_rate: rad/s, default 3.
     """
@@ -421,14 +432,17 @@ class YawGain:
         self,
         wheelbase: float,
         memory: float = 2.0,
-        prior_weight: float = 0.05,
-        bounds: tuple[float, float] = (0.5, 1.5),
+        prior_weight: float = 0.001,
+        bounds: tuple[float, float] = (0.7, 1.3),
+        min_steer: float = 0.03,
+        min_speed: float = 1.0,
         max_gap: float = 0.5,
         max_yaw_rate: float = 3.0,
     ) -> None:
         for name, v in (
             ("wheelbase", wheelbase), ("memory", memory), ("prior_weight", prior_weight),
-            ("max_gap", max_gap), ("max_yaw_rate", max_yaw_rate),
+            ("min_steer", min_steer), ("min_speed", min_speed), ("max_gap", max_gap),
+            ("max_yaw_rate", max_yaw_rate),
         ):  # fmt: skip
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"YawGain.{name} must be finite and > 0, got {v!r}")
@@ -436,7 +450,8 @@ class YawGain:
         if not (0.0 < lo <= 1.0 <= hi and math.isfinite(hi)):
             raise ValueError(f"YawGain.bounds must satisfy 0 < low <= 1 <= high, got {bounds!r}")
         self.wheelbase, self.memory, self.prior_weight = float(wheelbase), memory, prior_weight
-        self.bounds, self.max_gap, self.max_yaw_rate = (lo, hi), max_gap, max_yaw_rate
+        self.bounds, self.min_steer, self.min_speed = (lo, hi), min_steer, min_speed
+        self.max_gap, self.max_yaw_rate = max_gap, max_yaw_rate
         self.reset()
 
     def reset(self) -> None:
@@ -461,10 +476,13 @@ class YawGain:
         if not (0.0 < dt <= self.max_gap) or not abs(w) <= self.max_yaw_rate:
             self.skipped += 1
             return self.gain
-        k = 0.5 * (now[2] + last[2]) * math.tan(0.5 * (now[3] + last[3])) / self.wheelbase
-        lam = math.exp(-dt / self.memory)
-        prior = (1.0 - lam) * self.prior_weight
-        info, eta = lam * self._info + k * k + prior, lam * self._eta + k * w + prior
+        v, phi = 0.5 * (now[2] + last[2]), 0.5 * (now[3] + last[3])
+        k = v * math.tan(phi) / self.wheelbase
+        a = -math.expm1(-dt / self.memory)  # 1 - lambda
+        info = (1.0 - a) * self._info + a * self.prior_weight
+        eta = (1.0 - a) * self._eta + a * self.prior_weight
+        if abs(phi) >= self.min_steer and abs(v) >= self.min_speed:  # a turn: a row of data
+            info, eta = info + a * k * k, eta + a * k * w
         if not (math.isfinite(info) and math.isfinite(eta) and info > 0.0):
             self.skipped += 1
             return self.gain

@@ -1929,7 +1929,8 @@ def tune_cmd(
         typer.Option(
             "--mpc-config",
             help="nnilqr: an mpc.toml whose [mpc] settings every trial uses and the tuned file "
-            "keeps (e.g. yaw_gain = true); its horizon, if any, is left to the search.",
+            "keeps (e.g. yaw_gain = true); its horizon, if any, is left to the search. Without "
+            "it, a --start file's [mpc] settings are kept.",
         ),
     ] = None,
     force: ForceOpt = False,
@@ -1962,7 +1963,7 @@ def tune_cmd(
             vehicle=vehicle, controller=controller, trials=trials,
             train_tracks=_split(train) or (), eval_tracks=_split(evaluate) or (),
             seed=seed, model=model, start=start, jobs=jobs,
-            mpc_options=_mpc_options(mpc_config),
+            mpc_options=tune.mpc_options_from_file(vehicle, mpc_config) if mpc_config else {},
             **({"scenarios": tuple(_split(scenarios))} if scenarios else {}),
         )  # fmt: skip
         paths = [out / f"{controller}.toml", out / f"{controller}-tune.json"]
@@ -1980,22 +1981,6 @@ def tune_cmd(
         f"{ev['default']['objective']:.3f}, tuned {ev['tuned']['objective']:.3f}"
     )
     console.print(f"wrote {written['toml']}, {written['json']}")
-
-
-def _mpc_options(path: Path | None) -> dict[str, Any]:
-    """The ``[mpc]`` table of an mpc.toml, its horizon left out (``tune --mpc-config``)."""
-    if path is None:
-        return {}
-    import tomllib
-
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise ValueError(f"--mpc-config {path}: {err}") from None
-    table = data.get("mpc", {})
-    if not isinstance(table, dict):
-        raise ValueError(f"--mpc-config {path}: [mpc] must be a table")
-    return {k: v for k, v in table.items() if k != "horizon"}
 
 
 @config_app.command("show")

@@ -776,6 +776,24 @@ def _worker_ready() -> int:
     return os.getpid()
 
 
+def start_pool(jobs: int) -> ProcessPoolExecutor:
+    """A spawned pool of ``jobs`` workers, started now: under the worker environment
+    (:func:`_worker_environment`; a pool spawns its processes only as tasks are submitted, so
+    each worker is made to start here, before the environment is restored) and ignoring
+    Ctrl-C (:func:`interrupts_ignored`). A worker that cannot start raises here."""
+    ctx = multiprocessing.get_context("spawn")  # JAX is not fork-safe
+    with _worker_environment(), interrupts_ignored():
+        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_worker_init)
+        started = [pool.submit(_worker_ready) for _ in range(jobs)]
+    try:
+        for f in started:
+            f.result()
+    except BaseException:
+        stop_pool(pool)
+        raise
+    return pool
+
+
 def _train_job(job: _TrainJob, config: PaperConfig) -> dict[str, Any]:
     """Worker task: train one model, save it to ``job.path``; returns its summary and times."""
     t0, c0 = time.perf_counter(), time.process_time()

@@ -1593,7 +1593,8 @@ class Solver:
             pedals.overlap_weight, pedals.braking_from,
         )  # fmt: skip
         self._dt = float(problem.dt)
-        #: the kernel's float parameters (geometry, lever, pedals); the lever is set per solve
+        #: the kernel's float parameters (geometry, lever, pedals); the wheelbase (``L`` over the
+        #: yaw gain) and the lever are set per solve
         self._pf = np.array([*self._geometry, 0.0, *self._pedals], dtype=np.float64)
         self._model_leaves: list[Any] | None = None  # the packed parameters' arrays, kept
         self._model_copies: list[tuple[int, NDArray]] = []  # copies of the mutable ones
@@ -1678,7 +1679,11 @@ class Solver:
         """The bicycle's wheelbase for the kernel: ``L / yaw_gain`` (its yaw rate ``v tan(phi)
         / L`` scaled by the gain, ``TrackingProblem.make_params``); other families: 1."""
         L = self._geometry[1]
-        return L / yaw_gain if self._pi[0] == _BICYCLE else L
+        if self._pi[0] != _BICYCLE:
+            return L
+        if not (math.isfinite(yaw_gain) and yaw_gain > 0.0):
+            raise ValueError(f"yaw_gain must be finite and > 0, got {yaw_gain!r}")
+        return L / yaw_gain
 
     def _run(self, x0, U0, lo, hi, mu, ref, w, lever, mlp, yaw_gain=1.0) -> ilqr.Solution:
         N, m = U0.shape

@@ -421,8 +421,9 @@ class MPCConfig:
             one, whitened units; beyond it the adapter falls back to the trained model.
         yaw_gain: scale the kinematic bicycle's yaw rate ``v tan(phi) / L`` by the measured
             over the kinematic yaw rate, fitted online on the observations so far
-            (:class:`~nnilqr.adaptation.YawGain`: past data only, 1 on straights, clipped to
-            [0.5, 1.5]), so that a car that understeers in fast bends is planned as one.
+            (:class:`~nnilqr.adaptation.YawGain`: past data only, from the periods the
+            vehicle steers, back to 1 on long straights, clipped to [0.7, 1.3]), so that a car
+            that understeers in fast bends is planned as one.
             Default False (the geometry, as in the paper). Bicycle problems only (other
             families learn their yaw rate). ``StepRecord.yaw_gain`` records it.
         yaw_gain_memory: s (> 0), the fit's forgetting time constant (default 2 s).

@@ -63,7 +63,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -679,10 +678,8 @@ def run_suite(
     models: dict[str, Path] = {v: Path(p) for v, p in config.models.items()}
     need = sorted({t.vehicle for t in tasks if t.controller == experiments.NNILQR} - set(models))
     t0 = time.perf_counter()
-    ctx = multiprocessing.get_context("spawn")  # JAX is not fork-safe
     jobs = max(1, min(config.workers, len(tasks)))
-    with experiments._worker_environment(), experiments.interrupts_ignored():
-        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=experiments._worker_init)
+    pool = experiments.start_pool(jobs)
     try:
         with experiments._progress_bar(console, config.progress) as bar:
             if need:

@@ -27,6 +27,11 @@ this tuner wrote, e.g. the one a controller ships with) its parameters are the s
 simulation keeps the old set unless the search finds a better one. The same number of
 trials (``trials``, the enqueued ones included) is the budget of every controller.
 
+Each trial's runs may run side by side in worker processes (``TuneConfig.jobs``; the trials
+stay in order, so the study does not depend on it), and an ``nnilqr`` study may fix
+``MPCConfig`` settings for every trial (``TuneConfig.mpc_options``, e.g. the yaw gain; a
+``start`` file's are kept by default), which its tuned file keeps.
+
 Tracks: names of ``tracks.load_reference``, or ``s-curve:SECONDS`` for the short S-curve of
 ``stress.short_reference`` (tests). Training and evaluation tracks must be disjoint.
 
@@ -43,7 +48,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -116,7 +120,9 @@ class TuneConfig:
             parameters are the second trial (module docstring), or None.
         mpc_options: ``nnilqr`` only: fixed ``MPCConfig`` settings of every trial (say
             ``{"yaw_gain": True}``), written into the tuned file's ``[mpc]`` beside the
-            horizon; the horizon itself is the search's.
+            horizon; the horizon itself is the search's. Empty with a ``start`` file: that
+            file's fixed settings (:func:`mpc_options_from_file`), so a re-tune keeps them;
+            given, they must equal the start file's where it fixes any.
         jobs: worker processes for each trial's runs (its tracks x scenarios, run side by
             side in a spawned pool; None: the CPU cores, at most the runs of a trial). The
             trials stay in order and every run is the one a single process makes, so the
@@ -133,7 +139,7 @@ class TuneConfig:
     scenarios: tuple[str, ...] = ("nominal-rtk",)
     model: Path | None = None
     start: Path | None = None
-    mpc_options: Mapping[str, Any] = field(default_factory=dict)
+    mpc_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
     jobs: int | None = None
     progress: bool = True
     _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
@@ -159,6 +165,11 @@ class TuneConfig:
             MPCConfig(**opts)
         except (TypeError, ValueError) as err:
             raise ValueError(f"TuneConfig.mpc_options: {err}") from None
+        if opts.get("yaw_gain") and vdef.kinematics != "kinematic-bicycle":
+            raise ValueError(
+                f"TuneConfig.mpc_options: yaw_gain scales a kinematic bicycle's yaw rate; the "
+                f"{vdef.name} is {vdef.kinematics}"
+            )
         object.__setattr__(self, "mpc_options", opts)
         j = self.jobs
         if j is not None and (isinstance(j, bool) or not isinstance(j, int) or j < 1):
@@ -188,6 +199,16 @@ class TuneConfig:
                 raise ValueError("TuneConfig: start is the second trial; trials must be >= 2")
             values = values_from_file(self.controller, vdef.name, self.start)  # errors now
             object.__setattr__(self, "_start_values", values)
+            if self.controller == experiments.NNILQR:  # the start's fixed [mpc] settings
+                fixed = mpc_options_from_file(vdef.name, self.start)
+                if not self.mpc_options:
+                    object.__setattr__(self, "mpc_options", fixed)
+                elif fixed and fixed != dict(self.mpc_options):
+                    raise ValueError(
+                        f"TuneConfig: the start file {self.start} fixes [mpc] {fixed}, "
+                        f"mpc_options {dict(self.mpc_options)}: give the same (or none, to "
+                        "keep the start file's)"
+                    )
         if self.controller == experiments.NNILQR:
             if self.model is None or not Path(self.model).is_file():
                 raise ValueError(f"TuneConfig.model: nnilqr needs a model file, got {self.model}")
@@ -287,6 +308,29 @@ def values_from_file(controller: str, vehicle: str, path: str | Path) -> dict[st
     return out
 
 
+def mpc_options_from_file(vehicle: str, path: str | Path) -> dict[str, Any]:
+    """The fixed ``MPCConfig`` settings of an ``nnilqr`` settings file (``mpc.toml``, or a file
+    this tuner wrote): the ``[mpc]`` keys it sets, the horizon aside (the search's), read and
+    checked by ``control_config.effective`` (its vehicle, controller and values).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the loader's message; or a formulation other than ``"frenet"`` (the one
+            the tuner searches).
+    """
+    import tomllib
+
+    from nnilqr.control_config import effective
+
+    cc = effective(vehicles.get(vehicle), path)
+    if cc.formulation != "frenet":
+        raise ValueError(
+            f"{path}: formulation {cc.formulation!r}; the tuner searches the frenet formulation"
+        )
+    table = tomllib.loads(Path(path).read_text()).get("mpc", {})
+    return {k: getattr(cc.mpc, k) for k in table if k not in ("horizon", "weights")}
+
+
 def load_track(name: str, vehicle: str) -> Reference:
     """A track by name, or ``s-curve:SECONDS`` (module docstring)."""
     if name.startswith("s-curve:"):
@@ -383,12 +427,11 @@ def evaluate(
         ]  # fmt: skip
     else:
         path = None if config.model is None else str(config.model)
-        with experiments.interrupts_ignored():  # workers spawned here ignore Ctrl-C
-            futures = [
-                pool.submit(_worker_run, config.vehicle, config.controller, path, settings,
-                            name, sc_name, config.seed, config.mpc_options)
-                for name, sc_name in pairs
-            ]  # fmt: skip
+        futures = [
+            pool.submit(_worker_run, config.vehicle, config.controller, path, settings,
+                        name, sc_name, config.seed, config.mpc_options)
+            for name, sc_name in pairs
+        ]  # fmt: skip
         rows = [f.result() for f in futures]
     done = [r for r in rows if r["completed"]]
     if len(done) < len(rows):
@@ -407,10 +450,7 @@ def _pool(config: TuneConfig) -> tuple[ProcessPoolExecutor | None, int]:
     jobs = min(experiments.worker_count(config.jobs), runs)
     if jobs <= 1:
         return None, 1
-    ctx = multiprocessing.get_context("spawn")  # JAX is not fork-safe
-    with experiments._worker_environment():
-        pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=experiments._worker_init)
-    return pool, jobs
+    return experiments.start_pool(jobs), jobs
 
 
 def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:

@@ -590,7 +590,7 @@ class Plan:
         spread: the controller's ensemble spread of the solve (``StepRecord.spread``; NaN
             without an ensemble or when the step did not solve).
         yaw_gain: the yaw gain the solve planned with (``StepRecord.yaw_gain``; NaN unless
-            ``MPCConfig.yaw_gain``).
+            ``MPCConfig.yaw_gain``, and when the step did not solve).
     """
 
     t: float
@@ -638,7 +638,7 @@ class TickReport:
             whitened output units; NaN without an ensemble, before the first plan, or when
             that solve failed).
         yaw_gain: the latest plan's yaw gain (``StepRecord.yaw_gain``; NaN unless
-            ``MPCConfig.yaw_gain``, and before the first plan).
+            ``MPCConfig.yaw_gain``, before the first plan, and when that solve failed).
     """
 
     status: str

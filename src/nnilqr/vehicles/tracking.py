@@ -954,6 +954,10 @@ class TrackingProblem:
                     f"{self.vehicle}: model_step must return the next model state "
                     f"[{kin.model_dim}] {kin.state_names[: kin.model_dim]}, got shape {shape}"
                 )
+        if check and not _is_traced(yaw_gain):
+            g = float(np.asarray(yaw_gain))
+            if not (math.isfinite(g) and g > 0.0):
+                raise ValueError(f"{self.vehicle}: yaw_gain must be finite and > 0, got {g!r}")
         q = jnp.asarray(w.error_diagonal)
         rate = w.control_rate if w.control_rate is not None else (0.0,) * self.m
         return {
