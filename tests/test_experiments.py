@@ -485,7 +485,8 @@ def test_jobs_is_validated(jobs: object) -> None:
     with pytest.raises(ValueError, match=r"PaperConfig\.jobs"):
         experiments.PaperConfig(jobs=jobs)  # type: ignore[arg-type]
     assert experiments.PaperConfig(jobs=3).workers == 3
-    assert experiments.PaperConfig().workers == (os.cpu_count() or 1)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert experiments.PaperConfig().workers == cores
 
 
 def test_models_trained_on_simulated_driving_carry_their_coverage() -> None:

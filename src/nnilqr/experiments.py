@@ -178,7 +178,8 @@ class PaperConfig:
         progress: show progress bars.
         sim: sensors, estimator and stopping rules of every run (default ``SimConfig()``).
         jobs: worker processes for the trainings and runs (:func:`paper`); None (default): the
-            number of CPU cores (``os.cpu_count()``). Results do not depend on it.
+            CPU cores this process may run on (:func:`worker_count`). Results do not depend
+            on it.
         mpc_config: a controller settings file (``control_config``: horizon, weights, rate
             penalties) for the iLQR controllers, or None for each vehicle's defaults; its
             formulation is ignored (``formulations`` decides), ``iterations`` wins over it.
@@ -713,8 +714,15 @@ class _WorkerState:
 
 
 def worker_count(jobs: int | None) -> int:
-    """Worker processes of a pool: ``jobs``, or the number of CPU cores when it is None."""
-    return jobs if jobs is not None else max(os.cpu_count() or 1, 1)
+    """Worker processes of a pool: ``jobs``, or when it is None the CPU cores this process may
+    run on (its affinity, as a container or ``taskset`` limits it; ``os.cpu_count()`` where
+    the platform has no affinity)."""
+    if jobs is not None:
+        return jobs
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # no sched_getaffinity (macOS, Windows)
+        return max(os.cpu_count() or 1, 1)
 
 
 #: the worker's state; set in worker processes only (:func:`_worker_init`)
