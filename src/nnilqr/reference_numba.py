@@ -165,6 +165,35 @@ def _wrap_angle(a: float) -> float:
     return math.pi - (b - math.floor(b / _TWO_PI) * _TWO_PI)
 
 
+@numba.njit(cache=True, inline="always")
+def _laps(s: float, scalars: NDArray[np.float64]) -> tuple[float, float]:
+    """``(sw, lap)``: arc length ``s`` in the path's first lap (a closed path's laps counted in
+    ``lap``; an open path's ``s`` clamped, ``lap`` 0), within ``[0, length]``."""
+    length = scalars[0]
+    if scalars[4] != 0.0:
+        lap = math.floor(s / length)
+        return min(max(s - lap * length, 0.0), length), lap
+    return min(max(s, 0.0), length), 0.0
+
+
+@numba.njit(cache=True, inline="always")
+def _piece_into(
+    c: NDArray[np.float64],
+    scalars: NDArray[np.float64],
+    i: int,
+    z: float,
+    sw: float,
+    lap: float,
+    out: NDArray[np.float64],
+    o: int,
+) -> None:
+    """``out[o : o + 5] = (x, y, heading, curvature, speed)`` of piece ``i`` at offset ``z``
+    into it, the heading continued by the trend at ``sw`` and the turning of ``lap`` laps."""
+    for q in range(5):
+        out[o + q] = _poly(c, q, i, z)
+    out[o + 2] += scalars[3] * sw + scalars[2] * lap
+
+
 @numba.njit(cache=True)
 def _sample_into(
     grid: NDArray[np.float64],
@@ -174,18 +203,9 @@ def _sample_into(
     out: NDArray[np.float64],
 ) -> None:
     """``out [5] = (x, y, heading, curvature, speed)`` at arc length ``s`` (Reference.sample)."""
-    length, turning, trend = scalars[0], scalars[2], scalars[3]
-    if scalars[4] != 0.0:
-        lap = math.floor(s / length)
-        sw = min(max(s - lap * length, 0.0), length)
-    else:
-        lap = 0.0
-        sw = min(max(s, 0.0), length)
+    sw, lap = _laps(s, scalars)
     i = _interval(grid, sw)
-    z = sw - grid[i]
-    for q in range(5):
-        out[q] = _poly(c, q, i, z)
-    out[2] += trend * sw + turning * lap
+    _piece_into(c, scalars, i, sw - grid[i], sw, lap, out, 0)
 
 
 @numba.njit(cache=True)
@@ -211,19 +231,12 @@ def _table_kernel(
     by bisection otherwise (the same interval: the largest ``i`` with ``grid[i] <= s``,
     clipped to ``[0, K - 2]``)."""
     out = np.empty((s.size, 6))
-    length, turning, trend = scalars[0], scalars[2], scalars[3]
-    closed = scalars[4] != 0.0
+    flat = out.reshape(-1)  # row j's samples at 6 j + 1, after its arc length
     last = grid.size - 2
     i = 0
     sw_prev = -np.inf
     for j in range(s.size):
-        sj = s[j]
-        if closed:
-            lap = math.floor(sj / length)
-            sw = min(max(sj - lap * length, 0.0), length)
-        else:
-            lap = 0.0
-            sw = min(max(sj, 0.0), length)
+        sw, lap = _laps(s[j], scalars)
         steps = 0
         if sw >= sw_prev:  # a few cells on from the last row's interval, else bisection
             while i < last and grid[i + 1] <= sw and steps < 8:
@@ -232,11 +245,8 @@ def _table_kernel(
         if sw < sw_prev or (steps == 8 and i < last and grid[i + 1] <= sw):
             i = _interval(grid, sw)
         sw_prev = sw
-        z = sw - grid[i]
-        out[j, 0] = sj
-        for q in range(5):
-            out[j, 1 + q] = _poly(c, q, i, z)
-        out[j, 3] += trend * sw + turning * lap
+        flat[6 * j] = s[j]
+        _piece_into(c, scalars, i, sw - grid[i], sw, lap, flat, 6 * j + 1)
     return out
 
 
