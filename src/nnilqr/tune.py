@@ -462,12 +462,13 @@ def tune(config: TuneConfig, console: Console | None = None) -> dict[str, Any]:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     console = console or Console()
     space = search_space(config.controller, config.vehicle)
-    model = dynamics.load(config.model) if config.model is not None else None
     refs: dict[str, Reference] = {}
     cache: dict[Any, Any] = {}
     trials: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     pool, workers = _pool(config)
+    # the runs' model: loaded here only when they run here (pool workers load their own)
+    model = dynamics.load(config.model) if config.model is not None and pool is None else None
 
     def objective(trial: optuna.Trial) -> float:
         values: dict[str, float] = {}
