@@ -644,7 +644,13 @@ def _wait_for(proc: subprocess.Popen, log: Path, text: str, timeout: float) -> N
             break
         time.sleep(0.2)
     tail = log.read_text(errors="replace")[-3000:]
-    raise AssertionError(f"{log.name}: no {text!r} (exit {proc.poll()}):\n{tail}")
+    # the other nodes' logs of the test (same folder) say why, e.g. a node that never published
+    others = "".join(
+        f"\n--- {o.name}:\n{o.read_text(errors='replace')[-1500:]}"
+        for o in sorted(log.parent.glob("*.log"))
+        if o != log
+    )
+    raise AssertionError(f"{log.name}: no {text!r} (exit {proc.poll()}):\n{tail}{others}")
 
 
 def _stop(proc: subprocess.Popen, timeout: float = 15.0) -> int:

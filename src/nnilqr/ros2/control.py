@@ -435,9 +435,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             now_mode = "tracking"
             if rep.safe_stop or rep.fallback:
                 now_mode = "safe_stop" if rep.safe_stop else "fallback"
-            if now_mode != mode[0]:  # log transitions, not every status change
+            # log transitions, not every status change; while stopped, also the reason's
+            # changes (no odometry -> no reference says the odometry has arrived)
+            now = now_mode if now_mode != "safe_stop" else f"{now_mode} {rep.status}"
+            if now != mode[0]:
                 node.get_logger().info(f"{now_mode} ({rep.status}, tick {rep.ticks})")
-                mode[0] = now_mode
+                mode[0] = now
             if solver.error is not None and mode[0] != "solver_error":
                 node.get_logger().error(f"solver thread failed: {solver.error!r}")
                 mode[0] = "solver_error"
