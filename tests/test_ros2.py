@@ -976,6 +976,61 @@ def test_live_on_sim_time_with_a_path_topic_and_a_params_file(
           f"s_end {s_end:.1f} m, waited {len(waiting)} ticks for the path")  # fmt: skip
 
 
+_CLOCK_SCRIPT = """
+import pathlib, signal, sys, time
+import rclpy
+from builtin_interfaces.msg import Time
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+signal.signal(signal.SIGINT, lambda *_: sys.exit(0))
+flag = pathlib.Path(sys.argv[1])
+rclpy.init()
+pub = Node("test_clock").create_publisher(Clock, "/clock", 10)
+print("publishing", flush=True)
+k = 0
+while True:  # 20 Hz from 100 s on; from 10 s on once the flag file exists
+    ns = (10 if flag.exists() else 100) * 10**9 + k * 50_000_000
+    pub.publish(Clock(clock=Time(sec=ns // 10**9, nanosec=ns % 10**9)))
+    k += 1
+    time.sleep(0.05)
+"""
+
+
+@pytest.mark.live
+@needs_ros
+def test_live_a_clock_that_jumps_back_is_reported(tmp_path: Path, warthog_model: Path) -> None:
+    """On simulated time, a clock that jumps back (a replay restarted, a second /clock
+    publisher) makes everything stamped before it look stale: the control node says so."""
+    env = _ros_env(tmp_path)
+    script, flag = tmp_path / "clock.py", tmp_path / "jump"
+    script.write_text(_CLOCK_SCRIPT)
+    logs = {n: tmp_path / f"{n}.log" for n in ("clock", "control")}
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        fh = logs["clock"].open("w")
+        procs["clock"] = subprocess.Popen(
+            [str(ROS_PYTHON), str(script), str(flag)], stdout=fh, stderr=subprocess.STDOUT, env=env
+        )
+        procs["control"] = _start(
+            ["nnilqr.ros2.control", "--vehicle", "warthog", "--model", str(warthog_model),
+             "--reference-topic", "/plan", "--ros-args", "-p", "use_sim_time:=true"],
+            logs["control"],
+            env,
+        )  # fmt: skip
+        _wait_for(procs["control"], logs["control"], "ready", 150)
+        time.sleep(1.0)
+        assert "clock jumped back" not in logs["control"].read_text()  # a running clock: quiet
+        flag.touch()
+        _wait_for(procs["control"], logs["control"], "clock jumped back by", 30)
+        text = logs["control"].read_text()
+        back = float(text.split("clock jumped back by ")[1].split(" s")[0])
+        assert 85.0 < back <= 90.0, text[-2000:]  # 100 s + k periods -> 10 s + (k + 1) periods
+    finally:
+        for p in procs.values():
+            _stop(p)
+
+
 @pytest.mark.parametrize("module", ["control", "sim", "bag", "path"])
 def test_node_command_lines(module: str) -> None:
     """The nodes' argparse front ends (importable without ROS; the live test runs them)."""

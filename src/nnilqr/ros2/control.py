@@ -30,7 +30,9 @@ safe command (status ``no_reference``, a safe stop, not latched).
 Time: the tick timer, the odometry's and fixes' ages and the command stamps all use the node's
 clock, which with ``use_sim_time:=true`` follows ``/clock`` (e.g. the sim node's
 ``publish_clock:=true``); without it, the wall clock. (With simulated time the node only runs
-while ``/clock`` advances: when the clock's source stops, so does the controller.)
+while ``/clock`` advances: when the clock's source stops, so does the controller.) A clock
+that jumps back (a replay restarted, a second ``/clock`` publisher) is logged as a warning:
+what was stamped before the jump then looks stale, and the watchdog holds the vehicle.
 
 Subscriptions:
 
@@ -263,6 +265,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from geometry_msgs.msg import Twist, TwistStamped
     from nav_msgs.msg import Odometry
     from nav_msgs.msg import Path as PathMsg
+    from rclpy.clock import JumpThreshold
+    from rclpy.duration import Duration
     from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
     from rclpy.utilities import remove_ros_args
@@ -306,6 +310,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         reference = load_reference(args.reference, args.vehicle) if args.reference else None
         controller = PathMPC(make, vdef.spec, reference)
         ros_clock = node.get_clock()  # follows /clock with use_sim_time:=true
+
+        def on_jump(jump: Any) -> None:  # a replay restarted, or a second /clock publisher
+            node.get_logger().warning(
+                f"clock jumped back by {-jump.delta.nanoseconds * 1e-9:.3f} s: odometry and "
+                "plans stamped before it look stale (is another node publishing /clock?)",
+                throttle_duration_sec=5.0,
+            )
+
+        back = JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1_000_000),
+                             on_clock_change=False)  # fmt: skip
+        _jumps = ros_clock.create_jump_callback(back, post_callback=on_jump)  # kept while it runs
 
         def clock() -> float:
             return ros_clock.now().nanoseconds * 1e-9
