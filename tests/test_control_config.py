@@ -48,6 +48,14 @@ def test_overrides_win_over_the_file_and_mpc_weights_is_an_alias(tmp_path: Path)
         ('formulation = "curvy"\n', r"mpc.toml: formulation"),
         ("[weights]\ncontrol_rate = [0.1]\n", r"control_rate"),
         ("[mpc\nhorizon = 3\n", r"mpc.toml: not valid TOML"),
+        ("[mpc]\ncommand_upper = [1.0]\n", r"mpc.toml \[mpc\] MPCConfig.command_upper: 1 entries"),
+        ("[mpc]\ncommand_upper = [9.0, 1.0]\n", r"mpc.toml.*v_cmd = 9 lies outside"),
+        ("[mpc]\ncommand_lower = [0.5, -1.0]\n", r"mpc.toml.*excludes the warthog's safe"),
+        (
+            "[mpc]\ncommand_lower = [-1.0, 0.5]\ncommand_upper = [1.0, 0.2]\n",
+            r"mpc.toml.*must not exceed",
+        ),
+        ('[mpc]\ncommand_upper = ["fast", 1.0]\n', r"mpc.toml.*list of numbers"),
     ],
 )
 def test_bad_files_name_the_file_and_key(tmp_path: Path, text: str, match: str) -> None:
@@ -103,3 +111,27 @@ def test_docstring_example_matches_the_gem_defaults() -> None:
     doc = cc.__doc__ or ""
     gem = vehicles.get("gem").default_weights
     assert "control = [" + ", ".join(f"{c:g}" for c in gem.control) + "]" in doc
+
+
+def test_command_limits_tighten_the_vehicles_bounds(tmp_path: Path) -> None:
+    """``[mpc] command_upper`` / ``command_lower``: the MPC's bounds are the tighter of the
+    vehicle's and the file's; a bound copied at a few digits counts as the bound itself; the
+    limits survive the ROS 2 parameter round trip."""
+    import numpy as np
+
+    from nnilqr.mpc import command_limits
+
+    warthog = vehicles.get("warthog")
+    spec = warthog.spec
+    toml = tmp_path / "mpc.toml"
+    toml.write_text(f"[mpc]\ncommand_upper = [1.0, {spec.upper[1]:.4f}]\n")
+    cfg = effective(warthog, toml)
+    lo, hi = command_limits(cfg.mpc, spec)
+    np.testing.assert_array_equal(lo, spec.lower_array)
+    np.testing.assert_array_equal(hi, [1.0, spec.upper[1]])
+    again = effective(warthog, None, cfg.ros_parameters())
+    assert again.mpc == cfg.mpc
+    toml.write_text("[mpc]\ncommand_lower = [-0.5, -1]\ncommand_upper = [0.5, 1]\n")
+    lo, hi = command_limits(effective(warthog, toml).mpc, spec)
+    np.testing.assert_array_equal(lo, [-0.5, -1.0])
+    np.testing.assert_array_equal(hi, [0.5, 1.0])

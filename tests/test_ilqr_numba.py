@@ -802,3 +802,34 @@ def _gamma(xu: np.ndarray, n: int, kernel: tuple, xn: np.ndarray | None = None):
         return out, None
     ilqr_numba._gamma(x, u, xn, F, True, *kernel)
     return xn, F
+
+
+def test_command_limits_bind_in_both_backends() -> None:
+    """``MPCConfig.command_upper``: the GEM at rest far behind its reference wants more than
+    half throttle; with the throttle limited to 0.5 every emitted command and every plan of
+    both backends stays at or below it (and within the vehicle's bounds otherwise)."""
+    vdef = vehicles.get("gem")
+    model = lag_model(vdef, np.random.default_rng(4))
+    ref = _curve(vdef.top_speed, 80.0)
+    spec = vdef.spec
+    hi = (0.5, spec.upper[1], spec.upper[2])
+    peak = {}
+    for backend in ("numba", "jax"):
+        for limit in (None, hi):
+            config = MPCConfig(horizon=30, backend=backend, command_upper=limit)
+            problem, params = vdef.tracking_problem(model, config.window_points, "frenet")
+            mpc = MPC(problem, params, ref, spec, config)
+            assert mpc.backend == backend, mpc.backend_note
+            r = ref.sample(0.0)
+            throttle = []
+            for k in range(15):
+                pose = np.array([float(r.x), float(r.y), float(r.heading)])
+                obs = Observation(k * spec.dt, pose, np.array([0.0, 0.0]), steer=0.0)
+                u, rec = mpc.step(obs)
+                assert np.all(np.isfinite(u)) and not rec.safe_stop, rec.status
+                assert np.all(u >= spec.lower_array) and np.all(u <= spec.upper_array)
+                throttle += [float(u[0]), float(np.max(mpc.plan[:, 0]))]
+            peak[backend, limit is not None] = max(throttle)
+    for backend in ("numba", "jax"):
+        assert peak[backend, False] > 0.6, peak  # the limit binds
+        assert peak[backend, True] <= 0.5 + 1e-12, peak

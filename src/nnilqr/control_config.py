@@ -15,6 +15,9 @@ Layout (every key optional; what is left out keeps the vehicle's default)::
     adaptation_forgetting = 0.995   # RLS forgetting factor, memory 1 / (1 - f) steps
     yaw_gain = true                 # bicycle: scale its kinematic yaw rate by the measured
                                     # over the kinematic one, fitted online (default false)
+    command_upper = [0.5, 1.0, 1.0]  # command limits tighter than the vehicle's, one per
+                                    # command in its order and units (also command_lower);
+                                    # within the vehicle's bounds, holding its safe command
 
     [weights]                       # any field of nnilqr.vehicles.tracking.TrackingWeights
                                     # (also accepted as [mpc.weights], as in a vehicle file)
@@ -42,7 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from nnilqr.mpc import MPCConfig
+from nnilqr.mpc import MPCConfig, command_limits
 from nnilqr.vehicles.definition import VehicleDef
 from nnilqr.vehicles.tracking import FORMULATIONS, TrackingWeights
 
@@ -70,6 +73,8 @@ UNITS: Mapping[str, str] = {
     "mpc.risk_weight": "per unit of spread (whitened)",
     "mpc.adaptation_max_deviation": "whitened units",
     "mpc.adaptation_prior_variance": "whitened units^2",
+    "mpc.command_lower": "per command, its units",
+    "mpc.command_upper": "per command, its units",
     "weights.cross_track": "1/m^2",
     "weights.heading": "1/rad^2",
     "weights.speed": "(s/m)^2",
@@ -229,6 +234,10 @@ def effective(
                 f"{where} [weights] {name}: {len(value)} entries, the {vehicle.name} has {m} "
                 f"commands {vehicle.spec.control_names}"
             )
+    try:
+        command_limits(mpc, vehicle.spec)
+    except ValueError as err:
+        raise ValueError(f"{where} [mpc] {err}") from None
     return ControllerConfig(
         mpc=mpc,
         weights=weights,

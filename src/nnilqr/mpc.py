@@ -452,6 +452,13 @@ class MPCConfig:
             RTK-class sensing, one seed in five, ``mu`` 5e8, off the path by 4 m and stopped).
             Default 1e3 (0, 1 and 1e3 all kept that run on the path, 2.7 cm ACE); 0 starts
             every step unregularized.
+        command_lower: per command, in the vehicle's command order and units, a lower bound
+            tighter than the vehicle's own (``VehicleSpec.lower``), or None (the vehicle's).
+        command_upper: the same for the upper bounds: e.g. a speed limit for a first drive of
+            a robot, or a throttle the ground can carry (on ice the GEM's drive wheels spin
+            above about half throttle; ``README``, Stress). The MPC plans and emits within the
+            tighter of both; the limits must lie within the vehicle's bounds and hold its
+            safe command (a safe stop stays possible: :func:`command_limits`).
     """
 
     horizon: int = 60
@@ -485,8 +492,35 @@ class MPCConfig:
     launch_speed: float = 1.0
     risk_weight: float = 0.0
     mu_carry_max: float = 1e3
+    command_lower: tuple[float, ...] | None = None
+    command_upper: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        for name in ("command_lower", "command_upper"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            try:
+                vals = tuple(float(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"MPCConfig.{name} must be a list of numbers (one per command), got {v!r}"
+                ) from None
+            if not vals or not all(map(math.isfinite, vals)):
+                raise ValueError(f"MPCConfig.{name} must be finite numbers, one per command, "
+                                 f"got {v!r}")  # fmt: skip
+            object.__setattr__(self, name, vals)
+        lo, hi = self.command_lower, self.command_upper
+        if lo is not None and hi is not None:
+            if len(lo) != len(hi):
+                raise ValueError(
+                    f"MPCConfig.command_lower and command_upper must have one entry per "
+                    f"command each, got {len(lo)} and {len(hi)}"
+                )
+            if any(a > b for a, b in zip(lo, hi, strict=True)):
+                raise ValueError(
+                    f"MPCConfig.command_lower {list(lo)} must not exceed command_upper {list(hi)}"
+                )
         if not (self.mu_carry_max >= 0.0 and math.isfinite(self.mu_carry_max)):
             raise ValueError(
                 f"MPCConfig.mu_carry_max must be >= 0 and finite, got {self.mu_carry_max!r}"
@@ -890,8 +924,9 @@ class MPC:
                 self.backend = "numba"
             except ValueError as exc:
                 self._numba, self.backend_note = None, str(exc)
-        self.lower = np.maximum(problem.lower, spec.lower_array)
-        self.upper = np.minimum(problem.upper, spec.upper_array)
+        limit_lo, limit_hi = command_limits(config, spec)
+        self.lower = np.maximum(problem.lower, limit_lo)
+        self.upper = np.minimum(problem.upper, limit_hi)
         top = float(np.max(reference.table(max(reference.length / 2000, 0.05)).speed))
         travel = config.window_margin * config.horizon * spec.dt * max(top, 1.0)
         self.window_ds = max(travel / (config.window_points - 1), config.min_window_ds)
@@ -1202,6 +1237,49 @@ class MPC:
             status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms,
             spread=spread, yaw_gain=math.nan if self.yaw is None else gain,
         )  # fmt: skip
+
+
+def command_limits(
+    config: MPCConfig, spec: VehicleSpec
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The command bounds the MPC plans within: the vehicle's, tightened by
+    ``config.command_lower`` / ``command_upper``. Returns ``(lower [m], upper [m])``.
+
+    Raises:
+        ValueError: a limit with another number of entries than the vehicle has commands, one
+            outside the vehicle's bounds, or one that excludes the safe command (a safe stop
+            must stay possible), naming the setting and the command.
+    """
+    lo = np.asarray(spec.lower_array, dtype=np.float64).copy()
+    hi = np.asarray(spec.upper_array, dtype=np.float64).copy()
+    safe = np.asarray(spec.safe_command, dtype=np.float64)
+    names = spec.control_names
+    for name, limit, out in (("command_lower", config.command_lower, lo),
+                             ("command_upper", config.command_upper, hi)):  # fmt: skip
+        if limit is None:
+            continue
+        if len(limit) != len(names):
+            raise ValueError(
+                f"MPCConfig.{name}: {len(limit)} entries, the {spec.name} has {len(names)} "
+                f"commands {names}"
+            )
+        for j, value in enumerate(limit):
+            b_lo, b_hi = float(spec.lower_array[j]), float(spec.upper_array[j])
+            tol = 1e-4 * max(1.0, abs(b_lo), abs(b_hi))  # a bound copied at 4-5 digits
+            value = min(max(value, b_lo), b_hi) if b_lo - tol <= value <= b_hi + tol else value
+            if not b_lo <= value <= b_hi:
+                raise ValueError(
+                    f"MPCConfig.{name}: {names[j]} = {value:g} lies outside the {spec.name}'s "
+                    f"bounds [{spec.lower_array[j]:g}, {spec.upper_array[j]:g}]"
+                )
+            out[j] = value
+    for j in range(len(names)):
+        if not lo[j] <= safe[j] <= hi[j]:
+            raise ValueError(
+                f"MPCConfig command limits: {names[j]} in [{lo[j]:g}, {hi[j]:g}] excludes the "
+                f"{spec.name}'s safe command {safe[j]:g} (a safe stop must stay possible)"
+            )
+    return lo, hi
 
 
 def launch_floor(point: NDArray[np.float64], window: NDArray[np.float64], speed: float) -> None:
