@@ -479,6 +479,12 @@ def test_controller_config_layers_defaults_file_options_and_ros_parameters(tmp_p
         controller_config(vdef, None, None, {"mpc.horizon": 0})
     with pytest.raises(ValueError, match="control"):
         controller_config(vdef, None, None, {"weights.control": [1.0, 1.0, 1.0]})
+    # command limits from a params file (an int where a float is meant, as YAML gives it)
+    assert declared["mpc.command_upper"] is None  # declared, unset
+    cfg = controller_config(vdef, toml, cli, {**ros, "mpc.command_upper": [1, 1.5]})
+    assert cfg.mpc.command_upper == (1.0, 1.5)
+    with pytest.raises(ValueError, match=r"command_upper: v_cmd = 9 lies outside"):
+        controller_config(vdef, None, None, {"mpc.command_upper": [9.0, 1.0]})
 
 
 def test_path_speeds_from_a_parameter_or_the_poses_times() -> None:
