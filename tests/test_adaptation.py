@@ -207,9 +207,39 @@ def test_config_is_checked_at_construction() -> None:
         {"max_deviation": float("nan")},
         {"max_residual": 0},
         {"parameters": "weights"},
+        {"outputs": ()},
+        {"outputs": (0, 0)},
+        {"outputs": (-1,)},
+        {"outputs": (0.5,)},
     ):
         with pytest.raises(ValueError, match=f"AdaptationConfig.{next(iter(kw))}"):
             AdaptationConfig(**kw)
+    model = random_model()
+    with pytest.raises(ValueError, match=r"outputs \[2\] names an output beyond"):
+        RLSAdapter(model.weights, model.normalizer, config=AdaptationConfig(outputs=(2,)))
+
+
+@pytest.mark.parametrize("parameters", ["bias", "last_layer"])
+def test_outputs_adapt_only_their_own_columns_as_the_full_fit_does(parameters) -> None:
+    """``outputs=(0,)``: each output's column is its own least squares (one information
+    matrix), so the adapted column equals the full fit's and the other stays the trained one;
+    the adapted model then predicts output 1 as the trained model does."""
+    model = random_model(2)
+    true = perturbed(model, 3)
+    x, u, y = samples(true, 300, 4)
+    base = AdaptationConfig(forgetting=0.99, prior_variance=1.0, max_deviation=100.0,
+                            parameters=parameters)  # fmt: skip
+    full = RLSAdapter(model.weights, model.normalizer, model.activation, base)
+    one = RLSAdapter(model.weights, model.normalizer, model.activation,
+                     dataclasses.replace(base, outputs=(0,)))  # fmt: skip
+    for k in range(300):
+        assert full.update(x[k], u[k], y[k]) and one.update(x[k], u[k], y[k])
+    np.testing.assert_allclose(one.theta[:, 0], full.theta[:, 0], rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(one.theta[:, 1], one.theta0[:, 1])
+    assert np.max(np.abs(full.theta[:, 1] - full.theta0[:, 1])) > 1e-3  # it would have moved
+    adapted = dataclasses.replace(model, weights=one.params[0], normalizer=one.params[1])
+    np.testing.assert_allclose(adapted.predict(x, u)[:, 1], model.predict(x, u)[:, 1],
+                               rtol=1e-12, atol=1e-12)  # fmt: skip
 
 
 def test_past_only_evaluation_cannot_see_the_future() -> None:
@@ -405,6 +435,12 @@ def test_mpc_with_adaptation_tracks_in_bounds_and_learns_a_changed_plant(tmp_pat
     # reset: back to the trained model
     mpc.reset()
     assert mpc.model_params is params and mpc.adapter.deviation == 0.0
+    # the speed's output alone: the yaw rate's parameters stay the trained ones
+    only_v = dataclasses.replace(cfg, adaptation_outputs=["v"])
+    only_v = MPC(problem, params, ref, vdef.spec, only_v)
+    assert mpc.adapter.config.outputs is None and only_v.adapter.config.outputs == (0,)
+    with pytest.raises(ValueError, match=r"adaptation_outputs: \['speed'\] not among"):
+        MPC(problem, params, ref, vdef.spec, dataclasses.replace(cfg, adaptation_outputs=["speed"]))
 
 
 def test_mpc_adaptation_needs_an_mlp_and_checks_its_config() -> None:
@@ -414,6 +450,8 @@ def test_mpc_adaptation_needs_an_mlp_and_checks_its_config() -> None:
         MPCConfig(adaptation=True, adaptation_forgetting=0.0)
     with pytest.raises(ValueError, match=r"MPCConfig\.adaptation must be True or False"):
         MPCConfig(adaptation=1)
+    with pytest.raises(ValueError, match=r"MPCConfig\.adaptation_outputs must be a list"):
+        MPCConfig(adaptation=True, adaptation_outputs="v")
 
 
 # ----------------------------------------------------------------------------- the yaw gain

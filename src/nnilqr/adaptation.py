@@ -109,6 +109,9 @@ class AdaptationConfig:
             shortest one (the one-step fit on strongly autocorrelated residuals weakens the
             fitted damping, and rollouts in a new regime run away). So the offset is the
             default.
+        outputs: indices of the model outputs that adapt (their columns of the parameters),
+            or None (default): all. The others keep the trained parameters, and only the
+            adapted outputs' residuals count for ``max_residual``.
     """
 
     forgetting: float = 0.995
@@ -116,8 +119,18 @@ class AdaptationConfig:
     max_deviation: float = 5.0
     max_residual: float = 25.0
     parameters: str = "bias"
+    outputs: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.outputs is not None:
+            outs = tuple(self.outputs)
+            ints = all(isinstance(i, int | np.integer) and not isinstance(i, bool) for i in outs)
+            if not outs or not ints or len(set(outs)) != len(outs) or min(outs) < 0:
+                raise ValueError(
+                    f"AdaptationConfig.outputs must be distinct output indices >= 0 (or None: "
+                    f"all), got {self.outputs!r}"
+                )
+            object.__setattr__(self, "outputs", tuple(int(i) for i in outs))
         if not (math.isfinite(self.forgetting) and 0.0 < self.forgetting <= 1.0):
             raise ValueError(
                 f"AdaptationConfig.forgetting must lie in (0, 1], got {self.forgetting!r}"
@@ -252,6 +265,16 @@ class RLSAdapter:
         if not np.isfinite(self.theta0).all():
             raise ValueError("RLSAdapter: the trained last layer holds non-finite values")
         self.p = self.theta0.shape[0]
+        #: the output columns that adapt ([n] bool, ``config.outputs``)
+        self._adapted = np.ones(self.n, dtype=bool)
+        if config.outputs is not None:
+            if max(config.outputs) >= self.n:
+                raise ValueError(
+                    f"RLSAdapter: AdaptationConfig.outputs {list(config.outputs)} names an output "
+                    f"beyond the model's {self.n}"
+                )
+            self._adapted[:] = False
+            self._adapted[list(config.outputs)] = True
         self._out_mean = np.asarray(normalizer.out_mean, np.float64)
         self._out_std = np.asarray(normalizer.out_std, np.float64)
         self._delta = np.asarray(normalizer.delta_mask, np.float64)
@@ -331,7 +354,7 @@ class RLSAdapter:
             self.stats = replace(self.stats, skipped_nonfinite=self.stats.skipped_nonfinite + 1)
             return False
         e = r - phi @ self.theta  # [n]
-        if np.max(np.abs(e)) > self.config.max_residual:
+        if np.max(np.abs(e[self._adapted])) > self.config.max_residual:
             self.stats = replace(self.stats, skipped_residual=self.stats.skipped_residual + 1)
             return False
         lam = self.config.forgetting
@@ -344,6 +367,10 @@ class RLSAdapter:
         except (np.linalg.LinAlgError, ValueError):  # not positive definite, or not finite
             self._fall_back()
             return False
+        if not self._adapted.all():  # the other outputs keep the trained parameters
+            frozen = ~self._adapted
+            theta[:, frozen] = self.theta0[:, frozen]
+            eta[:, frozen] = L @ self.theta0[:, frozen]
         if (
             not np.isfinite(theta).all()
             or np.max(np.abs(theta - self.theta0)) > self.config.max_deviation

@@ -42,6 +42,7 @@ The controller interface shared with ``baselines.py`` is :class:`Controller`: ``
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -419,6 +420,8 @@ class MPCConfig:
             the bound of the covariance, whitened units (default 0.01).
         adaptation_max_deviation: the largest change of any adapted parameter from the trained
             one, whitened units; beyond it the adapter falls back to the trained model.
+        adaptation_outputs: the learned model's states whose outputs adapt (names, e.g.
+            ``["v"]``: a speed offset only), or None (default): all of them.
         yaw_gain: scale the kinematic bicycle's yaw rate ``v tan(phi) / L`` by the measured
             over the kinematic yaw rate, fitted online on the observations so far
             (:class:`~nnilqr.adaptation.YawGain`: past data only, from the periods the
@@ -487,6 +490,7 @@ class MPCConfig:
     adaptation_parameters: str = "bias"
     adaptation_prior_variance: float = 0.01
     adaptation_max_deviation: float = 5.0
+    adaptation_outputs: tuple[str, ...] | None = None
     yaw_gain: bool = False
     yaw_gain_memory: float = 2.0
     launch_speed: float = 1.0
@@ -496,6 +500,14 @@ class MPCConfig:
     command_upper: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.adaptation_outputs is not None:
+            names = self.adaptation_outputs
+            if isinstance(names, str) or not names or not all(isinstance(n, str) for n in names):
+                raise ValueError(
+                    f"MPCConfig.adaptation_outputs must be a list of the model's state names "
+                    f"(or unset: all), got {names!r}"
+                )
+            object.__setattr__(self, "adaptation_outputs", tuple(names))
         for name in ("command_lower", "command_upper"):
             v = getattr(self, name)
             if v is None:
@@ -870,11 +882,19 @@ class MPC:
         self.adapter: RLSAdapter | None = None
         if config.adaptation:
             activation = getattr(problem._kinematics.model_step, "activation", None)
+            adapt_config = config.adaptation_config
+            if config.adaptation_outputs is not None:
+                unknown = sorted(set(config.adaptation_outputs) - set(spec.state_names))
+                if unknown:
+                    raise ValueError(
+                        f"MPCConfig.adaptation_outputs: {unknown} not among the {spec.name}'s "
+                        f"model states {spec.state_names}"
+                    )
+                outputs = tuple(spec.state_names.index(n) for n in config.adaptation_outputs)
+                adapt_config = dataclasses.replace(adapt_config, outputs=outputs)
             try:
                 weights, normalizer = model_params
-                self.adapter = RLSAdapter(
-                    weights, normalizer, str(activation), config.adaptation_config
-                )
+                self.adapter = RLSAdapter(weights, normalizer, str(activation), adapt_config)
             except (TypeError, ValueError) as exc:
                 raise ValueError(
                     f"MPC: MPCConfig.adaptation needs a learned MLP model "
