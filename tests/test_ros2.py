@@ -919,7 +919,9 @@ def test_live_on_sim_time_with_a_path_topic_and_a_params_file(
         procs["path"] = _start(
             ["nnilqr.ros2.path", "--reference", str(ref_csv), *follow], logs["path"], env
         )
-        _wait_for(procs["control"], logs["control"], "tracking reference 1", 60)
+        # the first path's fit and MPC build run in the solver thread, behind the odometry
+        # (on a loaded 2-core machine, seconds): a generous limit, the logs say why on expiry
+        _wait_for(procs["control"], logs["control"], "tracking reference 1", 120)
         time.sleep(RUN_SIM_S)
         assert procs["control"].poll() is None, logs["control"].read_text()[-3000:]
     finally:
