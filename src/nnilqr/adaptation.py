@@ -367,10 +367,9 @@ class RLSAdapter:
         except (np.linalg.LinAlgError, ValueError):  # not positive definite, or not finite
             self._fall_back()
             return False
-        if not self._adapted.all():  # the other outputs keep the trained parameters
-            frozen = ~self._adapted
-            theta[:, frozen] = self.theta0[:, frozen]
-            eta[:, frozen] = L @ self.theta0[:, frozen]
+        # the other outputs keep the trained parameters (each column is solved on its own, so
+        # their columns of eta are never used: nothing to keep in step with them)
+        theta[:, ~self._adapted] = self.theta0[:, ~self._adapted]
         if (
             not np.isfinite(theta).all()
             or np.max(np.abs(theta - self.theta0)) > self.config.max_deviation

@@ -1290,7 +1290,7 @@ def command_limits(
             if not b_lo <= value <= b_hi:
                 raise ValueError(
                     f"MPCConfig.{name}: {names[j]} = {value:g} lies outside the {spec.name}'s "
-                    f"bounds [{spec.lower_array[j]:g}, {spec.upper_array[j]:g}]"
+                    f"bounds [{b_lo:g}, {b_hi:g}]"
                 )
             out[j] = value
     for j in range(len(names)):
