@@ -411,7 +411,9 @@ def test_train_reads_any_layout_through_map_and_time(tmp_path: Path) -> None:
     from nnilqr.dynamics import load
 
     prov = load(model).metadata["provenance"]
-    assert prov["mapping"]["v"] == "speed" and prov["format"] == "auto"
+    assert prov["format"] == "auto"  # as asked; each file's layout as read:
+    assert prov["layouts"][0]["format"] == "csv" and prov["layouts"][0]["mapping"]["v"] == "speed"
+    assert prov["layouts"][0]["options"] == {"time": "stamp_ms", "time_unit": "ms"}
     # the model file exists now: a second run refuses to overwrite it without --force
     res = runner.invoke(app, args)
     assert res.exit_code == 2 and "--force" in res.output
@@ -448,3 +450,148 @@ def test_config_show_merges_the_file_over_the_vehicle_defaults(tmp_path: Path) -
     toml.write_text("[weights]\ncontrol = [0.1, 0.1]\n")
     res = runner.invoke(app, ["config", "show", "--vehicle", "gem", "--mpc-config", str(toml)])
     assert res.exit_code == 2 and "control" in res.output and "3 commands" in res.output
+
+
+# ------------------------------------------------------------- logs through the front door
+def test_layout_flags_the_vehicle_file_and_detection_in_their_order(tmp_path: Path) -> None:
+    """--format named > a log nnilqr wrote > the vehicle file's [log] format > --map/--time
+    (a generic log, even where the header looks like a known layout) > detection."""
+    from nnilqr import vehicles
+    from nnilqr.cli import _layout
+
+    rc = vehicles.get(str(vehicles.EXAMPLES_DIR / "rc_car.toml"))
+    own = tmp_path / "own.csv"
+    own.write_text("stamp,speed\n0,1\n")
+    nn = tmp_path / "sim.parquet"
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from nnilqr import logs
+
+    pq.write_table(pa.table({"t": [0.0]}).replace_schema_metadata({logs._PARQUET_KEY: "{}"}), nn)
+    fmt, mp, opts = _layout(rc, "auto", None, None)(own)
+    assert fmt == "csv" and mp["v"] == "speed" and opts == {"time": "stamp", "time_unit": "ms"}
+    assert _layout(rc, "auto", None, None)(nn) == ("nnilqr-parquet", None, {})
+    # flags override the file's map and timing; --row-dt replaces its time column
+    fmt, mp, opts = _layout(rc, "auto", ["v=spd"], None, 0.05)(own)
+    assert (fmt, mp["v"], mp["brake"], opts) == ("csv", "spd", "brake", {"row_dt": 0.05})
+    # a named --format takes no [log] options of the vehicle file (they belong to csv/parquet)
+    assert _layout(rc, "gem-tamu", None, None)(own) == ("gem-tamu", None, {})
+    # a header a known layout would claim, read as the columns the user named
+    rellis = tmp_path / "r.csv"
+    rellis.write_text("x,y,th,vel,w,v_cmd,w_cmd,t_ms\n0,0,0,1,0,1,0,0\n")
+    warthog = vehicles.get("warthog")
+    assert _layout(warthog, "auto", None, None)(rellis)[0] == "warthog-rellis"
+    fmt, mp, opts = _layout(warthog, "auto", ["v=vel"], "t_ms:ms")(rellis)
+    assert fmt == "csv" and mp == {"v": "vel"} and opts["time_unit"] == "ms"
+    with pytest.raises(ValueError, match="--time and --row-dt"):
+        _layout(warthog, "auto", None, "t", 0.05)
+    with pytest.raises(ValueError, match="--row-dt must be a positive"):
+        _layout(warthog, "auto", None, None, -1.0)
+    # nothing matches and nothing is named: the error says how to name the columns
+    from nnilqr.logs import LogError
+
+    with pytest.raises(LogError, match=r"own.csv: unknown log layout .*--map CHANNEL=COLUMN"):
+        _layout(warthog, "auto", None, None)(own)
+
+
+def _rc_logs(tmp_path: Path, deg: bool = False) -> tuple[Path, Path, Path]:
+    """A simulated RC-car drive (an nnilqr Parquet log, ``collect``) and the same drive as
+    the CSV the vehicle file's [log] table describes (``deg``: a copy of the vehicle whose
+    steering-rate command is in deg/s, its log column too). Returns (vehicle, parquet, csv)."""
+    from nnilqr import logs, vehicles
+
+    rc = vehicles.EXAMPLES_DIR / "rc_car.toml"
+    sim = tmp_path / "sim.parquet"
+    res = runner.invoke(
+        app, ["collect", "--vehicle", str(rc), "--minutes", "0.3", "--seed", "1", "--quiet",
+              "--out", str(sim)]
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    log, _ = logs.read_log(sim)
+    k = 180.0 / math.pi if deg else 1.0
+    cols = {"stamp": np.round(log.t * 1e3), "speed": log["v"], "steer_rate": log["steer_rate"],
+            "throttle": log["throttle"], "brake": log["brake"],
+            "steer_rate_cmd": log["steer_rate_cmd"] * k, "x": log["x"], "y": log["y"],
+            "yaw": log["heading"]}  # fmt: skip
+    own = tmp_path / "own.csv"
+    rows = [",".join(cols)] + [",".join(f"{c[i]:.9g}" for c in cols.values()) for i in
+                               range(len(log.t))]  # fmt: skip
+    own.write_text("\n".join(rows) + "\n")
+    if not deg:
+        return rc, sim, own
+    text = rc.read_text()
+    sec = text.index('name = "steer_rate_cmd"')
+    head, tail = text[:sec], text[sec:]
+    unit = tail.index('unit = "rad/s"')
+    end = tail.index("[[", unit) if "[[" in tail[unit:] else tail.index("\n[", unit)
+    block = tail[unit:end]
+    import re
+
+    def to_deg(m: re.Match) -> str:
+        return f"{m.group(1)} = {float(m.group(2)) * k:.6f}"
+
+    block = re.sub(r"^(lower|upper|rate_limit) = (-?[0-9.]+)", to_deg, block, flags=re.M)
+    block = block.replace('unit = "rad/s"', 'unit = "deg/s"', 1)
+    vf = tmp_path / "rc_deg.toml"
+    vf.write_text(head + tail[:unit] + block + tail[end:])
+    return vf, sim, own
+
+
+def test_a_vehicle_files_own_csv_and_its_simulated_logs_train_and_calibrate(
+    tmp_path: Path,
+) -> None:
+    rc, sim, own = _rc_logs(tmp_path)
+    model = tmp_path / "rc.npz"
+    res = runner.invoke(
+        app, ["train", "--vehicle", str(rc), "--data", str(sim), "--data", str(own),
+              "--out", str(model), "--epochs", "1", "--quiet"]
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    from nnilqr.dynamics import load
+
+    layouts = load(model).metadata["provenance"]["layouts"]
+    assert [lay["format"] for lay in layouts] == ["nnilqr-parquet", "csv"]
+    out = tmp_path / "plant.toml"
+    args = ["calibrate", "--vehicle", str(rc), "--data", str(own), "--out", str(out),
+            "--window-s", "2", "--max-evals", "2"]  # fmt: skip
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "format auto -> csv" in res.output
+    res = runner.invoke(app, args)  # the plant file exists now: --force to replace it
+    assert res.exit_code == 2 and "pass --force" in res.output
+    assert runner.invoke(app, [*args, "--force"]).exit_code == 0
+
+
+def test_a_deg_per_s_command_reaches_the_model_in_rad_per_s(tmp_path: Path) -> None:
+    from nnilqr import logs, vehicles
+    from nnilqr.cli import _layout
+
+    vf, sim, own = _rc_logs(tmp_path, deg=True)
+    deg = vehicles.get(str(vf))
+    rc = vehicles.get(str(vehicles.EXAMPLES_DIR / "rc_car.toml"))
+    assert deg.spec.upper == pytest.approx(rc.spec.upper)  # bounds converted at load
+    s = deg.spec
+    ds, reps = logs.load_dataset([own], "auto", s.state_names, s.control_names, s.dt,
+                                 layout=_layout(deg, "auto", None, None))  # fmt: skip
+    ref, _ = logs.load_dataset([sim], "auto", s.state_names, s.control_names, s.dt)
+    j = s.control_names.index("steer_rate_cmd")
+    assert np.abs(ref.u[:, j]).max() > 0.5  # the drive steers
+    assert reps[0].implausible_rows == 0  # nothing removed as implausible
+    np.testing.assert_allclose(ds.u[:, j], ref.u[: len(ds), j], atol=1e-6)
+
+
+def test_a_wrong_time_unit_or_a_timeless_log(tmp_path: Path) -> None:
+    csv = _generic_csv(tmp_path / "mine.csv", seconds=20)
+    base = ["train", "--vehicle", "warthog", "--data", str(csv), "--out", str(tmp_path / "m.npz"),
+            "--map", "v=speed", "--map", "w=yaw_rate", "--map", "v_cmd=cmd_lin",
+            "--map", "w_cmd=cmd_ang", "--epochs", "1", "--quiet", "--force"]  # fmt: skip
+    res = runner.invoke(app, [*base, "--time", "stamp_ms"])  # milliseconds read as seconds
+    assert res.exit_code == 2
+    assert "mine.csv" in res.output and "50 s apart" in res.output and "unit" in res.output
+    res = runner.invoke(app, [*base, "--time", "stamp_ms:us"])  # ... and as microseconds
+    assert res.exit_code == 2 and "5e-05 s apart" in res.output
+    res = runner.invoke(app, [*base, "--row-dt", "0.05"])  # the rows' spacing, no column
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, base)  # neither: the message names both ways
+    assert res.exit_code == 2 and "--time" in res.output and "--row-dt" in res.output

@@ -34,7 +34,7 @@ import signal
 import threading
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -52,13 +52,16 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help text as written: brackets ([log], [[state]]) are not markup
 )
 tracks_app = typer.Typer(
+    rich_markup_mode=None,
     help="The reference-path library: the paper's tracks and the real driven references.",
     no_args_is_help=True,
 )
 app.add_typer(tracks_app, name="tracks")
 ros2_app = typer.Typer(
+    rich_markup_mode=None,
     help=(
         "The live ROS 2 nodes (control, sim, record). They run in the ROS 2 environment "
         "(.venv-ros2, `make ros2-env`); pass `--help` after the node name for its options."
@@ -66,7 +69,9 @@ ros2_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(ros2_app, name="ros2")
-config_app = typer.Typer(help="The controller's settings (mpc.toml).", no_args_is_help=True)
+config_app = typer.Typer(
+    help="The controller's settings (mpc.toml).", no_args_is_help=True, rich_markup_mode=None
+)
 app.add_typer(config_app, name="config")
 
 #: exit code of every user error (bad file, unusable log, bad option value)
@@ -88,7 +93,9 @@ MapOpt = Annotated[
     typer.Option(
         "--map",
         help="Log column of a channel, CHANNEL=COLUMN (repeat), for CSV/Parquet logs in any "
-        "layout, e.g. --map v=speed --map v_cmd=cmd_lin. Adds to the vehicle file's [log] map.",
+        "layout, e.g. --map v=speed --map v_cmd=cmd_lin: such a log is then read as a generic "
+        "CSV/Parquet, whatever its header resembles (a ROS 2 bag: CHANNEL=TOPIC[:FIELD]). Adds "
+        "to, and overrides, the vehicle file's [log] map.",
         show_default=False,
     ),
 ]
@@ -98,6 +105,15 @@ TimeOpt = Annotated[
         "--time",
         help="Time column of a generic CSV/Parquet log, COLUMN[:UNIT] with UNIT s, ms, us or ns "
         "(default s), e.g. --time stamp:ns.",
+        show_default=False,
+    ),
+]
+RowDtOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--row-dt",
+        help="Row spacing in seconds of a generic CSV/Parquet log without a time column (its "
+        "rows evenly spaced), e.g. --row-dt 0.05; instead of --time.",
         show_default=False,
     ),
 ]
@@ -242,29 +258,111 @@ def _check_out(path: Path, suffix: str, option: str, force: bool = True) -> None
         path.parent.mkdir(parents=True, exist_ok=True)
 
 
-def _log_options(
-    vdef: Any | None, fmt: str, mapping: list[str] | None, time_col: str | None
-) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
-    """``(format, mapping, options)`` for ``logs.read_log``: the vehicle's ``[log]`` table (none
-    when ``vdef`` is None) updated by ``--map`` and ``--time``; a mapping makes an undetected
-    layout a generic CSV/Parquet."""
-    if fmt == "auto" and vdef is not None and vdef.log_format != "auto":
-        fmt = vdef.log_format
-    mp = dict(vdef.log_mapping) if vdef is not None else {}
+def _layout(
+    vdef: Any | None,
+    fmt: str,
+    mapping: list[str] | None,
+    time_col: str | None,
+    row_dt: float | None = None,
+) -> Callable[[Path], tuple[str, dict[str, str] | None, dict[str, Any]]]:
+    """How each data file is read: ``path -> (format, mapping, reader options)`` for
+    ``logs.read_log``, from ``--format``, ``--map``, ``--time`` and ``--row-dt`` and the
+    vehicle file's ``[log]`` table (none when ``vdef`` is None), in this order:
+
+    1. ``--format`` named (not ``auto``): that format; the vehicle's ``[log]`` map, timing and
+       unit scales only when it is generic (csv, parquet); the flags always.
+    2. a log nnilqr wrote (an nnilqr Parquet file: ``collect``, ``track``): read as such (its
+       channels are named inside).
+    3. the vehicle's ``[log]`` format (not ``auto``): it, with its map, timing and scales,
+       updated by the flags.
+    4. ``--map``, ``--time`` or ``--row-dt`` given: a generic CSV/Parquet log (by the file's
+       suffix) with the vehicle's map updated by them; a ROS 2 bag keeps its reader (``--map``
+       then names topics).
+    5. the layout detected from the header; where none matches, the vehicle's ``[log]`` map
+       as a generic log, else an error that says how to name the columns.
+    """
+    from nnilqr.logs import LogError, detect_format
+
+    flags = dict[str, str]()
     for item in mapping or []:
         chan, sep, col = item.partition("=")
         if not sep or not chan.strip() or not col.strip():
             raise ValueError(f"--map {item!r}: expected CHANNEL=COLUMN, e.g. --map v=speed")
-        mp[chan.strip()] = col.strip()
-    opts: dict[str, Any] = {}
-    tc = time_col if time_col is not None or vdef is None else vdef.log_time
-    if tc:
-        col, _, unit = tc.partition(":")
-        unit = unit or "s"
-        if unit not in ("s", "ms", "us", "ns"):
-            raise ValueError(f"--time {tc!r}: unknown unit {unit!r}; use one of s, ms, us, ns")
-        opts = {"time": col, "time_unit": unit}
-    return fmt, (mp or None), opts
+        flags[chan.strip()] = col.strip()
+
+    def timing(tc: str | None, rdt: float | None, what: str) -> dict[str, Any]:
+        if tc:
+            col, _, unit = tc.partition(":")
+            unit = unit or "s"
+            if unit not in ("s", "ms", "us", "ns"):
+                raise ValueError(f"{what} {tc!r}: unknown unit {unit!r}; use one of s, ms, us, ns")
+            return {"time": col, "time_unit": unit}
+        return {} if rdt is None else {"row_dt": float(rdt)}
+
+    if row_dt is not None and not (math.isfinite(row_dt) and row_dt > 0):
+        raise ValueError(f"--row-dt must be a positive number of seconds, got {row_dt}")
+    if time_col and row_dt is not None:
+        raise ValueError("--time and --row-dt: give the time column or the row spacing, not both")
+    own_time = timing(time_col, row_dt, "--time")
+    given = bool(flags or own_time)
+    v_map = dict(vdef.log_mapping) if vdef is not None else {}
+    v_time = timing(vdef.log_time, vdef.log_row_dt, "[log] time") if vdef is not None else {}
+    v_scale = dict(vdef.log_scale) if vdef is not None else {}
+    v_fmt = vdef.log_format if vdef is not None else "auto"
+
+    def generic(name: str, with_vehicle: bool) -> tuple[str, dict[str, str] | None, dict]:
+        mp = {**(v_map if with_vehicle else {}), **flags}
+        opts = dict(own_time or (v_time if with_vehicle else {}))
+        if with_vehicle and v_scale and name in ("csv", "parquet"):
+            opts["scale"] = {k: v for k, v in v_scale.items() if k in mp}
+        return name, (mp or None), opts
+
+    def named(name: str) -> tuple[str, dict[str, str] | None, dict]:
+        if name in ("csv", "parquet"):
+            return generic(name, True)
+        return name, (flags or None), dict(own_time)
+
+    def resolve(path: Path) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
+        name, mp, opts = pick(path)
+        if name in ("csv", "parquet") and not ({"time", "row_dt"} & set(opts)):
+            raise LogError(
+                f"{path}: a generic {name} log needs its timing: --time COLUMN[:UNIT] (its time "
+                f"column) or --row-dt SECONDS (its rows' spacing), or time / row_dt in the "
+                f"vehicle file's [log] table"
+            )
+        return name, mp, opts
+
+    def pick(path: Path) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
+        if fmt != "auto":
+            return named(fmt)
+        try:
+            found: str | None = detect_format(path)
+        except LogError:
+            found = None
+        if found == "nnilqr-parquet":
+            return found, None, {}
+        if v_fmt != "auto":
+            return named(v_fmt)
+        suffix = "parquet" if path.suffix == ".parquet" else "csv"
+        if given and found != "ros-bag":
+            return generic(suffix, True)
+        if found is not None:
+            return named(found) if found in ("ros-bag", "csv", "parquet") else (found, None, {})
+        if v_map:
+            return generic(suffix, True)
+        try:
+            detect_format(path)
+        except LogError as err:  # the header it read; then the CLI's way to name the columns
+            head = str(err).split("; use ")[0]
+            raise LogError(
+                f"{head}; name its columns: --map CHANNEL=COLUMN for every state and command "
+                f"of the vehicle and --time COLUMN[:UNIT] (or --row-dt SECONDS), or a vehicle "
+                f"file (--vehicle FILE.toml) whose [log] table does; or --format NAME for a "
+                f"known layout (nnilqr train --help)"
+            ) from None
+        raise AssertionError(f"{path}: detected no layout and raised nothing")
+
+    return resolve
 
 
 def _pair_key(*ids: Any) -> Any:
@@ -315,21 +413,22 @@ def _load_pairs(
     spec: Any,
     console: Any,
     quiet: bool,
-    mapping: dict[str, str] | None = None,
-    options: dict[str, Any] | None = None,
+    layout: Callable[[Path], tuple[str, dict[str, str] | None, dict[str, Any]]],
     labels: Sequence[str] | None = None,
 ) -> tuple[Any, list[Any]]:
+    """Read ``data`` (each file as ``layout`` says, :func:`_layout`) into the model's pairs;
+    print each file's cleaning report and the layout chosen where ``--format`` was auto."""
     from nnilqr.logs import load_dataset, reports_table
 
     _check_files(data)
     ds, reports = load_dataset(
-        list(data), fmt, spec.state_names, spec.control_names, spec.dt, mapping=mapping,
-        progress=not quiet, labels=labels, **(options or {}),
+        list(data), fmt, spec.state_names, spec.control_names, spec.dt, progress=not quiet,
+        labels=labels, layout=layout,
     )  # fmt: skip
     for r in reports:
         console.print(r.rich_table())
         if r.format != fmt:
-            console.print(f"format auto -> [bold]{r.format}[/] for {r.file}")
+            console.print(f"format {fmt} -> [bold]{r.format}[/] for {r.file}")
     if len(reports) > 1:
         console.print(reports_table(reports))
     return ds, reports
@@ -543,6 +642,7 @@ def train(
     format: FormatOpt = "auto",
     mapping: MapOpt = None,
     time_col: TimeOpt = None,
+    row_dt: RowDtOpt = None,
     force: ForceOpt = False,
     epochs: Annotated[int, typer.Option(help="Maximum training epochs (early stopping).")] = 100,
     seed: Annotated[int, typer.Option(help="Seed of initialisation, splits and batches.")] = 0,
@@ -590,10 +690,18 @@ def train(
 
     Example:
 
+        \b
         nnilqr train --vehicle warthog --data warthog_dynamics_data.csv --out warthog.npz
 
-        nnilqr train --vehicle vehicles/rc_car.toml --data run.csv --map v=speed \
-            --map throttle=thr --map steer=servo --time stamp:ms --out rc.npz
+        \b
+        nnilqr train --vehicle vehicles/rc_car.toml --data run.csv --out rc.npz
+
+        \b
+        nnilqr train --vehicle vehicles/rc_car.toml --data other.csv --map v=speed_mps \\
+            --map steer_rate_cmd=servo_rate --time stamp:us --out rc2.npz
+
+    The first reads run.csv as the vehicle file's [log] table says; the second renames two of
+    its columns and the time for a log written otherwise.
     """
     if not 0.0 < test_fraction < 1.0:
         raise _fail(f"--test-fraction must lie in (0, 1), got {test_fraction}")
@@ -615,8 +723,8 @@ def train(
         vdef = _vehicle(vehicle)
         spec = vdef.dataset_spec
         data, labs = _data_labels(data, labels)
-        fmt, mp, opts = _log_options(vdef, format, mapping, time_col)
-        ds, reports = _load_pairs(data, fmt, spec, console, quiet, mp, opts, labs)
+        layout = _layout(vdef, format, mapping, time_col, row_dt)
+        ds, reports = _load_pairs(data, format, spec, console, quiet, layout, labs)
         duration = len(ds) * ds.dt
         test_block = _auto_block(duration, block_seconds)
         train_ds, test_ds, _ = _holdout(ds, test_fraction, test_block, seed)
@@ -646,8 +754,11 @@ def train(
                 "data": _file_hashes(data, labs),
                 "sessions": list(ds.sessions),
                 "command": _command_line(),
-                "format": fmt,
-                "mapping": mp,
+                "format": format,
+                "layouts": [
+                    dict(zip(("format", "mapping", "options"), layout(p), strict=True), file=str(p))
+                    for p in data
+                ],
                 "cleaning": [_report_dict(r) for r in reports],
                 "test_split": {
                     "fraction": test_fraction,
@@ -739,6 +850,7 @@ def validate_cmd(
     ] = None,
     mapping: MapOpt = None,
     time_col: TimeOpt = None,
+    row_dt: RowDtOpt = None,
     json_out: Annotated[
         Path | None,
         typer.Option(
@@ -804,10 +916,13 @@ def validate_cmd(
 
     Example:
 
+        \b
         nnilqr validate --model warthog.npz --data other_session.csv --json table.json
 
+        \b
         nnilqr validate --by-session --vehicle warthog --data a.csv:day1 --data b.csv:day2
 
+        \b
         nnilqr validate --model warthog.npz --adapt --data a.csv:day1 --data b.csv:day2
     """
     console = _console(quiet)
@@ -839,8 +954,8 @@ def validate_cmd(
         else:
             spec = vdef.dataset_spec
         data, labs = _data_labels(data, labels)
-        fmt, mp, opts = _log_options(vdef, format, mapping, time_col)
-        ds, reports = _load_pairs(data, fmt, spec, console, quiet, mp, opts, labs)
+        layout = _layout(vdef, format, mapping, time_col, row_dt)
+        ds, reports = _load_pairs(data, format, spec, console, quiet, layout, labs)
         if by_session:
             _by_session(
                 ds, reports, data, labs, chunks, epochs, seed, console, quiet, json_out,
@@ -1065,6 +1180,7 @@ def collect(
 
     Example:
 
+        \b
         nnilqr collect --vehicle warthog --minutes 60 --seed 1 --terrain grass --out grass.parquet
     """
     if not (math.isfinite(minutes) and minutes > 0):
@@ -1134,6 +1250,10 @@ def calibrate(
     data: Annotated[Path, typer.Option("--data", "-d", help="A real driving log of the vehicle.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Plant parameters to write (.toml).")],
     format: FormatOpt = "auto",
+    mapping: MapOpt = None,
+    time_col: TimeOpt = None,
+    row_dt: RowDtOpt = None,
+    force: ForceOpt = False,
     terrain: Annotated[
         str | None,
         typer.Option(
@@ -1176,6 +1296,7 @@ def calibrate(
 
     Example:
 
+        \b
         nnilqr calibrate --vehicle gem --data dynamics_data.csv --out gem.toml
     """
     if not 0.0 < holdout < 1.0:
@@ -1187,20 +1308,28 @@ def calibrate(
     _check_files([data])
     if start is not None:
         _check_files([start], "plant file")
-    _check_out(out, ".toml", "--out")
+    _check_out(out, ".toml", "--out", force)
     console = _console(quiet)
     with _user_errors():
-        from nnilqr.logs import read_log, resample
+        from nnilqr.logs import check_spacing, read_log, resample
         from nnilqr.vehicles.calibration import CalibrationJob
 
         vdef = _vehicle(vehicle)
         if vdef.calibration is None:
             raise ValueError(f"the {vdef.name} plant has no calibration ({vdef.source})")
+        given = terrain
         terrain = vdef.check_terrain(terrain)
-        log, report = read_log(data, format)
+        fmt, mp, opts = _layout(vdef, format, mapping, time_col, row_dt)(data)
+        log, report = read_log(data, fmt, mapping=mp, **opts)
         console.print(report.rich_table())
         if report.format != format:
-            console.print(f"format auto -> [bold]{report.format}[/] for {data}")
+            console.print(f"format {format} -> [bold]{report.format}[/] for {data}")
+        if given is None and vdef.terrains:
+            console.print(
+                f"[yellow]no --terrain: fitting the {vdef.name}'s default ground, "
+                f"{terrain!r}[/] (its grounds: {', '.join(vdef.terrains)})"
+            )
+        check_spacing(log, vdef.spec.dt)
         own = (*vdef.spec.state_names, *vdef.spec.control_names)  # required; others if logged
         need = [c for c in vdef.calibration_channels if c in own or c in log]
         missing = [c for c in need if c not in log]
@@ -1265,6 +1394,7 @@ def tracks_list(
 
     Example:
 
+        \b
         nnilqr tracks list --vehicle gem
     """
     import numpy as np
@@ -1305,6 +1435,7 @@ def tracks_show(
 
     Example:
 
+        \b
         nnilqr tracks show gem-eight --glitch --out eight.png
     """
     _check_out(out, ".png", "--out")
@@ -1469,14 +1600,18 @@ def track(
 
     Example:
 
+        \b
         nnilqr track --vehicle warthog --model w.npz --reference warthog-combination --out runs/w
 
+        \b
         nnilqr track --vehicle gem --controller stanley --reference gem-oval --out runs/stanley
 
-        nnilqr track --vehicle gem --controller stanley --params runs/tune/stanley.toml \
+        \b
+        nnilqr track --vehicle gem --controller stanley --params runs/tune/stanley.toml \\
             --reference gem-oval --out runs/stanley-tuned
 
-        nnilqr track --vehicle vehicles/rc_car.toml --controller ilqr-nominal \
+        \b
+        nnilqr track --vehicle vehicles/rc_car.toml --controller ilqr-nominal \\
             --reference path.csv --mpc-config mpc.toml --out runs/rc
     """
     from rich.table import Table
@@ -1592,10 +1727,13 @@ def paper(
 
     Example:
 
+        \b
         nnilqr paper --quick --out runs/quick
 
+        \b
         nnilqr paper --vehicle warthog --controllers nnilqr,ilqr-real,lqr --out runs/real
 
+        \b
         nnilqr paper --vehicle gem --params runs/tune --out runs/tuned
 
     --params reads `nnilqr tune`'s files: a baseline's CONTROLLER.toml, and nnilqr.toml for
@@ -1694,8 +1832,10 @@ def faults_cmd(
 
     Example:
 
+        \b
         nnilqr faults --quick --out runs/faults-quick
 
+        \b
         nnilqr faults --vehicle warthog --faults gnss-dropout,odometry-nan --seeds 3
     """
     from nnilqr.faults import FAULTS
@@ -1829,12 +1969,16 @@ def stress_cmd(
 
     Example:
 
+        \b
         nnilqr stress --quick --out runs/stress-quick
 
+        \b
         nnilqr stress --vehicle gem --model gem=runs/paper/gem/model.npz --seeds 5
 
+        \b
         nnilqr stress --vehicle gem --params runs/tune   # tuned files from `nnilqr tune`
 
+        \b
         nnilqr stress --vehicle gem --params tuned --baseline-params speed-tuned=tuned/gem-speed
     """
     from nnilqr import stress
@@ -1947,12 +2091,16 @@ def tune_cmd(
 
     Example:
 
+        \b
         nnilqr tune --vehicle gem --controller stanley --trials 30 --out runs/tune
 
+        \b
         nnilqr tune --vehicle gem --controller nnilqr --model gem.npz --trials 30
 
+        \b
         nnilqr tune --vehicle gem --controller lqr --scenarios nominal-rtk,speed-1.5x
 
+        \b
         nnilqr tune --vehicle gem --controller lqr --start tuned/gem/lqr.toml --force
     """
     console = _console()
@@ -1996,6 +2144,7 @@ def config_show(
 
     Example:
 
+        \b
         nnilqr config show --vehicle gem --mpc-config mpc.toml
     """
     import json

@@ -2096,6 +2096,35 @@ def _jsonable(v: Any) -> Any:
 # ----------------------------------------------------------------------------------------------
 
 
+#: rows further apart than this many steps, or closer than one in this many, in the median:
+#: the time column's unit is most likely wrong (see :func:`check_spacing`)
+SPACING_SLOW, SPACING_FAST = 10.0, 200.0
+
+
+def check_spacing(log: Log, dt: float) -> None:
+    """Refuse a log whose median row spacing is far from the model step ``dt`` (s): rows more
+    than :data:`SPACING_SLOW` steps apart would be interpolated across (a millisecond column
+    read as seconds), rows closer than ``dt /`` :data:`SPACING_FAST` are a time column in a
+    smaller unit than declared (microseconds read as milliseconds).
+
+    Raises:
+        LogError: naming the file, the median spacing, the step and where time came from.
+    """
+    steps = [np.diff(s.t) for s in log.segments() if s.n_rows > 1]
+    steps = [d[d > 0] for d in steps]
+    if not steps or not any(d.size for d in steps):
+        return
+    med = float(np.median(np.concatenate(steps)))
+    if SPACING_FAST * med >= dt and med <= SPACING_SLOW * dt:
+        return
+    src = log.meta.get("time_source") or "its time column"
+    raise LogError(
+        f"{log.source}: rows {med:.3g} s apart (median), {med / dt:.3g} x the model step "
+        f"{dt:g} s; is the unit of the time ({src}) right? (s, ms, us or ns; a log slower "
+        f"than one row per {SPACING_SLOW:g} steps cannot be resampled to the step)"
+    )
+
+
 def resample(
     log: Log,
     dt: float,
@@ -2393,6 +2422,7 @@ def load_dataset(
     mapping: Mapping[str, str] | None = None,
     progress: bool = False,
     labels: Sequence[str] | None = None,
+    layout: Callable[[Path], tuple[str, Mapping[str, str] | None, dict[str, Any]]] | None = None,
     **options: Any,
 ) -> tuple[Dataset, list[CleaningReport]]:
     """Read, clean, resample to ``dt`` and pair several files into one :class:`Dataset`.
@@ -2405,6 +2435,11 @@ def load_dataset(
         progress: show a rich progress bar over the files.
         labels: one session label per path (files with the same label form one session);
             default: each file's name without its suffix.
+        layout: per file, ``(format, mapping, reader options)`` to read it with, instead of
+            ``format``, ``mapping`` and the reader options among ``options`` (files of several
+            layouts in one dataset); the cleaning options among ``options`` still apply.
+
+    Each file's median row spacing is checked against ``dt`` (:func:`check_spacing`).
 
     Returns:
         (dataset, reports): pairs from all files (segments renumbered, ``source`` lists the
@@ -2437,8 +2472,14 @@ def load_dataset(
     read_from: dict[Path, Path] = {}  # every file a log was read from -> the path named
     try:
         for p in it:
-            log, rep = read_log(p, format, mapping=mapping, **options)
+            if layout is None:
+                log, rep = read_log(p, format, mapping=mapping, **options)
+            else:
+                fmt, mp, opts = layout(Path(p))
+                cl = {k: v for k, v in options.items() if k in _CLEANING_KEYS}
+                log, rep = read_log(p, fmt, mapping=mp, **opts, **cl)
             _check_read_once(Path(p), log.meta, read_from)
+            check_spacing(log, dt)
             sel = list(dict.fromkeys((*state_names, *control_names)))
             u = resample(log.select(sel), dt)
             ds = to_dataset(u, state_names, control_names)

@@ -96,6 +96,9 @@ class VehicleDef:
         log_format: layout of the vehicle's logs (``logs.FORMATS`` name or ``"auto"``).
         log_mapping: channel -> column of a generic CSV/Parquet log.
         log_time: the time column of a generic log, ``"column[:unit]"``, or None.
+        log_row_dt: s, the row spacing of a generic log without a time column, or None.
+        log_scale: channel -> factor from the unit a generic log gives the channel in to its
+            SI unit (a vehicle file's ``deg/s`` command: pi / 180), for the channels not in SI.
         source: ``"built-in"`` or the file the definition was read from.
         lateral_accel_limit: m/s^2, the largest lateral acceleration a reference may ask for,
             or None: :data:`DEFAULT_LATERAL_ACCEL` (see :attr:`max_lateral_accel`).
@@ -124,6 +127,8 @@ class VehicleDef:
     log_format: str = "auto"
     log_mapping: Mapping[str, str] = field(default_factory=dict)
     log_time: str | None = None
+    log_row_dt: float | None = None
+    log_scale: Mapping[str, float] = field(default_factory=dict)
     source: str = "built-in"
     lateral_accel_limit: float | None = None
     yaw_rate_limit: float | None = None
@@ -149,7 +154,7 @@ class VehicleDef:
             raise ValueError(f"{where}: default_horizon must be an integer >= 1")
         if not (self.top_speed > 0):
             raise ValueError(f"{where}: top_speed must be positive, got {self.top_speed}")
-        for name in ("log_channels", "geometry", "driver", "log_mapping"):
+        for name in ("log_channels", "geometry", "driver", "log_mapping", "log_scale"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
         object.__setattr__(self, "terrains", tuple(self.terrains))
 

@@ -46,6 +46,7 @@ example, ``iac.toml`` the Dallara AV-21). Schema (keys not listed are errors)::
     [log]                            # how the vehicle's logs are read (nnilqr.logs)
     format = "csv"                   # a logs.FORMATS name or "auto" (default)
     time = "stamp:ms"                # csv/parquet: the time column[:unit], unit s|ms|us|ns
+                                     # (or row_dt = 0.05: the rows' spacing, s, no column)
     [log.map]                        # csv/parquet: channel -> column, every state and
     v = "speed"                      # control channel (plus x, y, heading, ... optional)
 
@@ -111,7 +112,7 @@ _G = 9.80665
 _STATE_KEYS = ("name", "unit", "description")
 _CONTROL_KEYS = ("name", "unit", "lower", "upper", "safe", "rate_limit", "description")
 _GEOMETRY_KINDS = {"wheelbase": "length", "max_steer": "angle", "track_width": "length"}
-_LOG_KEYS = ("format", "time", "map")
+_LOG_KEYS = ("format", "time", "row_dt", "map")
 _GENERIC_FORMATS = ("csv", "parquet")
 _NAME = re.compile(r"^[a-z0-9][a-z0-9_\-]*$")
 #: channels a log map may name besides the vehicle's own (poses, measured steering)
@@ -130,6 +131,7 @@ class VehicleFile:
         log_format: ``logs.FORMATS`` name or ``"auto"``.
         log_mapping: channel -> column (generic formats).
         log_time: ``"column[:unit]"`` or None.
+        log_row_dt: s, the row spacing of a generic log without a time column, or None.
         log_scale: channel -> factor from the channel's file unit to its SI unit, for the
             channels whose unit is not SI (generic readers' ``scale`` option).
         file_units: channel -> the unit the file gives (before conversion).
@@ -146,6 +148,7 @@ class VehicleFile:
     log_format: str
     log_mapping: Mapping[str, str]
     log_time: str | None
+    log_row_dt: float | None
     log_scale: Mapping[str, float]
     file_units: Mapping[str, str]
     driver: Mapping[str, Any]
@@ -177,6 +180,8 @@ class VehicleFile:
             log_format=self.log_format,
             log_mapping=self.log_mapping,
             log_time=self.log_time,
+            log_row_dt=self.log_row_dt,
+            log_scale=self.log_scale,
             source=str(self.path),
             lateral_accel_limit=self.max_lateral_accel,
             yaw_rate_limit=None if math.isinf(self.max_yaw_rate) else self.max_yaw_rate,
@@ -409,7 +414,7 @@ def read_vehicle_file(path: str | Path) -> VehicleFile:
         raise w.error("top_speed", "missing (m/s, or '<number> km/h')")
 
     horizon, weights = _mpc(data, spec, w)
-    log_format, mapping, time = _log(data, spec, w)
+    log_format, mapping, time, row_dt = _log(data, spec, w)
     file_units = {s[0]: s[1]["unit"] for s in states} | {c[0]: c[1]["unit"] for c in controls}
     scale = {n: f for n, _, _, f in (*states, *controls) if f != 1.0}
     driver = _table(data, "driver", w)
@@ -425,6 +430,7 @@ def read_vehicle_file(path: str | Path) -> VehicleFile:
         log_format=log_format,
         log_mapping=mapping,
         log_time=time,
+        log_row_dt=row_dt,
         log_scale=scale,
         file_units=file_units,
         driver=driver,
@@ -530,7 +536,7 @@ def _mpc(data: Mapping[str, Any], spec: VehicleSpec, w: _Where) -> tuple[int, Tr
 
 def _log(
     data: Mapping[str, Any], spec: VehicleSpec, w: _Where
-) -> tuple[str, dict[str, str], str | None]:
+) -> tuple[str, dict[str, str], str | None, float | None]:
     from nnilqr.logs import CHANNELS, FORMATS
 
     table = _table(data, "log", w)
@@ -558,12 +564,25 @@ def _log(
             raise w.error("log.time", f"unit {unit!r} must be one of s, ms, us, ns")
         if not col:
             raise w.error("log.time", f"no column in {time!r}")
+    row_dt = table.get("row_dt")
+    if row_dt is not None:
+        ok = isinstance(row_dt, int | float) and not isinstance(row_dt, bool)
+        if not (ok and math.isfinite(row_dt) and row_dt > 0):
+            raise w.error("log.row_dt", f"must be a positive number of seconds, got {row_dt!r}")
+        row_dt = float(row_dt)
+    if time is not None and row_dt is not None:
+        raise w.error("log.row_dt", "give the time column or the row spacing, not both")
     if fmt in _GENERIC_FORMATS or (fmt == "auto" and mapping):
         missing = [ch for ch in own if ch not in mapping]
         if missing:
             raise w.error(f"log.map.{missing[0]}", "missing channel: map every state and control")
-        if time is None:
-            raise w.error("log.time", f"missing: a {fmt} log needs its time column[:unit]")
+        if time is None and row_dt is None:
+            raise w.error(
+                "log.time",
+                f"missing: a {fmt} log needs its time column[:unit] (or row_dt, its rows' spacing)",
+            )
     elif mapping:
         raise w.error("log.map", f"format {fmt!r} has fixed columns; a map needs csv or parquet")
-    return fmt, {str(k): str(v) for k, v in mapping.items()}, time
+    elif row_dt is not None:
+        raise w.error("log.row_dt", f"format {fmt!r} knows its timing; row_dt needs csv or parquet")
+    return fmt, {str(k): str(v) for k, v in mapping.items()}, time, row_dt
