@@ -552,6 +552,22 @@ def test_a_vehicle_files_own_csv_and_its_simulated_logs_train_and_calibrate(
 
     layouts = load(model).metadata["provenance"]["layouts"]
     assert [lay["format"] for lay in layouts] == ["nnilqr-parquet", "csv"]
+    # validate without --vehicle reads the CSV as the model's vehicle file says
+    res = runner.invoke(app, ["validate", "--model", str(model), "--data", str(own)])
+    assert res.exit_code == 0, res.output
+    assert f"logs read as the model's vehicle file says: {rc}" in res.output
+    # logged commands beyond the file's bounds are named (and kept)
+    tight = tmp_path / "tight.toml"
+    tight.write_text(rc.read_text().replace("lower = -3.0 ", "lower = -0.05").replace(
+        "upper = 3.0 ", "upper = 0.05"))  # fmt: skip
+    res = runner.invoke(
+        app, ["train", "--vehicle", str(tight), "--data", str(own), "--out",
+              str(tmp_path / "t.npz"), "--epochs", "1"]
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "steer_rate_cmd:" in res.output and "outside the rc_car's bounds [-0.05, 0.05]" in (
+        " ".join(res.output.split())
+    )
     out = tmp_path / "plant.toml"
     args = ["calibrate", "--vehicle", str(rc), "--data", str(own), "--out", str(out),
             "--window-s", "2", "--max-evals", "2"]  # fmt: skip
@@ -595,3 +611,22 @@ def test_a_wrong_time_unit_or_a_timeless_log(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, base)  # neither: the message names both ways
     assert res.exit_code == 2 and "--time" in res.output and "--row-dt" in res.output
+
+
+def test_track_caps_the_reference_speed_at_what_the_vehicle_may_drive(tmp_path: Path) -> None:
+    path = tmp_path / "fast.csv"
+    xs = np.linspace(0.0, 40.0, 81)
+    path.write_text("x,y,v\n" + "".join(f"{x:.3f},0.0,9.0\n" for x in xs))
+    res = runner.invoke(
+        app, ["track", "--vehicle", "warthog", "--controller", "pure-pursuit", "--reference",
+              str(path), "--out", str(tmp_path / "run")]
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    flat = " ".join(res.output.split())
+    assert "reference speed capped at" in flat and "the warthog's top speed" in flat
+    assert "completed" in flat
+    res = runner.invoke(
+        app, ["track", "--vehicle", "warthog", "--controller", "pure-pursuit", "--reference",
+              str(path), "--coords", "utm", "--out", str(tmp_path / "run2")]
+    )  # fmt: skip
+    assert res.exit_code == 2 and "--utm-zone" in res.output

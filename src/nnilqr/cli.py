@@ -156,6 +156,24 @@ def main(
     ),
 ) -> None:
     """nnilqr: neural-network dynamics + iLQR tracking for wheeled vehicles."""
+    import warnings
+
+    warnings.showwarning = _warning_line
+
+
+def _warning_line(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: Any = None,
+    line: str | None = None,
+) -> None:
+    """A library warning under the command line: one line on stderr, ``warning: <message>``
+    (not the source file and line a Python warning names)."""
+    import sys
+
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -432,6 +450,36 @@ def _load_pairs(
     if len(reports) > 1:
         console.print(reports_table(reports))
     return ds, reports
+
+
+def _commands_beyond_bounds(ds: Any, vdef: Any | None, console: Any) -> None:
+    """Say which logged commands lie outside the vehicle's command bounds (a yellow line per
+    command: the share of pairs, the extreme value, the bounds). They are kept: the log is
+    what the vehicle did; but the MPC never sends such a command, and a share of them often
+    means a wrong unit or bound in the vehicle file."""
+    import numpy as np
+
+    if vdef is None or len(ds) == 0:
+        return
+    spec = vdef.spec
+    for j, name in enumerate(ds.control_names):
+        if name not in spec.control_names:
+            continue
+        k = spec.control_names.index(name)
+        lo, hi = float(spec.lower_array[k]), float(spec.upper_array[k])
+        tol = 1e-6 * max(1.0, abs(lo), abs(hi))
+        u = ds.u[:, j]
+        out = (u < lo - tol) | (u > hi + tol)
+        if not out.any():
+            continue
+        worst = float(u[out][np.argmax(np.abs(u[out]))])
+        unit = spec.control_units[k] if k < len(spec.control_units) else ""
+        console.print(
+            f"[yellow]{name}: {out.mean():.1%} of the logged commands lie outside the "
+            f"{vdef.name}'s bounds [{lo:g}, {hi:g}] {unit} (up to {worst:g})[/]: kept, but the "
+            f"MPC never sends them; a wrong unit or bound in the vehicle file?",
+            soft_wrap=True,
+        )
 
 
 def _data_labels(
@@ -725,6 +773,7 @@ def train(
         data, labs = _data_labels(data, labels)
         layout = _layout(vdef, format, mapping, time_col, row_dt)
         ds, reports = _load_pairs(data, format, spec, console, quiet, layout, labs)
+        _commands_beyond_bounds(ds, vdef, console)
         duration = len(ds) * ds.dt
         test_block = _auto_block(duration, block_seconds)
         train_ds, test_ds, _ = _holdout(ds, test_fraction, test_block, seed)
@@ -949,6 +998,11 @@ def validate_cmd(
         members = load_ensemble(model) if model is not None else ()
         mdl = members[0] if members else None
         vdef = _vehicle(vehicle) if vehicle is not None else None
+        if vdef is None and mdl is not None:  # the vehicle file it was trained with reads logs
+            source = mdl.metadata.get("provenance", {}).get("vehicle_source", "")
+            if str(source).endswith(".toml") and Path(source).is_file():
+                vdef = _vehicle(str(source))
+                console.print(f"logs read as the model's vehicle file says: {source}")
         if mdl is not None:
             spec = DatasetSpec(mdl.state_names, mdl.control_names, mdl.dt)
         else:
@@ -956,6 +1010,7 @@ def validate_cmd(
         data, labs = _data_labels(data, labels)
         layout = _layout(vdef, format, mapping, time_col, row_dt)
         ds, reports = _load_pairs(data, format, spec, console, quiet, layout, labs)
+        _commands_beyond_bounds(ds, vdef, console)
         if by_session:
             _by_session(
                 ds, reports, data, labs, chunks, epochs, seed, console, quiet, json_out,
@@ -1628,6 +1683,8 @@ def track(
         _check_files([plant], "plant file")
     if params is not None and name in ("nnilqr", "ilqr-nominal"):
         raise _fail(f"--params is for the baselines; {name} reads its settings from --mpc-config")
+    if coords == "utm" and utm_zone is None:
+        raise _fail("--coords utm needs --utm-zone ZONE, the reference's UTM zone (14 at TAMU)")
     with _user_errors():
         from nnilqr import baselines, dynamics, experiments, tracks
 
@@ -1649,6 +1706,7 @@ def track(
         ref = tracks.load_reference(
             reference, vehicle=vdef, seed=seed, coords=coords, utm_zone=utm_zone
         )
+        ref = _speed_limited(ref, vdef, cfg.mpc if name in experiments.ILQR_CONTROLLERS else None)
         plant_obj, _ = _plant(vdef, plant, terrain)
         ctrl = experiments.make_controller(
             name, vdef, ref, model=mdl, formulation=cfg.formulation, config=cfg.mpc,
@@ -1675,6 +1733,30 @@ def track(
         f"safe-stop steps of {m.steps}; {result.out_of_bounds} commands out of bounds"
     )
     console.print(f"wrote {out}/log.parquet, metrics.json, " + ", ".join(p.name for p in figs))
+
+
+def _speed_limited(ref: Any, vdef: Any, mpc: Any | None) -> Any:
+    """``ref`` with its speed capped at what the vehicle may drive: its top speed and, for a
+    vehicle commanded in speed (``twist``), the MPC's speed limit (``[mpc] command_upper``'s
+    first entry); a note says so. The run's time limit and speed errors then follow the
+    capped reference, as the vehicle will drive it."""
+    import dataclasses
+
+    import numpy as np
+
+    limit, why = float(vdef.top_speed), f"the {vdef.name}'s top speed"
+    upper = None if mpc is None else mpc.command_upper
+    if upper is not None and vdef.command_interface == "twist" and upper[0] < limit:
+        limit, why = float(upper[0]), f"the MPC's command_upper for {vdef.spec.control_names[0]}"
+    top = float(np.max(ref.speed))
+    if top <= limit:
+        return ref
+    _console().print(
+        f"[yellow]reference speed capped at {limit:.2f} m/s[/] ({why}; the reference asks up "
+        f"to {top:.2f} m/s)",
+        soft_wrap=True,
+    )
+    return dataclasses.replace(ref, speed=np.minimum(ref.speed, limit))
 
 
 @app.command()

@@ -497,7 +497,7 @@ REAL_REFERENCES: Mapping[str, RealReferenceSpec] = {
                 f"warthog-tamu-odom-{k}",
                 "warthog",
                 f"TAMU Warthog run {k} (2020-01-21), the path dead-reckoned from its 20 Hz wheel "
-                f"odometry: {length}, up to 4 m/s (warthog_odom_2 is the first 85 s of run 3)",
+                f"odometry: {length}, up to 4 m/s{note}",
                 f"warthog_tamu/warthog_odom_{k}__*.csv",
                 "odom",
                 header=True,
@@ -507,7 +507,10 @@ REAL_REFERENCES: Mapping[str, RealReferenceSpec] = {
                 w="w",
                 t="t",
             )
-            for k, length in ((3, "~276 m"), (4, "~92 m"))
+            for k, length, note in (
+                (3, "~276 m", " (warthog_odom_2 is its first 85 s)"),
+                (4, "~92 m", ""),
+            )
         ),
         RealReferenceSpec(
             "lvms-centreline",
