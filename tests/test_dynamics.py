@@ -472,6 +472,42 @@ def test_load_refuses_nonfinite_or_degenerate_arrays(tmp_path, array, value, mat
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.parametrize(
+    ("array", "factor"),
+    [("W2", 1e300), ("norm_out_std", 1e200), ("norm_in_std", 1e-300)],
+)
+def test_load_refuses_a_model_whose_prediction_overflows(lag_fit, tmp_path, array, factor):
+    """Every entry finite and every std positive, but the one-step prediction over the
+    training data's own range is no vehicle's: refused at load, naming the file."""
+    good = dyn.save(lag_fit[0], tmp_path / "good.npz")
+    assert dyn.load(good).predict(np.zeros(2), np.zeros(2)) is not None  # the good one loads
+    z = dict(np.load(good))
+    # the training data's range, as `nnilqr train` stores it with the coverage
+    header = json.loads(str(z["metadata"]))
+    mean, std = z["norm_in_mean"], z["norm_in_std"]
+    header.setdefault("metadata", {})["coverage"] = {
+        "minimum": (mean - 3 * std).tolist(), "maximum": (mean + 3 * std).tolist(),
+        "mean": mean.tolist(),
+    }  # fmt: skip
+    z["metadata"] = np.array(json.dumps(header))
+    ranged = tmp_path / "ranged.npz"
+    np.savez(ranged, **z)
+    dyn.load(ranged)  # the same model with its range: loads
+    path = tmp_path / "bad.npz"
+    np.savez(path, **{**z, array: np.asarray(z[array], dtype=np.float64) * factor})
+    with pytest.raises(dyn.ModelFileError, match=r"bad\.npz: the model predicts a one-step"):
+        dyn.load(path)
+
+
+def test_load_refuses_a_file_that_is_no_npz(tmp_path):
+    text = tmp_path / "notes.npz"
+    text.write_text("x,y,v\n0,0,1\n")
+    with pytest.raises(dyn.ModelFileError, match=r"notes\.npz: not an nnilqr model .*zip"):
+        dyn.load(text)
+    with pytest.raises(dyn.ModelFileError, match=r"a directory"):
+        dyn.load(tmp_path)
+
+
 def test_save_is_atomic_and_can_refuse_to_overwrite(tmp_path, monkeypatch):
     model = random_model(0)
     path = dyn.save(model, tmp_path / "sub" / "m.npz")

@@ -495,6 +495,14 @@ def test_gem_tamu_channels_and_steering(tmp_path: Path) -> None:
         read_log(path, steer_smooth=4)
     with pytest.raises(LogError, match="steering_ratio"):
         read_log(path, steering_ratio=-1)
+    # a speed column that is NaN throughout: every row removed, said so
+    text = path.read_text().splitlines()
+    rows = [ln.split(",") for ln in text[1:]]
+    for r in rows:
+        r[3] = "nan"
+    bad = write_csv(tmp_path / "nan_vel.csv", text[0], [",".join(r) for r in rows])
+    with pytest.raises(LogError, match=r"nan_vel.csv: nothing left after cleaning .*nonfinite"):
+        read_log(bad)
 
 
 def test_gem_tamu_pairs(tmp_path: Path) -> None:

@@ -37,7 +37,7 @@ import os
 import secrets
 import time
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -1318,6 +1318,67 @@ def _check_values(
 
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std", "delta_mask", "linear")
 
+_NUMPY_ACTIVATIONS: dict[str, Callable[[NDArray[np.float64]], NDArray[np.float64]]] = {
+    "relu": lambda a: np.maximum(a, 0.0),
+    "tanh": np.tanh,
+    "softplus": lambda a: np.logaddexp(a, 0.0),
+}
+
+#: a one-step change larger than this many times a state's training span (+1) is no model
+PREDICTION_SPAN_LIMIT = 1e3
+
+
+def _check_prediction(
+    path: Path,
+    arrays: dict[str, NDArray[Any]],
+    layers: int,
+    prefix: str,
+    n: int,
+    activation: str,
+    coverage: Mapping[str, Any] | None,
+) -> None:
+    """Refuse a model whose one-step prediction over its own training data is not a number a
+    vehicle could reach: evaluated (numpy, as :func:`mlp_apply`) at the training coverage's
+    minimum, mean and maximum of every channel (without a coverage, the whitening mean and
+    mean +- std), each state's change must be finite and within
+    :data:`PREDICTION_SPAN_LIMIT` times its span (+1). Catches weights or whitening scales
+    that overflow (a weight of 1e300, a std of 1e-300), which each entry alone does not show."""
+    act = _NUMPY_ACTIVATIONS.get(activation)
+    if act is None:
+        raise ModelFileError(
+            f"{path}: activation {activation!r} unknown; known {sorted(_NUMPY_ACTIVATIONS)}"
+        )
+    g = {k: np.asarray(arrays[f"{prefix}norm_{k}"], dtype=np.float64) for k in _NORM_KEYS}
+    lo = hi = mid = None
+    if coverage is not None:
+        try:
+            lo, hi, mid = (np.asarray(coverage[k], dtype=np.float64)
+                           for k in ("minimum", "maximum", "mean"))  # fmt: skip
+        except (KeyError, TypeError, ValueError):
+            lo = None
+    if lo is None or lo.shape != g["in_mean"].shape:
+        mid, lo, hi = g["in_mean"], g["in_mean"] - g["in_std"], g["in_mean"] + g["in_std"]
+    pts = np.stack([lo, mid, hi])
+    span = np.abs(hi - lo)[:n] + 1.0
+    with np.errstate(all="ignore"):
+        z = (pts - g["in_mean"]) / g["in_std"]
+        h = z
+        for i in range(layers):
+            W = np.asarray(arrays[f"{prefix}W{i}"], np.float64)
+            b = np.asarray(arrays[f"{prefix}b{i}"], np.float64)
+            h = h @ W + b if i == layers - 1 else act(h @ W + b)
+        y = (h + z @ g["linear"]) * g["out_std"] + g["out_mean"] + g["delta_mask"] * pts[:, :n]
+        change = np.abs(y - pts[:, :n])
+        ok = np.isfinite(y) & (change <= PREDICTION_SPAN_LIMIT * span)
+    if not ok.all():
+        i, j = (int(v) for v in np.argwhere(~ok)[0])
+        where = ("minimum", "mean", "maximum")[i]
+        raise ModelFileError(
+            f"{path}: {prefix or 'the '}model predicts a one-step change of {change[i, j]:.3g} "
+            f"in state {j} at its training data's {where} (span {span[j] - 1:.3g}): overflowing "
+            f"weights or whitening scales, not a usable model"
+        )
+
 
 def save(
     model: MLPModel,
@@ -1439,8 +1500,16 @@ def load_ensemble(path: str | Path) -> tuple[MLPModel, ...]:
 
 def _open(path: Path) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
     """The arrays and the checked header of a model file (errors as :func:`load`)."""
+    if path.is_dir():
+        raise ModelFileError(f"{path}: a directory, not a model file (.npz)")
     if not path.is_file():
         raise FileNotFoundError(f"model file not found: {path}")
+    with open(path, "rb") as fh:
+        magic = fh.read(4)
+    if magic != b"PK\x03\x04":  # every .npz is a zip archive
+        raise ModelFileError(
+            f"{path}: not an nnilqr model (.npz, a zip archive): it starts with {magic!r}"
+        )
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
@@ -1488,6 +1557,9 @@ def _read_member(
                     f"{path}: {pre}norm_{k} has shape {getattr(norm, k).shape}, expected {shape}"
                 )
         _check_values(path, arrays, layers, pre)
+        coverage = header.get("metadata", {}).get("coverage")
+        activation = str(header.get("activation", "relu"))
+        _check_prediction(path, arrays, layers, pre, n, activation, coverage)
         return MLPModel(
             weights=weights,
             normalizer=norm,

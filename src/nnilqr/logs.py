@@ -1490,8 +1490,10 @@ def _gem_steering(
     out = np.full_like(road, np.nan)
     rate = np.full_like(road, np.nan)
     rcmd = np.full_like(road, np.nan)
+    if not len(road):  # no rows left (every one removed before): nothing to differentiate
+        return out, rate, rcmd
     starts = np.flatnonzero(brk)
-    if len(road) and (not starts.size or starts[0] != 0):
+    if not starts.size or starts[0] != 0:
         starts = np.concatenate([[0], starts])
     for a, b in zip(starts, np.append(starts[1:], len(road)), strict=True):
         s = road[a:b]
