@@ -556,6 +556,10 @@ def test_a_vehicle_files_own_csv_and_its_simulated_logs_train_and_calibrate(
     res = runner.invoke(app, ["validate", "--model", str(model), "--data", str(own)])
     assert res.exit_code == 0, res.output
     assert f"logs read as the model's vehicle file says: {rc}" in res.output
+    res = runner.invoke(  # a --vehicle the model was not made for is refused, not ignored
+        app, ["validate", "--model", str(model), "--vehicle", "warthog", "--data", str(own)]
+    )
+    assert res.exit_code == 2 and "--vehicle warthog does not fit" in res.output
     # logged commands beyond the file's bounds are named (and kept)
     tight = tmp_path / "tight.toml"
     tight.write_text(rc.read_text().replace("lower = -3.0 ", "lower = -0.05").replace(

@@ -56,6 +56,15 @@ def test_overrides_win_over_the_file_and_mpc_weights_is_an_alias(tmp_path: Path)
             r"mpc.toml.*must not exceed",
         ),
         ('[mpc]\ncommand_upper = ["fast", 1.0]\n', r"mpc.toml.*list of numbers"),
+        ('[mpc]\nmax_cross_track = "4"\n', r"mpc.toml \[mpc\] max_cross_track: must be a number"),
+        ('[mpc]\nmu_carry_max = "big"\n', r"mpc.toml \[mpc\] mu_carry_max: must be a number"),
+        ("[mpc]\nwindow_points = 2.5\n", r"mpc.toml \[mpc\] window_points: must be an integer"),
+        ('[mpc]\nyaw_gain = "yes"\n', r"mpc.toml \[mpc\] yaw_gain: must be true or false"),
+        ("[mpc]\nbackend = 1\n", r"mpc.toml \[mpc\] backend: must be a string"),
+        ("[weights]\nheading = true\n", r"mpc.toml \[weights\] heading: must be a number"),
+        ("[mpc]\nhorizon = 20000\n", r"mpc.toml.*horizon must be at most 1000 steps"),
+        ("mpc = 5\n", r"mpc.toml \[mpc\]: must be a table of keys, got 5"),
+        ('weights = "x"\n', r"mpc.toml \[weights\]: must be a table of keys"),
     ],
 )
 def test_bad_files_name_the_file_and_key(tmp_path: Path, text: str, match: str) -> None:
@@ -82,7 +91,7 @@ def test_mpc_toml_sets_the_online_adaptation(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"mpc.toml.*MPCConfig.adaptation_forgetting"):
         effective(vehicles.get("warthog"), toml)
     toml.write_text('[mpc]\nadaptation = "yes"\n')
-    with pytest.raises(ValueError, match=r"mpc.toml.*MPCConfig.adaptation must"):
+    with pytest.raises(ValueError, match=r"mpc.toml \[mpc\] adaptation: must be true or false"):
         effective(vehicles.get("warthog"), toml)
 
 

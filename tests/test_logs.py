@@ -217,12 +217,24 @@ def test_generic_csv_time_units_scale_and_row_dt(tmp_path: Path) -> None:
         ({"mapping": {"v": "speed"}, "time": "time", "time_unit": "h"}, "time_unit"),
         ({"mapping": {"speedo": "speed"}, "time": "time"}, "not canonical"),
         ({"mapping": {"v": "speed"}, "time": "time", "bogus": 1}, r"unknown option\(s\)"),
+        ({"mapping": {"v": "speed", "w": "speed"}, "time": "time"},
+         r"g.csv: channels \['v', 'w'\] are all mapped to column 'speed'"),
     ],
-)
+)  # fmt: skip
 def test_generic_csv_bad_arguments(tmp_path: Path, kwargs: dict, match: str) -> None:
     path = write_csv(tmp_path / "g.csv", "time,speed,yaw,vc,wc", generic_rows(np.arange(5) * 0.1))
     with pytest.raises(LogError, match=match):
         read_log(path, "csv", **kwargs)
+
+
+def test_generic_csv_a_column_named_twice_is_refused(tmp_path: Path) -> None:
+    path = write_csv(
+        tmp_path / "d.csv", "time,speed,speed,vc,wc", generic_rows(np.arange(40) * 0.1)
+    )
+    with pytest.raises(LogError, match=r"d.csv: column\(s\) \['speed'\] appear more than once"):
+        read_log(path, "csv", mapping={"v": "speed"}, time="time")
+    log, _ = read_log(path, "csv", mapping={"v": "vc"}, time="time")  # one not used: fine
+    assert len(log.t) == 40
 
 
 def test_unusable_files_raise_logerror(tmp_path: Path) -> None:

@@ -318,6 +318,50 @@ def test_reference_from_a_csv_file(tmp_path: Path) -> None:
         T.load_reference(tmp_path / "missing.csv")
 
 
+def _ref_csv(tmp_path: Path, x, y, v, name: str = "r.csv") -> Path:
+    f = tmp_path / name
+    f.write_text("x,y,v\n" + "".join(f"{a},{b},{c}\n" for a, b, c in zip(x, y, v, strict=True)))
+    return f
+
+
+@pytest.mark.parametrize(
+    ("edit", "coords", "match"),
+    [
+        (lambda x, y, v: (x, y, ["3"] * 40 + ["abc"] + ["3"] * 39), "xy",
+         r"r.csv: column 'v', line 42: 'abc' is not a finite number"),
+        (lambda x, y, v: (["nan", *x[1:]], y, v), "xy", r"r.csv: column 'x', line 2: nan"),
+        (lambda x, y, v: (x[:3], y[:3], v[:3]), "xy", r"r.csv: 3 point\(s\); .* at least 4"),
+        (lambda x, y, v: (x, y, ["0"] * 80), "xy", r"r.csv: column 'v' is never above 0"),
+        (lambda x, y, v: (x, y, ["-2"] * 80), "xy", r"r.csv: column 'v' is never above 0"),
+        (lambda x, y, v: ([f"{1e4 * float(a)}" for a in x], y, v), "xy",
+         r"r.csv: column 'x' spans 790000 m, more than a reference may"),
+        (lambda x, y, v: ([f"{30.6 + 1e-3 * float(a)}" for a in x[:50]] + ["35.6"] * 30,
+                          [f"{-96.3 + 1e-3 * float(b)}" for b in y], v), "latlon",
+         r"r.csv: column 'x' spans 5 degrees"),
+        (lambda x, y, v: ([f"{30.6 + 1e-3 * float(a)}" for a in x[:79]] + ["91"],
+                          [f"{-96.3 + 1e-3 * float(b)}" for b in y], v), "latlon",
+         r"r.csv: column 'x' \(the latitude, degrees\), line 81: 91 outside \[-90, 90\]"),
+        (lambda x, y, v: ([f"{30.6 + 1e-8 * i}" for i in range(80)],
+                          [f"{-96.3 + 1e-8 * i}" for i in range(80)], v), "xy",
+         r"r.csv: every point lies within 1 cm .*--coords latlon"),
+        (lambda x, y, v: (["0"] * 80, ["0"] * 80, v), "xy", r"r.csv: clean_path: .* distinct"),
+    ],
+)  # fmt: skip
+def test_a_bad_reference_file_is_named_with_its_column_and_line(tmp_path, edit, coords, match):
+    """Each bad reference CSV: one error naming the file, and the column and line where one
+    value is wrong; never a reference of nonsense (a path of degrees read as metres, a
+    speed of zero) nor a search that runs for minutes over thousands of kilometres."""
+    s = np.linspace(0.0, 79.0, 80)
+    x, y, v = ([f"{a:.6f}" for a in col] for col in (s, 5 * np.sin(s / 10), np.full(80, 3.0)))
+    path = _ref_csv(tmp_path, *edit(x, y, v))
+    with pytest.raises(ValueError, match=match):
+        T.load_reference(path, coords=coords)
+    if coords == "xy":  # the same rows unedited load
+        T.load_reference(_ref_csv(tmp_path, x, y, v, "good.csv"))
+    with pytest.raises(ValueError, match="a directory"):
+        T.load_reference(str(tmp_path))
+
+
 def test_plot_track_writes_a_png(runs, tmp_path: Path) -> None:
     rec = runs["gem-eight"]
     out = T.plot_track(rec.reference, rec.path, out=tmp_path / "fig" / "eight.png")

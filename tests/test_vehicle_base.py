@@ -108,3 +108,18 @@ def test_learned_model_step_refuses_a_model_of_another_vehicle() -> None:
     )
     with pytest.raises(ValueError, match=r"toy: the model maps \('v', 'steer_rate'\)"):
         learned_model_step(other, make_spec())
+
+
+def test_learned_model_step_refuses_a_model_of_another_rate() -> None:
+    """Same channels, another step: a GEM model (30 Hz) on a 20 Hz car of the same names."""
+    from types import SimpleNamespace
+
+    from nnilqr.vehicles.base import learned_model_step
+
+    fast = SimpleNamespace(
+        state_names=("v", "w"), control_names=("v_cmd", "w_cmd"), activation="relu", dt=1 / 30
+    )
+    with pytest.raises(ValueError, match=r"toy: the model steps 0.0333333 s \(30 Hz\), the "):
+        learned_model_step(fast, make_spec())
+    same = SimpleNamespace(**{**vars(fast), "dt": 0.05, "weights": (), "normalizer": None})
+    learned_model_step(same, make_spec())

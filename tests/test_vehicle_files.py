@@ -84,6 +84,11 @@ def _write(tmp_path: Path, text: str) -> Path:
         (lambda t: t.replace("upper = 1.0", ""), "control[1].upper"),
         (lambda t: "speed_of_light = 3\n" + t, "speed_of_light"),
         (lambda t: t.replace("rate_hz = 20", ""), "rate_hz"),
+        (lambda t: t.replace("rate_hz = 20", "rate_hz = 1e9"), "rate_hz"),
+        (lambda t: t.replace("rate_hz = 20", "rate_hz = 1e-9"), "rate_hz"),
+        (lambda t: t.replace("rate_hz = 20", "dt = 60.0"), "dt"),
+        (lambda t: t + '[log]\nformat = "csv"\nrow_dt = -1\n', "log.row_dt"),
+        (lambda t: t + '[log]\nformat = "iac"\nrow_dt = 0.1\n', "log.row_dt"),
         (lambda t: t + '[log]\nformat = "csv"\ntime = "t"\n[log.map]\nv = "speed"\n', "log.map.w"),
         (lambda t: t + '[log]\nformat = "morse"\n', "log.format"),
         (lambda t: t + "[mpc.weights]\ncontrol = [1.0]\n", "mpc.weights.control"),
@@ -112,6 +117,9 @@ def test_bicycle_without_geometry_or_enough_controls_names_the_key(tmp_path: Pat
         load_vehicle(_write(tmp_path, text))
     text = RC.read_text().replace('max_steer = "23 deg"', 'max_steer = "23 kg"')
     with pytest.raises(ValueError, match=r": geometry.max_steer: .*mass"):
+        load_vehicle(_write(tmp_path, text))
+    text = RC.read_text().replace('max_steer = "23 deg"', 'max_steer = "200 deg"')
+    with pytest.raises(ValueError, match=r": geometry.max_steer: '200 deg' is a quarter turn"):
         load_vehicle(_write(tmp_path, text))
 
 

@@ -998,6 +998,13 @@ def validate_cmd(
         members = load_ensemble(model) if model is not None else ()
         mdl = members[0] if members else None
         vdef = _vehicle(vehicle) if vehicle is not None else None
+        if vdef is not None and mdl is not None:  # both: they must describe the same model
+            from nnilqr.vehicles.base import learned_model_step
+
+            try:
+                learned_model_step(mdl, vdef.spec)
+            except ValueError as err:
+                raise ValueError(f"--vehicle {vehicle} does not fit {model}: {err}") from None
         if vdef is None and mdl is not None:  # the vehicle file it was trained with reads logs
             source = mdl.metadata.get("provenance", {}).get("vehicle_source", "")
             if str(source).endswith(".toml") and Path(source).is_file():
@@ -1548,13 +1555,20 @@ def _controller_config(
 ) -> Any:
     """The effective controller settings: the vehicle's defaults, the file, then the options."""
     from nnilqr.control_config import effective
+    from nnilqr.mpc import MAX_HORIZON
 
+    if path is not None and path.is_dir():
+        raise ValueError(f"--mpc-config {path}: a directory, not a settings file (mpc.toml)")
     over: dict[str, Any] = {}
     if formulation is not None:
         over["formulation"] = str(formulation.value)
     if horizon is not None:
+        if not 1 <= horizon <= MAX_HORIZON:
+            raise ValueError(f"--horizon must lie in 1..{MAX_HORIZON} steps, got {horizon}")
         over["mpc.horizon"] = horizon
     if iterations is not None:
+        if iterations < 1:
+            raise ValueError(f"--iterations must be >= 1, got {iterations}")
         over["mpc.iterations"] = iterations
     return effective(vdef, path, over)
 

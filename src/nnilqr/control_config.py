@@ -140,17 +140,34 @@ def _show(value: Any) -> str:
     return str(value)
 
 
-def _fields(cls: type, table: Mapping[str, Any], where: str) -> dict[str, Any]:
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(table) - known)
+#: what a key of each declared type takes (bool is no number here: true is not 1.0)
+_KINDS: dict[str, tuple[str, Any]] = {
+    "float": ("a number", lambda v: isinstance(v, int | float) and not isinstance(v, bool)),
+    "int": ("an integer", lambda v: isinstance(v, int) and not isinstance(v, bool)),
+    "bool": ("true or false", lambda v: isinstance(v, bool)),
+    "str": ("a string", lambda v: isinstance(v, str)),
+}
+
+
+def _fields(cls: type, table: Any, where: str) -> dict[str, Any]:
+    """The keys of one table as ``cls`` field values: each known, and of its field's type
+    (``float``, ``int``, ``bool`` and ``str`` fields; others as the class checks them)."""
+    if not isinstance(table, Mapping):
+        raise ValueError(f"{where}: must be a table of keys, got {table!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}")
+        raise ValueError(f"{where}: unknown key(s) {unknown}; known: {', '.join(sorted(fields))}")
     out = {}
     for k, v in table.items():
+        declared = fields[k].type if isinstance(fields[k].type, str) else fields[k].type.__name__
+        kind = _KINDS.get(declared)
+        if kind is not None and not kind[1](v):
+            raise ValueError(f"{where} {k}: must be {kind[0]}, got {v!r}")
         if isinstance(v, list):
             v = tuple(v)
         if isinstance(v, float) and not math.isfinite(v):
-            raise ValueError(f"{where}.{k}: must be finite, got {v}")
+            raise ValueError(f"{where} {k}: must be finite, got {v}")
         out[k] = v
     return out
 

@@ -920,6 +920,10 @@ def _read_table(path: Path, usecols: Sequence[str], optional: Sequence[str] = ()
     missing = [c for c in usecols if c not in header]
     if missing:
         raise LogError(f"{path}: missing column(s) {missing}; header has {header}")
+    twice = sorted({c for c in usecols if header.count(c) > 1})
+    if twice:
+        raise LogError(f"{path}: column(s) {twice} appear more than once in the header: which "
+                       f"one is meant? (header {header})")  # fmt: skip
     want = list(usecols) + [c for c in optional if c in header and c not in usecols]
     idx = [header.index(c) for c in want]
     body, nb = cells[1:], nfields[1:]
@@ -1015,6 +1019,16 @@ def _mapped_columns(
     if not mapping:
         raise LogError(
             f"{path}: format {fmt!r} needs mapping={{channel: column}} (e.g. {{'v': 'speed'}})"
+        )
+    by_col: dict[str, list[str]] = {}
+    for ch, col in mapping.items():
+        by_col.setdefault(col, []).append(ch)
+    shared = {col: chs for col, chs in by_col.items() if len(chs) > 1}
+    if shared:
+        col, chs = next(iter(shared.items()))
+        raise LogError(
+            f"{path}: channels {chs} are all mapped to column {col!r}; each channel needs its "
+            f"own column"
         )
     _check_options(fmt, options, ("time", "time_unit", "row_dt", "scale", "units"))
     time_col = options.get("time")

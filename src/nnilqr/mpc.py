@@ -353,6 +353,10 @@ class Controller(Protocol):
         ...
 
 
+#: the longest horizon an MPCConfig takes, steps (50 s at 20 Hz; the tuned files use 35-76)
+MAX_HORIZON = 1000
+
+
 @dataclass(frozen=True)
 class MPCConfig:
     """Receding-horizon settings, with their defaults and why.
@@ -556,10 +560,15 @@ class MPCConfig:
             raise ValueError(
                 f"MPCConfig.adaptation_{name.removeprefix('AdaptationConfig.')} {rest}"
             ) from None
-        for name in ("horizon", "iterations", "cold_start_solves", "max_failures"):
+        for name in ("horizon", "iterations", "cold_start_solves", "max_failures", "window_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"MPCConfig.{name} must be an integer >= 1, got {v!r}")
+        if self.horizon > MAX_HORIZON:
+            raise ValueError(
+                f"MPCConfig.horizon must be at most {MAX_HORIZON} steps, got {self.horizon} (a "
+                f"solve's work grows with it: minutes per step at this length)"
+            )
         if self.window_points < 2:
             raise ValueError(f"MPCConfig.window_points must be >= 2, got {self.window_points}")
         if self.bounds not in ("box", "clamp"):

@@ -77,7 +77,7 @@ from numpy.typing import NDArray
 from scipy.integrate import cumulative_simpson, cumulative_trapezoid
 
 from nnilqr import vehicles
-from nnilqr.reference import CleanOptions, LocalFrame, Reference, clean_path
+from nnilqr.reference import CleanOptions, LocalFrame, PathError, Reference, clean_path
 from nnilqr.sensors import Gps, GpsConfig, wrap_angle
 from nnilqr.vehicles.base import Plant
 from nnilqr.vehicles.definition import VehicleDef
@@ -1375,6 +1375,81 @@ def _load_real(spec: RealReferenceSpec, folder: Path, segment: int | None = None
     return _cleaned_reference(label, lx, ly, v, utm_zone=None, frame=frame, **common)
 
 
+#: the fewest points a reference file may have
+MIN_REFERENCE_POINTS = 4
+#: m, the largest extent of a reference file (x or y; latitude and longitude: 1 degree)
+MAX_REFERENCE_EXTENT = 1e5
+#: m, the shortest path a reference file may describe
+MIN_REFERENCE_LENGTH = 1.0
+
+
+def _reference_columns(path: Path, coords: str) -> tuple[NDArray, NDArray, NDArray]:
+    """``x, y, v [K]`` of a reference CSV, checked: the columns there and numeric, every
+    value finite (the first bad one named by column and line), enough points, a speed above
+    zero somewhere, and with ``coords="latlon"`` every latitude and longitude in range."""
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        raise ValueError(f"{path}: an empty file; a reference needs a header x,y,v, rows") from None
+    except (pd.errors.ParserError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: not a readable CSV file ({str(err).splitlines()[0]})") from None
+    vcol = next((c for c in ("v", "vel", "speed") if c in df.columns), None)
+    if "x" not in df.columns or "y" not in df.columns or vcol is None:
+        raise ValueError(f"{path}: needs columns x, y and v (or vel/speed); has {list(df.columns)}")
+    cols = {}
+    for c in ("x", "y", vcol):
+        num = pd.to_numeric(df[c], errors="coerce").to_numpy(float)
+        bad = ~np.isfinite(num)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raw = df[c].iloc[i]
+            raise ValueError(
+                f"{path}: column {c!r}, line {i + 2}: "
+                f"{repr(raw) if isinstance(raw, str) else raw} is not a finite number "
+                f"({int(bad.sum())} such value(s) in the column)"
+            )
+        cols[c] = num
+    x, y, v = cols["x"], cols["y"], cols[vcol]
+    if len(x) < MIN_REFERENCE_POINTS:
+        raise ValueError(
+            f"{path}: {len(x)} point(s); a reference needs at least {MIN_REFERENCE_POINTS}"
+        )
+    if not np.any(v > 0):
+        raise ValueError(
+            f"{path}: column {vcol!r} is never above 0 m/s: nothing to drive (speeds in m/s, "
+            f"forward positive)"
+        )
+    if coords == "latlon":
+        for c, a, lim in (("x", x, 90.0), ("y", y, 180.0)):
+            out = np.abs(a) > lim
+            if out.any():
+                i = int(np.argmax(out))
+                raise ValueError(
+                    f"{path}: column {c!r} (the {'latitude' if c == 'x' else 'longitude'}, "
+                    f"degrees), line {i + 2}: {a[i]:g} outside [-{lim:g}, {lim:g}]"
+                )
+    wide = 1.0 if coords == "latlon" else MAX_REFERENCE_EXTENT
+    unit = "degrees" if coords == "latlon" else "m"
+    for c, a in (("x", x), ("y", y)):
+        if np.ptp(a) > wide:
+            raise ValueError(
+                f"{path}: column {c!r} spans {np.ptp(a):g} {unit}, more than a reference may "
+                f"({wide:g} {unit}); are --coords ({coords}) and the units right?"
+            )
+    if coords != "latlon" and (
+        0 < max(np.ptp(x), np.ptp(y)) < 1e-2  # some points apart, but by under a centimetre
+        and 1.0 <= abs(x[0]) <= 90
+        and 1.0 <= abs(y[0]) <= 180
+    ):
+        raise ValueError(
+            f"{path}: every point lies within 1 cm in {coords} metres; are x, y latitude and "
+            f"longitude (--coords latlon)?"
+        )
+    return x, y, v
+
+
 def load_reference(
     name_or_path: str | Path,
     vehicle: str | VehicleDef | None = None,
@@ -1412,6 +1487,8 @@ def load_reference(
         FileNotFoundError: the file (or the real-data folder) is missing.
     """
     text = str(name_or_path)
+    if Path(text).is_dir():
+        raise ValueError(f"reference {text}: a directory, not a track name or a CSV file")
     looks_like_file = isinstance(name_or_path, Path) or text.endswith((".csv", ".CSV"))
     vdef = vehicles.get(vehicle) if isinstance(vehicle, str) else vehicle
     if not looks_like_file:
@@ -1420,28 +1497,31 @@ def load_reference(
             folder = Path(real_data_dir) if real_data_dir is not None else _default_real_dir()
             return _load_real(REAL_REFERENCES[full], folder, segment)
         return recorded(full, seed, glitch, closed).reference
-    import pandas as pd
-
     path = Path(name_or_path)
     if not path.is_file():
         raise FileNotFoundError(f"reference file {path} not found")
-    df = pd.read_csv(path)
-    vcol = next((c for c in ("v", "vel", "speed") if c in df.columns), None)
-    if "x" not in df.columns or "y" not in df.columns or vcol is None:
-        raise ValueError(f"{path}: needs columns x, y and v (or vel/speed); has {list(df.columns)}")
-    x, y, v = (df[c].to_numpy(float) for c in ("x", "y", vcol))
+    if coords not in ("xy", "utm", "latlon"):
+        raise ValueError(f"coords must be xy, utm or latlon, got {coords!r}")
+    if coords == "utm" and utm_zone is None:
+        raise ValueError(f"{path}: coords='utm' needs utm_zone (e.g. 14 for RELLIS/TAMU)")
+    x, y, v = _reference_columns(path, coords)
     common = {"gps_sigma": gps_sigma, "min_speed": 0.0, "segment": segment, "vehicle": vdef}
-    if coords == "xy":
-        return _cleaned_reference(str(path), x, y, v, utm_zone=None, frame=None, **common)
-    if coords == "utm":
-        if utm_zone is None:
-            raise ValueError(f"{path}: coords='utm' needs utm_zone (e.g. 14 for RELLIS/TAMU)")
-        return _cleaned_reference(str(path), x, y, v, utm_zone=utm_zone, frame=None, **common)
+    frame = None
     if coords == "latlon":
         frame = LocalFrame(float(x[0]), float(y[0]))
-        lx, ly = frame.to_local(x, y)
-        return _cleaned_reference(str(path), lx, ly, v, utm_zone=None, frame=frame, **common)
-    raise ValueError(f"coords must be xy, utm or latlon, got {coords!r}")
+        x, y = frame.to_local(x, y)
+    zone = utm_zone if coords == "utm" else None
+    try:
+        ref = _cleaned_reference(str(path), x, y, v, utm_zone=zone, frame=frame, **common)
+    except PathError as err:  # the path's own geometry: say which file
+        msg = str(err)
+        raise PathError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
+    if ref.length < MIN_REFERENCE_LENGTH:
+        raise ValueError(
+            f"{path}: the path is {ref.length:.3g} m long; a reference needs at least "
+            f"{MIN_REFERENCE_LENGTH:g} m (are --coords ({coords}) and the units right?)"
+        )
+    return ref
 
 
 # ============================================================================ plotting

@@ -184,11 +184,12 @@ class ValidationTable:
 
     def improvement(self, metric: str, baseline: str = "arx") -> NDArray[np.float64]:
         """MLP improvement over ``baseline`` in percent, ``100 (b - mlp) / b``, ``[n]``;
-        ``nan`` where the baseline is exact (RMSE below 1e-9 of persistence's), as ARX is on a
-        channel that is a delayed command by construction."""
+        ``nan`` where the baseline is exact (RMSE below 1e-12, or below 1e-9 of persistence's
+        or the MLP's), as ARX is on a channel that is a delayed command by construction."""
         b = self.values[metric][baseline]
         mlp = self.values[metric]["mlp"]
-        floor = 1e-9 * np.maximum(self.values[metric]["persistence"], 1e-300)
+        scale = np.maximum(self.values[metric]["persistence"], np.nan_to_num(mlp))
+        floor = np.maximum(1e-9 * scale, 1e-12)
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(b > floor, 100.0 * (b - mlp) / b, np.nan)
 

@@ -196,7 +196,8 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
         so a retrained model of the same shape does not recompile).
 
     Raises:
-        ValueError: the model's states or commands are not the vehicle's.
+        ValueError: the model's states or commands are not the vehicle's, or it steps at
+            another rate (a model of one step predicts nothing about another).
     """
     from nnilqr.dynamics import MLPStep
 
@@ -207,5 +208,10 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
             f"{spec.name}: the model maps {tuple(model.state_names)} x "
             f"{tuple(model.control_names)}; the vehicle needs {spec.state_names} x "
             f"{spec.control_names}"
+        )
+    if not math.isclose(float(model.dt), spec.dt, rel_tol=1e-6):
+        raise ValueError(
+            f"{spec.name}: the model steps {model.dt:g} s ({1 / model.dt:g} Hz), the vehicle "
+            f"{spec.dt:g} s ({1 / spec.dt:g} Hz): train a model at the vehicle's rate"
         )
     return MLPStep(model.activation), (model.weights, model.normalizer)

@@ -113,6 +113,9 @@ _STATE_KEYS = ("name", "unit", "description")
 _CONTROL_KEYS = ("name", "unit", "lower", "upper", "safe", "rate_limit", "description")
 _GEOMETRY_KINDS = {"wheelbase": "length", "max_steer": "angle", "track_width": "length"}
 _LOG_KEYS = ("format", "time", "row_dt", "map")
+#: Hz, the control rates a vehicle file may give (a controller and its learned model step at
+#: this rate: below, nothing tracks; above, a horizon of seconds is thousands of steps)
+RATE_HZ = (0.5, 1000.0)
 _GENERIC_FORMATS = ("csv", "parquet")
 _NAME = re.compile(r"^[a-z0-9][a-z0-9_\-]*$")
 #: channels a log map may name besides the vehicle's own (poses, measured steering)
@@ -320,13 +323,17 @@ def read_vehicle_file(path: str | Path) -> VehicleFile:
         raise w.error("rate_hz", "give exactly one of rate_hz (Hz) or dt (s)")
     if "rate_hz" in data:
         rate = _number(data["rate_hz"], "rate_hz", w)
-        if rate <= 0:
-            raise w.error("rate_hz", f"must be positive, got {rate}")
+        if not RATE_HZ[0] <= rate <= RATE_HZ[1]:
+            raise w.error("rate_hz", f"{rate:g} Hz lies outside {RATE_HZ[0]:g}-{RATE_HZ[1]:g} Hz")
         dt = 1.0 / rate
     else:
         dt = _number(data["dt"], "dt", w)
-        if dt <= 0:
-            raise w.error("dt", f"must be positive, got {dt}")
+        if not 1.0 / RATE_HZ[1] <= dt <= 1.0 / RATE_HZ[0]:
+            raise w.error(
+                "dt",
+                f"{dt:g} s lies outside {1 / RATE_HZ[1]:g}-{1 / RATE_HZ[0]:g} s (the rate "
+                f"{RATE_HZ[0]:g}-{RATE_HZ[1]:g} Hz)",
+            )
 
     states = _channels(data, "state", family.states, family, w)
     controls = _channels(data, "control", family.controls, family, w)
@@ -482,6 +489,12 @@ def _geometry(data: Mapping[str, Any], family: Family, w: _Where) -> dict[str, f
             raise w.error(f"geometry.{key}", str(err)) from None
         if out[key] <= 0:
             raise w.error(f"geometry.{key}", f"must be positive, got {value!r}")
+        if key == "max_steer" and out[key] >= math.pi / 2:
+            raise w.error(
+                f"geometry.{key}",
+                f"{value!r} is a quarter turn or more: the road wheels' angle is below 90 deg (a "
+                f"steering-wheel angle divided by the steering ratio)",
+            )
     for key in family.geometry:
         if key not in out:
             raise w.error(f"geometry.{key}", f"missing (the {family.name} family needs it)")
