@@ -299,14 +299,22 @@ def _layout(
     5. the layout detected from the header; where none matches, the vehicle's ``[log]`` map
        as a generic log, else an error that says how to name the columns.
     """
-    from nnilqr.logs import LogError, detect_format
+    from nnilqr.logs import CHANNELS, LogError, detect_format
 
+    own = (*vdef.spec.state_names, *vdef.spec.control_names) if vdef is not None else ()
     flags = dict[str, str]()
     for item in mapping or []:
         chan, sep, col = item.partition("=")
         if not sep or not chan.strip() or not col.strip():
             raise ValueError(f"--map {item!r}: expected CHANNEL=COLUMN, e.g. --map v=speed")
-        flags[chan.strip()] = col.strip()
+        chan = chan.strip()
+        if chan not in CHANNELS and chan not in own:
+            whose = f"the {vdef.name}'s are {', '.join(own)}; " if vdef is not None else ""
+            extra = ", ".join(c for c in CHANNELS if c not in own)
+            raise ValueError(
+                f"--map {item!r}: {chan!r} is no channel ({whose}others a log may hold: {extra})"
+            )
+        flags[chan] = col.strip()
 
     def timing(tc: str | None, rdt: float | None, what: str) -> dict[str, Any]:
         if tc:
@@ -415,9 +423,17 @@ def _holdout(ds: Any, fraction: float, block_s: float, seed: int) -> tuple[Any, 
 
     from nnilqr.dynamics import block_split
 
-    sp = block_split(
-        ds.segment, ds.dt, val_fraction=fraction, block_seconds=block_s, seed=seed, t=ds.t
-    )
+    try:
+        sp = block_split(
+            ds.segment, ds.dt, val_fraction=fraction, block_seconds=block_s, seed=seed, t=ds.t
+        )
+    except ValueError as err:
+        raise ValueError(
+            f"{ds.source or 'the data'}: {len(ds)} pairs "
+            f"({len(ds) * ds.dt:.3g} s at {ds.dt:g} s), too few to hold out "
+            f"{fraction:.0%} in blocks of {block_s:g} s ({err}); more or longer logs, or a "
+            f"smaller --block-seconds"
+        ) from None
     key = _pair_key(ds.segment, sp.block)
     keyed = dataclasses.replace(ds, segment=key)
     train = keyed.take(sp.train)
@@ -576,6 +592,12 @@ def _model_coverage(model: Any) -> Any:
 
     d = model.metadata.get("coverage")
     return None if d is None else Coverage.from_dict(d)
+
+
+def _check_json_out(path: Path | None) -> None:
+    """Refuse a --json that cannot be written before any work is done."""
+    if path is not None and path.is_dir():
+        raise _fail(f"--json {path}: a directory; name the file to write (e.g. {path}/out.json)")
 
 
 def _write_json(path: Path, obj: Any, console: Any) -> None:
@@ -762,6 +784,7 @@ def train(
     if rollout_steps is not None and rollout_steps < 1:
         raise _fail(f"--rollout-steps must be >= 1, got {rollout_steps}")
     _check_out(out, ".npz", "--out", force)
+    _check_json_out(json_out)
     console = _console(quiet)
     t0 = time.perf_counter()
     with _user_errors():
@@ -974,6 +997,7 @@ def validate_cmd(
         \b
         nnilqr validate --model warthog.npz --adapt --data a.csv:day1 --data b.csv:day2
     """
+    _check_json_out(json_out)
     console = _console(quiet)
     if model is None and not (by_session and vehicle is not None):
         raise _fail("--model is required (or --by-session with --vehicle)")
