@@ -65,6 +65,7 @@ def test_overrides_win_over_the_file_and_mpc_weights_is_an_alias(tmp_path: Path)
         ("[mpc]\nhorizon = 20000\n", r"mpc.toml.*horizon must be at most 1000 steps"),
         ("mpc = 5\n", r"mpc.toml \[mpc\]: must be a table of keys, got 5"),
         ('weights = "x"\n', r"mpc.toml \[weights\]: must be a table of keys"),
+        ("[weights]\ncross_track = 1e300\n", r"mpc.toml.*cross_track = 1e\+300 exceeds 1e\+08"),
     ],
 )
 def test_bad_files_name_the_file_and_key(tmp_path: Path, text: str, match: str) -> None:

@@ -204,7 +204,16 @@ def _check_weight(name: str, value: float) -> float:
         raise ValueError(f"TrackingWeights.{name} must be a number, got {value!r}") from None
     if not (math.isfinite(v) and v >= 0.0):
         raise ValueError(f"TrackingWeights.{name} must be finite and >= 0, got {value!r}")
+    if v > MAX_WEIGHT:
+        raise ValueError(
+            f"TrackingWeights.{name} = {value!r} exceeds {MAX_WEIGHT:g}: the cost's squares "
+            f"lose the other terms to rounding, then overflow (scale every weight down instead)"
+        )
     return v
+
+
+#: the largest cost weight (every weight of the tuned files lies within 1e-3..10)
+MAX_WEIGHT = 1e8
 
 
 @dataclass(frozen=True)
