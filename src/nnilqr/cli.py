@@ -290,7 +290,8 @@ def _layout(
     1. ``--format`` named (not ``auto``): that format; the vehicle's ``[log]`` map, timing and
        unit scales only when it is generic (csv, parquet); the flags always.
     2. a log nnilqr wrote (an nnilqr Parquet file: ``collect``, ``track``): read as such (its
-       channels are named inside).
+       channels are named inside); a ROS 2 bag unless the vehicle's format is another named
+       layout: as a bag (``--map`` names its topics).
     3. the vehicle's ``[log]`` format (not ``auto``): it, with its map, timing and scales,
        updated by the flags.
     4. ``--map``, ``--time`` or ``--row-dt`` given: a generic CSV/Parquet log (by the file's
@@ -367,6 +368,8 @@ def _layout(
             found = None
         if found == "nnilqr-parquet":
             return found, None, {}
+        if found == "ros-bag" and v_fmt in ("auto", "csv", "parquet"):  # no table: its topics
+            return named(found)
         if v_fmt != "auto":
             return named(v_fmt)
         suffix = "parquet" if path.suffix == ".parquet" else "csv"
