@@ -191,6 +191,13 @@ def test_every_track_runs_under_every_scenario() -> None:
     assert runs["nominal-vn300"]["ace"] > runs["nominal-rtk"]["ace"]
     mean = sum(r["ace"] + tune.MVE_WEIGHT * r["mve"] for r in runs.values()) / 3
     assert res["objective"] == pytest.approx(mean)
+    # the speed error's weight is the config's: the same runs, scored with another
+    heavy = dataclasses.replace(cfg, mve_weight=1.0)
+    res2 = tune.evaluate(heavy, settings, heavy.training, {}, {}, None)
+    assert res2["objective"] == pytest.approx(sum(r["ace"] + r["mve"] for r in runs.values()) / 3)
+    for bad in (-0.1, float("nan"), True):
+        with pytest.raises(ValueError, match=r"TuneConfig\.mve_weight must be >= 0"):
+            dataclasses.replace(cfg, mve_weight=bad)
 
 
 def test_the_shipped_tuned_files_load_for_their_vehicle_and_controller() -> None:

@@ -2200,11 +2200,20 @@ def tune_cmd(
             "it, a --start file's [mpc] settings are kept.",
         ),
     ] = None,
+    mve_weight: Annotated[
+        float,
+        typer.Option(
+            "--mve-weight",
+            help="m per m/s: the objective is mean true ACE + this x mean MVE (the shipped "
+            "files: 0.1).",
+        ),
+    ] = 0.1,
     force: ForceOpt = False,
 ) -> None:
     """Tune one controller's own parameters with Optuna's TPE sampler (iLQR: cost weights and
     horizon; pure pursuit: look-ahead gains; Stanley: gains; LQR: weights) on training tracks,
-    the objective mean true ACE + 0.1 x mean MVE (a run that does not complete scores 10 m),
+    the objective mean true ACE + 0.1 x mean MVE (--mve-weight; a run that does not complete
+    scores 10 m),
     and compare the defaults with the tuned set on disjoint evaluation tracks. Every track is
     driven under each of --scenarios (the stress suite's conditions). Writes
     OUT/CONTROLLER.toml (nnilqr: an mpc.toml that --mpc-config reads; a baseline: its
@@ -2233,7 +2242,7 @@ def tune_cmd(
         config = tune.TuneConfig(
             vehicle=vehicle, controller=controller, trials=trials,
             train_tracks=_split(train) or (), eval_tracks=_split(evaluate) or (),
-            seed=seed, model=model, start=start, jobs=jobs,
+            seed=seed, model=model, start=start, jobs=jobs, mve_weight=mve_weight,
             mpc_options=tune.mpc_options_from_file(vehicle, mpc_config) if mpc_config else {},
             **({"scenarios": tuple(_split(scenarios))} if scenarios else {}),
         )  # fmt: skip

@@ -19,7 +19,8 @@ default x 4]`` around the shipped default:
 Objective (lower is better), over the training tracks, one run each under each scenario of
 ``TuneConfig.scenarios`` (the stress suite's conditions: tuning for speed, say, with
 ``nominal-rtk`` and ``speed-1.5x``), seed ``seed``:
-``mean(true ACE) + MVE_WEIGHT x mean(true MVE)`` in metres; a run that does not complete
+``mean(true ACE) + mve_weight x mean(true MVE)`` in metres (``TuneConfig.mve_weight``,
+default :data:`MVE_WEIGHT`); a run that does not complete
 scores :data:`FAIL_SCORE` (never averaged as if it had). The defaults are the first trial,
 so a tuned set is never worse than the defaults on the training tracks; with ``start`` (a file
 this tuner wrote, e.g. the one a controller ships with) its parameters are the second
@@ -48,6 +49,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from collections.abc import Mapping, Sequence
@@ -128,6 +130,8 @@ class TuneConfig:
             trials stay in order and every run is the one a single process makes, so the
             study is the same for any ``jobs``.
         progress: show a progress bar.
+        mve_weight: m per m/s, >= 0 and finite: the weight of the mean MVE in the objective
+            (default :data:`MVE_WEIGHT`; the shipped files were tuned with it).
     """
 
     vehicle: str
@@ -142,11 +146,19 @@ class TuneConfig:
     mpc_options: Mapping[str, Any] = field(default_factory=dict, hash=False)
     jobs: int | None = None
     progress: bool = True
+    mve_weight: float = MVE_WEIGHT
     _tracks: tuple[tuple[str, ...], tuple[str, ...]] = field(default=((), ()), repr=False)
     _start_values: dict[str, float] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         vdef = vehicles.get(self.vehicle)
+        w = self.mve_weight
+        if (
+            isinstance(w, bool)
+            or not isinstance(w, int | float)
+            or not (math.isfinite(w) and w >= 0)
+        ):
+            raise ValueError(f"TuneConfig.mve_weight must be >= 0 and finite, got {w!r}")
         if self.controller not in stress.CONTROLLERS:
             raise ValueError(
                 f"TuneConfig.controller must be one of {stress.CONTROLLERS}, "
@@ -438,7 +450,8 @@ def evaluate(
         score = FAIL_SCORE
     else:
         score = float(
-            np.mean([r["ace"] for r in rows]) + MVE_WEIGHT * np.mean([r["mve"] for r in rows])
+            np.mean([r["ace"] for r in rows])
+            + config.mve_weight * np.mean([r["mve"] for r in rows])
         )
     return {"runs": rows, "objective": score}
 
