@@ -472,6 +472,11 @@ def test_layout_flags_the_vehicle_file_and_detection_in_their_order(tmp_path: Pa
     fmt, mp, opts = _layout(rc, "auto", None, None)(own)
     assert fmt == "csv" and mp["v"] == "speed" and opts == {"time": "stamp", "time_unit": "ms"}
     assert _layout(rc, "auto", None, None)(nn) == ("nnilqr-parquet", None, {})
+    # a Parquet file of the vehicle's columns, though its [log] says csv: read as Parquet
+    gp = tmp_path / "own_pq.csv"
+    pq.write_table(pa.table({"stamp": [0.0], "speed": [1.0]}), gp)
+    assert _layout(rc, "auto", None, None)(gp)[0] == "parquet"
+    assert _layout(rc, "csv", None, None)(gp)[0] == "parquet"
     # flags override the file's map and timing; --row-dt replaces its time column
     fmt, mp, opts = _layout(rc, "auto", ["v=spd"], None, 0.05)(own)
     assert (fmt, mp["v"], mp["brake"], opts) == ("csv", "spd", "brake", {"row_dt": 0.05})
@@ -634,3 +639,25 @@ def test_track_caps_the_reference_speed_at_what_the_vehicle_may_drive(tmp_path: 
               str(path), "--coords", "utm", "--out", str(tmp_path / "run2")]
     )  # fmt: skip
     assert res.exit_code == 2 and "--utm-zone" in res.output
+    res = runner.invoke(
+        app, ["track", "--vehicle", "warthog", "--controller", "pure-pursuit", "--reference",
+              str(path), "--utm-zone", "14", "--out", str(tmp_path / "run3")]
+    )  # fmt: skip
+    assert res.exit_code == 2 and "--utm-zone is for --coords utm" in res.output
+
+
+def test_a_log_collected_with_another_vehicle_is_named(tmp_path: Path) -> None:
+    from nnilqr import vehicles
+
+    sim = tmp_path / "gem.parquet"
+    res = runner.invoke(
+        app, ["collect", "--vehicle", "gem", "--minutes", "0.2", "--quiet", "--out", str(sim)]
+    )
+    assert res.exit_code == 0, res.output
+    rc = vehicles.EXAMPLES_DIR / "rc_car.toml"  # the same channel names as the GEM's
+    res = runner.invoke(
+        app, ["train", "--vehicle", str(rc), "--data", str(sim), "--epochs", "1",
+              "--out", str(tmp_path / "rc.npz")]
+    )  # fmt: skip
+    flat = " ".join(res.output.split())
+    assert "collected with the gem, not the rc_car" in flat

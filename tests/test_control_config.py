@@ -66,6 +66,11 @@ def test_overrides_win_over_the_file_and_mpc_weights_is_an_alias(tmp_path: Path)
         ("mpc = 5\n", r"mpc.toml \[mpc\]: must be a table of keys, got 5"),
         ('weights = "x"\n', r"mpc.toml \[weights\]: must be a table of keys"),
         ("[weights]\ncross_track = 1e300\n", r"mpc.toml.*cross_track = 1e\+300 exceeds 1e\+08"),
+        (
+            '[mpc]\nadaptation_outputs = ["nope"]\n',
+            r"mpc.toml \[mpc\] adaptation_outputs: \['nope'\]",
+        ),
+        ("[mpc]\nhorizon = 0\n", r"mpc.toml: \[mpc\] horizon must be an integer >= 1"),
     ],
 )
 def test_bad_files_name_the_file_and_key(tmp_path: Path, text: str, match: str) -> None:
@@ -89,7 +94,7 @@ def test_mpc_toml_sets_the_online_adaptation(tmp_path: Path) -> None:
     again = effective(vehicles.get("warthog"), None, cfg.ros_parameters())
     assert again.mpc == cfg.mpc
     toml.write_text("[mpc]\nadaptation_forgetting = 1.5\n")
-    with pytest.raises(ValueError, match=r"mpc.toml.*MPCConfig.adaptation_forgetting"):
+    with pytest.raises(ValueError, match=r"mpc.toml: \[mpc\] adaptation_forgetting must lie in"):
         effective(vehicles.get("warthog"), toml)
     toml.write_text('[mpc]\nadaptation = "yes"\n')
     with pytest.raises(ValueError, match=r"mpc.toml \[mpc\] adaptation: must be true or false"):

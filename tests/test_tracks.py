@@ -318,6 +318,16 @@ def test_reference_from_a_csv_file(tmp_path: Path) -> None:
         T.load_reference(tmp_path / "missing.csv")
 
 
+def test_a_latlon_reference_may_name_its_columns_lat_and_lon(tmp_path: Path) -> None:
+    f = tmp_path / "ll.csv"
+    rows = [f"{30.62 + 1e-5 * k},{-96.34 + 1e-5 * (k % 7)},2.0" for k in range(60)]
+    f.write_text("lat,lon,v\n" + "\n".join(rows) + "\n")
+    ref = T.load_reference(f, coords="latlon")
+    assert 50.0 < ref.length < 150.0
+    with pytest.raises(ValueError, match=r"ll.csv: needs columns x, y and v .*lat, lon"):
+        T.load_reference(f)  # read as x, y metres it names the latitude columns
+
+
 def _ref_csv(tmp_path: Path, x, y, v, name: str = "r.csv") -> Path:
     f = tmp_path / name
     f.write_text("x,y,v\n" + "".join(f"{a},{b},{c}\n" for a, b, c in zip(x, y, v, strict=True)))

@@ -344,9 +344,9 @@ def _layout(
             opts["scale"] = {k: v for k, v in v_scale.items() if k in mp}
         return name, (mp or None), opts
 
-    def named(name: str) -> tuple[str, dict[str, str] | None, dict]:
-        if name in ("csv", "parquet"):
-            return generic(name, True)
+    def named(name: str, path: Path | None = None) -> tuple[str, dict[str, str] | None, dict]:
+        if name in ("csv", "parquet"):  # the generic one the file is: its first bytes say
+            return generic(_generic_kind(path) if path is not None else name, True)
         return name, (flags or None), dict(own_time)
 
     def resolve(path: Path) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
@@ -361,7 +361,7 @@ def _layout(
 
     def pick(path: Path) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
         if fmt != "auto":
-            return named(fmt)
+            return named(fmt, path)
         try:
             found: str | None = detect_format(path)
         except LogError:
@@ -371,8 +371,8 @@ def _layout(
         if found == "ros-bag" and v_fmt in ("auto", "csv", "parquet"):  # no table: its topics
             return named(found)
         if v_fmt != "auto":
-            return named(v_fmt)
-        suffix = "parquet" if path.suffix == ".parquet" else "csv"
+            return named(v_fmt, path)
+        suffix = _generic_kind(path)
         if given and found != "ros-bag":
             return generic(suffix, True)
         if found is not None:
@@ -392,6 +392,15 @@ def _layout(
         raise AssertionError(f"{path}: detected no layout and raised nothing")
 
     return resolve
+
+
+def _generic_kind(path: Path) -> str:
+    """``"parquet"`` for a Parquet file (its magic bytes, whatever its name), else ``"csv"``."""
+    try:
+        with open(path, "rb") as fh:
+            return "parquet" if fh.read(4) == b"PAR1" else "csv"
+    except OSError:
+        return "parquet" if path.suffix == ".parquet" else "csv"
 
 
 def _pair_key(*ids: Any) -> Any:
@@ -469,6 +478,33 @@ def _load_pairs(
     if len(reports) > 1:
         console.print(reports_table(reports))
     return ds, reports
+
+
+def _foreign_logs(data: Sequence[Path], vdef: Any | None, console: Any) -> None:
+    """Warn of a log nnilqr collected with another vehicle (its Parquet metadata names it):
+    a model of this vehicle would learn that one's dynamics."""
+    import json
+
+    if vdef is None:
+        return
+    from nnilqr.logs import _PARQUET_KEY
+
+    for path in data:
+        if path.suffix != ".parquet" or not path.is_file():
+            continue
+        try:
+            import pyarrow.parquet as pq
+
+            info = json.loads((pq.read_schema(path).metadata or {})[_PARQUET_KEY])
+            other = info.get("meta", {}).get("vehicle")
+        except Exception:  # not an nnilqr log, or no vehicle in it: nothing to compare
+            continue
+        if other and other != vdef.name:
+            console.print(
+                f"[yellow]{path}: collected with the {other}, not the {vdef.name}[/]: a model of "
+                f"the {vdef.name} trained on it learns the {other}'s dynamics",
+                soft_wrap=True,
+            )
 
 
 def _commands_beyond_bounds(ds: Any, vdef: Any | None, console: Any) -> None:
@@ -800,6 +836,7 @@ def train(
         layout = _layout(vdef, format, mapping, time_col, row_dt)
         ds, reports = _load_pairs(data, format, spec, console, quiet, layout, labs)
         _commands_beyond_bounds(ds, vdef, console)
+        _foreign_logs(data, vdef, console)
         duration = len(ds) * ds.dt
         test_block = _auto_block(duration, block_seconds)
         train_ds, test_ds, _ = _holdout(ds, test_fraction, test_block, seed)
@@ -824,7 +861,11 @@ def train(
             config=cfg,
             provenance={
                 "vehicle": vdef.name,
-                "vehicle_source": vdef.source,
+                "vehicle_source": (
+                    str(Path(vdef.source).resolve())
+                    if vdef.source.endswith(".toml")
+                    else vdef.source
+                ),
                 "files": [str(p) for p in data],
                 "data": _file_hashes(data, labs),
                 "sessions": list(ds.sessions),
@@ -1037,6 +1078,12 @@ def validate_cmd(
             if str(source).endswith(".toml") and Path(source).is_file():
                 vdef = _vehicle(str(source))
                 console.print(f"logs read as the model's vehicle file says: {source}")
+            elif str(source).endswith(".toml"):
+                console.print(
+                    f"[yellow]the model's vehicle file {source} is not there[/]: its [log] "
+                    f"table cannot read the logs (pass --vehicle FILE.toml)",
+                    soft_wrap=True,
+                )
         if mdl is not None:
             spec = DatasetSpec(mdl.state_names, mdl.control_names, mdl.dt)
         else:
@@ -1045,6 +1092,7 @@ def validate_cmd(
         layout = _layout(vdef, format, mapping, time_col, row_dt)
         ds, reports = _load_pairs(data, format, spec, console, quiet, layout, labs)
         _commands_beyond_bounds(ds, vdef, console)
+        _foreign_logs(data, vdef, console)
         if by_session:
             _by_session(
                 ds, reports, data, labs, chunks, epochs, seed, console, quiet, json_out,
@@ -1726,6 +1774,8 @@ def track(
         raise _fail(f"--params is for the baselines; {name} reads its settings from --mpc-config")
     if coords == "utm" and utm_zone is None:
         raise _fail("--coords utm needs --utm-zone ZONE, the reference's UTM zone (14 at TAMU)")
+    if utm_zone is not None and coords != "utm":
+        raise _fail(f"--utm-zone is for --coords utm; the reference is read as --coords {coords}")
     with _user_errors():
         from nnilqr import baselines, dynamics, experiments, tracks
 
@@ -1793,8 +1843,8 @@ def _speed_limited(ref: Any, vdef: Any, mpc: Any | None) -> Any:
     if top <= limit:
         return ref
     _console().print(
-        f"[yellow]reference speed capped at {limit:.2f} m/s[/] ({why}; the reference asks up "
-        f"to {top:.2f} m/s)",
+        f"[yellow]reference speed capped at {limit:.2f} m/s[/] ({why}; the reference reaches "
+        f"{top:.2f} m/s)",
         soft_wrap=True,
     )
     return dataclasses.replace(ref, speed=np.minimum(ref.speed, limit))

@@ -240,9 +240,15 @@ def effective(
         weights = dataclasses.replace(
             base.weights, **_fields(TrackingWeights, data.get("weights", {}), f"{where} [weights]")
         )
-    except (TypeError, ValueError) as err:
-        msg = str(err)
+    except (TypeError, ValueError) as err:  # the dataclasses' names are the file's tables
+        msg = str(err).replace("MPCConfig.", "[mpc] ").replace("TrackingWeights.", "[weights] ")
         raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None
+    unknown_outputs = sorted(set(mpc.adaptation_outputs or ()) - set(vehicle.spec.state_names))
+    if unknown_outputs:
+        raise ValueError(
+            f"{where} [mpc] adaptation_outputs: {unknown_outputs} are not the {vehicle.name}'s "
+            f"model states {vehicle.spec.state_names}"
+        )
     m = len(vehicle.spec.control_names)
     for name in ("control", "control_rate"):
         value = getattr(weights, name)

@@ -1396,8 +1396,13 @@ def _reference_columns(path: Path, coords: str) -> tuple[NDArray, NDArray, NDArr
     except (pd.errors.ParserError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: not a readable CSV file ({str(err).splitlines()[0]})") from None
     vcol = next((c for c in ("v", "vel", "speed") if c in df.columns), None)
+    if coords == "latlon" and "x" not in df.columns and {"lat", "lon"} <= set(df.columns):
+        df = df.rename(columns={"lat": "x", "lon": "y"})
     if "x" not in df.columns or "y" not in df.columns or vcol is None:
-        raise ValueError(f"{path}: needs columns x, y and v (or vel/speed); has {list(df.columns)}")
+        raise ValueError(
+            f"{path}: needs columns x, y and v (or vel/speed; with --coords latlon x = latitude "
+            f"and y = longitude, or columns lat, lon); has {list(df.columns)}"
+        )
     cols = {}
     for c in ("x", "y", vcol):
         num = pd.to_numeric(df[c], errors="coerce").to_numpy(float)

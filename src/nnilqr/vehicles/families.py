@@ -152,7 +152,7 @@ def parse_quantity(value: Any, kind: str | None = None) -> float:
         else:
             got, factor = parse_unit(parts[1])
             if kind is not None and got != kind:
-                raise ValueError(f"{value!r} is a {got}, expected a {kind} ({SI[kind]})")
+                raise ValueError(f"{value!r} is {_a(got)}, expected {_a(kind)} ({SI[kind]})")
             out = number * factor
     else:
         raise ValueError(f"expected a number or '<number> <unit>', got {value!r}")
@@ -538,3 +538,8 @@ def geometry_for_definition(vehicle: Vehicle) -> dict[str, float]:
     elif vehicle.family.name == "kinematic-bicycle":
         g["cog_to_rear"] = 0.0
     return g
+
+
+def _a(word: str) -> str:
+    """``word`` with its indefinite article (an angle, a length)."""
+    return f"{'an' if word[:1] in 'aeiou' else 'a'} {word}"

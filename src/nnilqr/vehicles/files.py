@@ -538,7 +538,9 @@ def _mpc(data: Mapping[str, Any], spec: VehicleSpec, w: _Where) -> tuple[int, Tr
     for key in ("control", "control_rate"):
         if key in wt:
             if not isinstance(wt[key], list) or len(wt[key]) != m:
-                raise w.error(f"mpc.weights.{key}", f"must be a list of {m} numbers, one a control")
+                raise w.error(
+                    f"mpc.weights.{key}", f"must be a list of {m} numbers, one per command"
+                )
             wt[key] = tuple(wt[key])
     try:
         weights = TrackingWeights(**wt)
