@@ -1318,37 +1318,29 @@ def _check_values(
 
 _NORM_KEYS = ("in_mean", "in_std", "out_mean", "out_std", "delta_mask", "linear")
 
-_NUMPY_ACTIVATIONS: dict[str, Callable[[NDArray[np.float64]], NDArray[np.float64]]] = {
-    "relu": lambda a: np.maximum(a, 0.0),
-    "tanh": np.tanh,
-    "softplus": lambda a: np.logaddexp(a, 0.0),
-}
-
 #: a one-step change larger than this many times a state's training span (+1) is no model
 PREDICTION_SPAN_LIMIT = 1e3
 
 
 def _check_prediction(
     path: Path,
-    arrays: dict[str, NDArray[Any]],
-    layers: int,
+    weights: Sequence[tuple[Any, Any]],
+    norm: Normalizer,
     prefix: str,
-    n: int,
     activation: str,
     coverage: Mapping[str, Any] | None,
 ) -> None:
     """Refuse a model whose one-step prediction over its own training data is not a number a
-    vehicle could reach: evaluated (numpy, as :func:`mlp_apply`) at the training coverage's
-    minimum, mean and maximum of every channel (without a coverage, the whitening mean and
-    mean +- std), each state's change must be finite and within
-    :data:`PREDICTION_SPAN_LIMIT` times its span (+1). Catches weights or whitening scales
-    that overflow (a weight of 1e300, a std of 1e-300), which each entry alone does not show."""
-    act = _NUMPY_ACTIVATIONS.get(activation)
-    if act is None:
+    vehicle could reach: :func:`mlp_apply` at the training coverage's minimum, mean and
+    maximum of every channel (without a coverage, the whitening mean and mean +- std), each
+    state's change must be finite and within :data:`PREDICTION_SPAN_LIMIT` times its span
+    (+1). Catches weights or whitening scales that overflow (a weight of 1e300, a std of
+    1e-300), which each entry alone does not show."""
+    if activation not in ACTIVATIONS:
         raise ModelFileError(
-            f"{path}: activation {activation!r} unknown; known {sorted(_NUMPY_ACTIVATIONS)}"
+            f"{path}: activation {activation!r} unknown; known {sorted(ACTIVATIONS)}"
         )
-    g = {k: np.asarray(arrays[f"{prefix}norm_{k}"], dtype=np.float64) for k in _NORM_KEYS}
+    mean, std = np.asarray(norm.in_mean, np.float64), np.asarray(norm.in_std, np.float64)
     lo = hi = mid = None
     if coverage is not None:
         try:
@@ -1356,18 +1348,13 @@ def _check_prediction(
                            for k in ("minimum", "maximum", "mean"))  # fmt: skip
         except (KeyError, TypeError, ValueError):
             lo = None
-    if lo is None or lo.shape != g["in_mean"].shape:
-        mid, lo, hi = g["in_mean"], g["in_mean"] - g["in_std"], g["in_mean"] + g["in_std"]
+    if lo is None or lo.shape != mean.shape:
+        mid, lo, hi = mean, mean - std, mean + std
+    n = norm.out_mean.shape[0]
     pts = np.stack([lo, mid, hi])
     span = np.abs(hi - lo)[:n] + 1.0
+    y = np.asarray(mlp_apply(weights, norm, pts[:, :n], pts[:, n:], activation=activation))
     with np.errstate(all="ignore"):
-        z = (pts - g["in_mean"]) / g["in_std"]
-        h = z
-        for i in range(layers):
-            W = np.asarray(arrays[f"{prefix}W{i}"], np.float64)
-            b = np.asarray(arrays[f"{prefix}b{i}"], np.float64)
-            h = h @ W + b if i == layers - 1 else act(h @ W + b)
-        y = (h + z @ g["linear"]) * g["out_std"] + g["out_mean"] + g["delta_mask"] * pts[:, :n]
         change = np.abs(y - pts[:, :n])
         ok = np.isfinite(y) & (change <= PREDICTION_SPAN_LIMIT * span)
     if not ok.all():
@@ -1559,7 +1546,7 @@ def _read_member(
         _check_values(path, arrays, layers, pre)
         coverage = header.get("metadata", {}).get("coverage")
         activation = str(header.get("activation", "relu"))
-        _check_prediction(path, arrays, layers, pre, n, activation, coverage)
+        _check_prediction(path, weights, norm, pre, activation, coverage)
         return MLPModel(
             weights=weights,
             normalizer=norm,
