@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from nnilqr.mpc import MPCConfig, command_limits
+from nnilqr.mpc import MPCConfig, adaptation_outputs, command_limits
 from nnilqr.vehicles.definition import VehicleDef
 from nnilqr.vehicles.tracking import FORMULATIONS, TrackingWeights
 
@@ -243,12 +243,10 @@ def effective(
     except (TypeError, ValueError) as err:  # the dataclasses' names are the file's tables
         msg = str(err).replace("MPCConfig.", "[mpc] ").replace("TrackingWeights.", "[weights] ")
         raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None
-    unknown_outputs = sorted(set(mpc.adaptation_outputs or ()) - set(vehicle.spec.state_names))
-    if unknown_outputs:
-        raise ValueError(
-            f"{where} [mpc] adaptation_outputs: {unknown_outputs} are not the {vehicle.name}'s "
-            f"model states {vehicle.spec.state_names}"
-        )
+    try:
+        adaptation_outputs(mpc, vehicle.spec)
+    except ValueError as err:
+        raise ValueError(f"{where} [mpc] {str(err).removeprefix('MPCConfig.')}") from None
     m = len(vehicle.spec.control_names)
     for name in ("control", "control_rate"):
         value = getattr(weights, name)

@@ -892,14 +892,8 @@ class MPC:
         if config.adaptation:
             activation = getattr(problem._kinematics.model_step, "activation", None)
             adapt_config = config.adaptation_config
-            if config.adaptation_outputs is not None:
-                unknown = sorted(set(config.adaptation_outputs) - set(spec.state_names))
-                if unknown:
-                    raise ValueError(
-                        f"MPCConfig.adaptation_outputs: {unknown} not among the {spec.name}'s "
-                        f"model states {spec.state_names}"
-                    )
-                outputs = tuple(spec.state_names.index(n) for n in config.adaptation_outputs)
+            outputs = adaptation_outputs(config, spec)
+            if outputs is not None:
                 adapt_config = dataclasses.replace(adapt_config, outputs=outputs)
             try:
                 weights, normalizer = model_params
@@ -1266,6 +1260,24 @@ class MPC:
             status.name.lower(), proj, iterations=iterations, cost=cost, solve_ms=ms,
             spread=spread, yaw_gain=math.nan if self.yaw is None else gain,
         )  # fmt: skip
+
+
+def adaptation_outputs(config: MPCConfig, spec: VehicleSpec) -> tuple[int, ...] | None:
+    """The model outputs ``config.adaptation_outputs`` names, as indices into the vehicle's
+    model states (None: all adapt).
+
+    Raises:
+        ValueError: a name that is none of the vehicle's model states.
+    """
+    if config.adaptation_outputs is None:
+        return None
+    unknown = sorted(set(config.adaptation_outputs) - set(spec.state_names))
+    if unknown:
+        raise ValueError(
+            f"MPCConfig.adaptation_outputs: {unknown} not among the {spec.name}'s model states "
+            f"{spec.state_names}"
+        )
+    return tuple(spec.state_names.index(n) for n in config.adaptation_outputs)
 
 
 def command_limits(
