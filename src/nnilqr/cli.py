@@ -294,9 +294,8 @@ def _layout(
        layout: as a bag (``--map`` names its topics).
     3. the vehicle's ``[log]`` format (not ``auto``): it, with its map, timing and scales,
        updated by the flags.
-    4. ``--map``, ``--time`` or ``--row-dt`` given: a generic CSV/Parquet log (by the file's
-       suffix) with the vehicle's map updated by them; a ROS 2 bag keeps its reader (``--map``
-       then names topics).
+    4. ``--map``, ``--time`` or ``--row-dt`` given: a generic CSV/Parquet log (as the file's
+       first bytes say) with the vehicle's map updated by them.
     5. the layout detected from the header; where none matches, the vehicle's ``[log]`` map
        as a generic log, else an error that says how to name the columns.
     """
@@ -340,7 +339,7 @@ def _layout(
     def generic(name: str, with_vehicle: bool) -> tuple[str, dict[str, str] | None, dict]:
         mp = {**(v_map if with_vehicle else {}), **flags}
         opts = dict(own_time or (v_time if with_vehicle else {}))
-        if with_vehicle and v_scale and name in ("csv", "parquet"):
+        if with_vehicle and v_scale:
             opts["scale"] = {k: v for k, v in v_scale.items() if k in mp}
         return name, (mp or None), opts
 
@@ -364,32 +363,26 @@ def _layout(
             return named(fmt, path)
         try:
             found: str | None = detect_format(path)
-        except LogError:
-            found = None
+            missed = None
+        except LogError as err:  # no layout matches the header: kept for the message below
+            found, missed = None, err
         if found == "nnilqr-parquet":
             return found, None, {}
         if found == "ros-bag" and v_fmt in ("auto", "csv", "parquet"):  # no table: its topics
             return named(found)
         if v_fmt != "auto":
             return named(v_fmt, path)
-        suffix = _generic_kind(path)
-        if given and found != "ros-bag":
-            return generic(suffix, True)
+        if given or (found is None and v_map):  # (a bag was read as a bag above)
+            return generic(_generic_kind(path), True)
         if found is not None:
-            return named(found) if found in ("ros-bag", "csv", "parquet") else (found, None, {})
-        if v_map:
-            return generic(suffix, True)
-        try:
-            detect_format(path)
-        except LogError as err:  # the header it read; then the CLI's way to name the columns
-            head = str(err).split("; use ")[0]
-            raise LogError(
-                f"{head}; name its columns: --map CHANNEL=COLUMN for every state and command "
-                f"of the vehicle and --time COLUMN[:UNIT] (or --row-dt SECONDS), or a vehicle "
-                f"file (--vehicle FILE.toml) whose [log] table does; or --format NAME for a "
-                f"known layout (nnilqr train --help)"
-            ) from None
-        raise AssertionError(f"{path}: detected no layout and raised nothing")
+            return named(found) if found == "parquet" else (found, None, {})
+        head = str(missed).split("; use ")[0]  # the header it read; then the CLI's way
+        raise LogError(
+            f"{head}; name its columns: --map CHANNEL=COLUMN for every state and command "
+            f"of the vehicle and --time COLUMN[:UNIT] (or --row-dt SECONDS), or a vehicle "
+            f"file (--vehicle FILE.toml) whose [log] table does; or --format NAME for a "
+            f"known layout (nnilqr train --help)"
+        )
 
     return resolve
 
