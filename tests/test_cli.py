@@ -646,6 +646,26 @@ def test_track_caps_the_reference_speed_at_what_the_vehicle_may_drive(tmp_path: 
     assert res.exit_code == 2 and "--utm-zone is for --coords utm" in res.output
 
 
+def test_track_that_does_not_complete_exits_3_and_says_why(tmp_path: Path) -> None:
+    path = tmp_path / "straight.csv"
+    xs = np.linspace(0.0, 20.0, 41)
+    path.write_text("x,y,v\n" + "".join(f"{x:.3f},0.0,1.0\n" for x in xs))
+    tight = tmp_path / "mpc.toml"  # off the path at once: a safe stop, then the time limit
+    tight.write_text("[mpc]\nmax_cross_track = 0.001\n")
+    out = tmp_path / "run"
+    res = runner.invoke(
+        app, ["track", "--vehicle", "warthog", "--controller", "ilqr-nominal", "--reference",
+              str(path), "--mpc-config", str(tight), "--out", str(out)]
+    )  # fmt: skip
+    assert res.exit_code == 3, res.output
+    flat = " ".join(res.output.split())
+    assert "did not complete" in flat and "time limit" in flat and "safe stop" in flat
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["completed"] is False and metrics["reason"] == "time_limit"
+    assert "20.0 m" in metrics["detail"], "the detail names how far it got of how far"
+    assert (out / "log.parquet").exists(), "the files are written all the same"
+
+
 def test_a_log_collected_with_another_vehicle_is_named(tmp_path: Path) -> None:
     from nnilqr import vehicles
 

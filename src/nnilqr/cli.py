@@ -76,6 +76,8 @@ app.add_typer(config_app, name="config")
 
 #: exit code of every user error (bad file, unusable log, bad option value)
 EXIT_USAGE = 2
+#: exit code of a `track` run that ended before the end of its reference (its files written)
+EXIT_INCOMPLETE = 3
 
 
 VehicleOpt = Annotated[
@@ -1735,6 +1737,10 @@ def track(
     OUT/metrics.json and the figures (path, speed and error, commands with bounds), and prints
     the metrics: ACE/MCE/AVE/MVE against the TRUE position, and as the GPS saw it.
 
+    Exit code 0 when the run reaches the end of the reference; 3 when it ends before (time
+    limit, safe stop, a diverged or non-finite state, no position fix): its files are written
+    all the same and metrics.json says why ("reason", "detail").
+
     Example:
 
         \b
@@ -1817,6 +1823,15 @@ def track(
         f"safe-stop steps of {m.steps}; {result.out_of_bounds} commands out of bounds"
     )
     console.print(f"wrote {out}/log.parquet, metrics.json, " + ", ".join(p.name for p in figs))
+    if not result.completed:
+        from rich.console import Console
+        from rich.markup import escape
+
+        why = result.reason + (f": {result.detail}" if result.detail else "")
+        Console(stderr=True).print(
+            f"[yellow]the run did not complete[/] ({escape(why)})", soft_wrap=True
+        )
+        raise typer.Exit(EXIT_INCOMPLETE)
 
 
 def _speed_limited(ref: Any, vdef: Any, mpc: Any | None) -> Any:

@@ -568,7 +568,11 @@ def run_track(
         out_dir.mkdir(parents=True, exist_ok=True)
         result.save(out_dir / "log.parquet")
         (out_dir / "metrics.json").write_text(
-            json.dumps(result.metrics.to_dict() | {"completed": result.completed}, indent=2)
+            json.dumps(
+                result.metrics.to_dict()
+                | {"completed": result.completed, "reason": result.reason, "detail": result.detail},
+                indent=2,
+            )
         )
         tab = reference.table(max(reference.length / 3000, 0.05))
         spec = vdef.spec

@@ -433,6 +433,13 @@ def run(
     log = pd.DataFrame(rows)
     if log.empty:
         raise ValueError(f"sim.run: the run produced no step (reason: {reason})")
+    if reason == "time_limit":
+        along = (s_true_prev or 0.0) - s_start
+        goal = config.laps * reference.length if reference.closed else reference.length
+        detail = f"the {t_limit:.0f} s time limit reached {along:.1f} m along {goal:.1f} m"
+        if bool(log["safe_stop"].any()):
+            t_stop = float(log["t"][log["safe_stop"].to_numpy(dtype=bool)].iloc[0])
+            detail += f"; the controller in safe stop from t = {t_stop:.2f} s"
     lo, hi = spec.lower_array, spec.upper_array
     U = log[[f"u_{n}" for n in spec.control_names]].to_numpy()
     oob = int(np.sum(~np.all(np.isfinite(U) & (U >= lo) & (U <= hi), axis=1)))
