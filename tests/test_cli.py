@@ -681,3 +681,10 @@ def test_a_log_collected_with_another_vehicle_is_named(tmp_path: Path) -> None:
     )  # fmt: skip
     flat = " ".join(res.output.split())
     assert "collected with the gem, not the rc_car" in flat
+    res = runner.invoke(  # the log names its channels: a --map is not applied, and said so
+        app, ["train", "--vehicle", "gem", "--data", str(sim), "--epochs", "1", "--map",
+              "v=speed", "--out", str(tmp_path / "gem.npz")]
+    )  # fmt: skip
+    flat = " ".join(res.output.split())
+    assert res.exit_code == 0, res.output
+    assert "a log nnilqr wrote names its channels" in flat and "not applied" in flat

@@ -11,6 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from nnilqr import logs
 from nnilqr.logs import (
     DUPLICATE_BLOCK_ROWS,
     FORMATS,
@@ -628,6 +629,13 @@ def test_parquet_round_trip_and_detection(tmp_path: Path) -> None:
     with pytest.raises(LogError, match="not JSON"):
         write_parquet(Log(log.t, log.channels, log.units, log.segment, meta={"x": object()}),
                       tmp_path / "bad.parquet")  # fmt: skip
+    assert logs.collected_with(out) is None, "this log names no vehicle"
+    named = write_parquet(
+        Log(log.t, log.channels, log.units, log.segment, meta={"vehicle": "gem"}),
+        tmp_path / "gem.parquet",
+    )
+    assert logs.collected_with(named) == "gem"
+    assert logs.collected_with(path) is None, "a CSV: not an nnilqr log"
 
 
 def test_generic_parquet(tmp_path: Path) -> None:

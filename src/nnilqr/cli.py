@@ -369,6 +369,12 @@ def _layout(
         except LogError as err:  # no layout matches the header: kept for the message below
             found, missed = None, err
         if found == "nnilqr-parquet":
+            if given:
+                _console().print(
+                    f"[yellow]note:[/] {path}: a log nnilqr wrote names its channels and "
+                    f"times; --map, --time and --row-dt are not applied to it",
+                    soft_wrap=True,
+                )
             return found, None, {}
         if found == "ros-bag" and v_fmt in ("auto", "csv", "parquet"):  # no table: its topics
             return named(found)
@@ -478,22 +484,12 @@ def _load_pairs(
 def _foreign_logs(data: Sequence[Path], vdef: Any | None, console: Any) -> None:
     """Warn of a log nnilqr collected with another vehicle (its Parquet metadata names it):
     a model of this vehicle would learn that one's dynamics."""
-    import json
-
     if vdef is None:
         return
-    from nnilqr.logs import _PARQUET_KEY
+    from nnilqr.logs import collected_with
 
     for path in data:
-        if path.suffix != ".parquet" or not path.is_file():
-            continue
-        try:
-            import pyarrow.parquet as pq
-
-            info = json.loads((pq.read_schema(path).metadata or {})[_PARQUET_KEY])
-            other = info.get("meta", {}).get("vehicle")
-        except Exception:  # not an nnilqr log, or no vehicle in it: nothing to compare
-            continue
+        other = collected_with(path) if path.is_file() else None
         if other and other != vdef.name:
             console.print(
                 f"[yellow]{path}: collected with the {other}, not the {vdef.name}[/]: a model of "

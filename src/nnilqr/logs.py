@@ -1895,6 +1895,19 @@ def write_parquet(log: Log, path: str | Path) -> Path:
     return path
 
 
+def collected_with(path: str | Path) -> str | None:
+    """The vehicle an nnilqr Parquet log (``collect``, ``track``) names in its metadata; None
+    for any other file, an unreadable one, or a log that names none."""
+    import pyarrow.parquet as pq
+
+    try:
+        md = pq.read_schema(Path(path)).metadata or {}
+        vehicle = json.loads(md[_PARQUET_KEY]).get("meta", {}).get("vehicle")
+    except Exception:  # not Parquet, not nnilqr's, garbled: nothing to say
+        return None
+    return str(vehicle) if vehicle else None
+
+
 def read_parquet(path: str | Path) -> Log:
     """Read a Parquet file written by :func:`write_parquet` back into the identical :class:`Log`."""
     import pyarrow.parquet as pq
