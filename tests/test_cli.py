@@ -370,7 +370,7 @@ def test_ros2_node_help_reaches_the_node_or_says_how_to_install(node: str) -> No
     ros_python = Path(__file__).resolve().parents[1] / ".venv-ros2" / "bin" / "python"
     if ros_python.exists():
         assert proc.returncode == 0, proc.stderr
-        assert "usage: python -m nnilqr.ros2." in proc.stdout
+        assert f"usage: nnilqr ros2 {node}" in proc.stdout, "the command the user typed"
     else:
         assert proc.returncode == 2
         assert "make ros2-env" in proc.stderr

@@ -1046,7 +1046,10 @@ def test_node_command_lines(module: str) -> None:
 
     mod = importlib.import_module(f"nnilqr.ros2.{module}")
     text = mod.parser().format_help()
-    assert "--vehicle" in text and f"python -m nnilqr.ros2.{module}" in text
+    prog = {"path": "python -m nnilqr.ros2.path", "bag": "nnilqr ros2 record"}.get(
+        module, f"nnilqr ros2 {module}"
+    )
+    assert "--vehicle" in text and f"usage: {prog}" in text
     with pytest.raises(SystemExit):
         mod.parser().parse_args(["--vehicle", "gem", "--no-such-option"])
 

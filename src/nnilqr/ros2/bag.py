@@ -85,7 +85,7 @@ def parse_topic(spec: str) -> tuple[str, str]:
 def parser() -> argparse.ArgumentParser:
     """The command-line options of the recorder."""
     p = argparse.ArgumentParser(
-        prog="python -m nnilqr.ros2.bag",
+        prog="nnilqr ros2 record",
         description="Record ROS 2 topics to an MCAP bag with rosbags; Ctrl-C (SIGINT) or "
         "SIGTERM finalises it. With --ros-args -p use_sim_time:=true messages are stamped on "
         "/clock (those before its first message held for it, up to 5 s).",

@@ -124,7 +124,7 @@ from nnilqr.ros2.core import (
 def parser() -> argparse.ArgumentParser:
     """The command-line options of the node (ROS arguments follow ``--ros-args``)."""
     p = argparse.ArgumentParser(
-        prog="python -m nnilqr.ros2.control",
+        prog="nnilqr ros2 control",
         description="nnilqr MPC as a ROS 2 node: /odom (+ /fix) in, commands and /diagnostics "
         "out. Topic names, QoS and watchdog settings are ROS parameters "
         "(--ros-args -p odom_topic:=/my/odom ...).",

@@ -48,7 +48,7 @@ from nnilqr.ros2.core import DEFAULT_ORIGIN, vehicle_def, yaw_to_quaternion
 def parser() -> argparse.ArgumentParser:
     """The command-line options of the node (ROS arguments follow ``--ros-args``)."""
     p = argparse.ArgumentParser(
-        prog="python -m nnilqr.ros2.sim",
+        prog="nnilqr ros2 sim",
         description="nnilqr plant as a ROS 2 node: commands in, /odom, /fix, "
         "/ground_truth/odom out at the vehicle's rate (simulated time = wall time).",
     )
