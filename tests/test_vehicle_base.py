@@ -117,9 +117,32 @@ def test_learned_model_step_refuses_a_model_of_another_rate() -> None:
     from nnilqr.vehicles.base import learned_model_step
 
     fast = SimpleNamespace(
-        state_names=("v", "w"), control_names=("v_cmd", "w_cmd"), activation="relu", dt=1 / 30
-    )
+        state_names=("v", "w"), control_names=("v_cmd", "w_cmd"), activation="relu", dt=1 / 30,
+        state_units=("m/s", "rad/s"), control_units=(),
+    )  # fmt: skip
     with pytest.raises(ValueError, match=r"toy: the model steps 0.0333333 s \(30 Hz\), the "):
         learned_model_step(fast, make_spec())
     same = SimpleNamespace(**{**vars(fast), "dt": 0.05, "weights": (), "normalizer": None})
     learned_model_step(same, make_spec())
+
+
+def test_learned_model_step_refuses_a_model_in_other_units() -> None:
+    """A model trained on km/h predicts km/h: on a vehicle in m/s it is refused, by name;
+    a model that stores no units (the paper's) is taken as the vehicle's."""
+    from types import SimpleNamespace
+
+    from nnilqr.vehicles.base import learned_model_step
+
+    base = dict(
+        state_names=("v", "w"), control_names=("v_cmd", "w_cmd"), activation="relu", dt=0.05,
+        weights=(), normalizer=None, control_units=("m/s", "rad/s"),
+    )  # fmt: skip
+    kmh = SimpleNamespace(**base, state_units=("km/h", "rad/s"))
+    with pytest.raises(ValueError, match=r"toy: the model's states are in other units than "
+                       r"the vehicle's: v in km/h \(the vehicle's: m/s\)"):  # fmt: skip
+        learned_model_step(kmh, make_spec())
+    deg = SimpleNamespace(**{**base, "control_units": ("m/s", "deg/s")}, state_units=())
+    with pytest.raises(ValueError, match=r"commands are in other units.*w_cmd in deg/s"):
+        learned_model_step(deg, make_spec())
+    learned_model_step(SimpleNamespace(**{**base, "control_units": ()}, state_units=()),
+                       make_spec())  # fmt: skip

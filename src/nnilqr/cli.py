@@ -837,7 +837,14 @@ def train(
             block_seconds=_auto_block(len(train_ds) * ds.dt, FitConfig.block_seconds),
             **_rollout_fields(rollout_steps),
         )
-        units = dict(ds.units)
+        # the vehicle's units: the log's columns were converted to them, and a model of them
+        # is checked against the vehicle it is loaded for
+        sp = vdef.spec
+        units = {
+            **dict(ds.units),
+            **dict(zip(sp.state_names, sp.state_units, strict=True)),
+            **dict(zip(sp.control_names, sp.control_units, strict=True)),
+        }
         members, summaries = fit_ensemble(
             train_ds.x,
             train_ds.u,

@@ -197,7 +197,8 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
 
     Raises:
         ValueError: the model's states or commands are not the vehicle's, or it steps at
-            another rate (a model of one step predicts nothing about another).
+            another rate (a model of one step predicts nothing about another), or its stored
+            units are not the vehicle's (a model predicts in the units it learned).
     """
     from nnilqr.dynamics import MLPStep
 
@@ -214,4 +215,19 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
             f"{spec.name}: the model steps {model.dt:g} s ({1 / model.dt:g} Hz), the vehicle "
             f"{spec.dt:g} s ({1 / spec.dt:g} Hz): train a model at the vehicle's rate"
         )
+    for what, have, need, names in (
+        ("states", model.state_units, spec.state_units, spec.state_names),
+        ("commands", model.control_units, spec.control_units, spec.control_names),
+    ):
+        odd = [
+            f"{n} in {a} (the vehicle's: {b})"
+            for n, a, b in zip(names, have, need, strict=False)
+            if a and a != b
+        ]
+        if have and odd:
+            raise ValueError(
+                f"{spec.name}: the model's {what} are in other units than the vehicle's: "
+                f"{', '.join(odd)}; a model predicts in the units it was trained in: train it "
+                f"on logs in the vehicle's units (a vehicle file's [log] converts them)"
+            )
     return MLPStep(model.activation), (model.weights, model.normalizer)
