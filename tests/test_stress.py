@@ -219,6 +219,28 @@ def test_cli_help_list_and_bad_model() -> None:
     assert r.exit_code == 2
 
 
+def test_a_vehicle_file_is_stressed_on_the_track_it_is_given(tmp_path) -> None:
+    """A user's vehicle has no built-in track: the error says how to name one, and --track
+    takes the vehicle's name or the --vehicle text as its key."""
+    from nnilqr import vehicles
+
+    runner = CliRunner()
+    rc = str(vehicles.EXAMPLES_DIR / "rc_car.toml")
+    base = ["stress", "--vehicle", rc, "--controllers", "pure-pursuit", "--scenarios",
+            "nominal-rtk", "--seeds", "2", "--jobs", "1"]  # fmt: skip
+    r = runner.invoke(app, [*base, "--out", str(tmp_path / "a")])
+    assert r.exit_code == 2 and f"--track {rc}=PATH.csv" in " ".join(r.output.split())
+    path = tmp_path / "loop.csv"
+    th = np.linspace(0.0, 2 * np.pi, 120)
+    path.write_text(
+        "x,y,v\n" + "".join(f"{9 * math.cos(t):.3f},{6 * math.sin(t):.3f},1.5\n" for t in th)
+    )
+    r = runner.invoke(app, [*base, "--track", f"rc_car={path}", "--out", str(tmp_path / "b")])
+    assert r.exit_code == 0, r.output
+    runs = json.loads((tmp_path / "b" / "stress.json").read_text())["runs"]
+    assert len(runs) == 2 and all(x["completed"] and x["vehicle"] == rc for x in runs)
+
+
 def _tuned_dir(tmp_path):
     from nnilqr import tune
 

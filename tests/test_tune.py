@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -393,3 +395,18 @@ def test_start_is_the_second_trial_and_a_bad_start_is_refused(tmp_path) -> None:
         app, ["tune", "--vehicle", "warthog", "--controller", "lqr", "--start", str(start)]
     )
     assert out.exit_code != 0 and "pure-pursuit.toml" in out.output
+
+
+def test_a_vehicle_file_without_tracks_is_told_to_name_them(tmp_path) -> None:
+    """A user's vehicle has no built-in tracks: the error says how to name theirs."""
+    rc = str(vehicles.EXAMPLES_DIR / "rc_car.toml")
+    with pytest.raises(ValueError, match=r"no built-in tuning tracks: name them with --train"):
+        tune.TuneConfig(rc, "pure-pursuit")
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    for path, r in ((a, 6.0), (b, 8.0)):
+        th = np.linspace(0.0, 2 * np.pi, 100)
+        path.write_text(
+            "x,y,v\n" + "".join(f"{r * math.cos(t):.3f},{r * math.sin(t):.3f},1.5\n" for t in th)
+        )
+    cfg = tune.TuneConfig(rc, "pure-pursuit", train_tracks=(str(a),), eval_tracks=(str(b),))
+    assert cfg.train_tracks == (str(a),) and cfg.eval_tracks == (str(b),)

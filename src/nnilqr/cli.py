@@ -2079,6 +2079,20 @@ def _pairs(items: Sequence[str], option: str, what: str, name: str = "VEHICLE") 
     return out
 
 
+def _for_vehicles(pairs: dict[str, str], chosen: Sequence[str]) -> dict[str, str]:
+    """``pairs`` keyed as the ``--vehicle`` options are: a key that is a chosen vehicle's name
+    (``rc_car`` for ``--vehicle vehicles/rc_car.toml``) becomes that option's text."""
+    from nnilqr import vehicles
+
+    by_name: dict[str, str] = {}
+    for v in chosen:
+        try:
+            by_name.setdefault(vehicles.get(v).name, v)
+        except (KeyError, ValueError, FileNotFoundError):
+            continue  # the config names the bad vehicle itself
+    return {(k if k in chosen else by_name.get(k, k)): val for k, val in pairs.items()}
+
+
 @app.command(name="stress")
 def stress_cmd(
     out: Annotated[
@@ -2119,8 +2133,9 @@ def stress_cmd(
         list[str] | None,
         typer.Option(
             "--track",
-            help="VEHICLE=TRACK, the track VEHICLE is stressed on (repeat; default "
-            "gem-combination, warthog-combination).",
+            help="VEHICLE=TRACK, the track VEHICLE is stressed on: a track name or a "
+            "reference CSV (x, y, v); VEHICLE is its name or the --vehicle text (repeat; "
+            "default gem-combination, warthog-combination; a vehicle file needs one).",
         ),
     ] = None,
     seeds: Annotated[
@@ -2180,10 +2195,13 @@ def stress_cmd(
             kw["scenarios"] = names
         if (names := _split(controllers)) is not None:
             kw["controllers"] = names
+        chosen = tuple(vehicles) if vehicles else stress.StressConfig.vehicles
         if models:
-            kw["models"] = {v: Path(p) for v, p in _pairs(models, "--model", "PATH.npz").items()}
+            pairs = _for_vehicles(_pairs(models, "--model", "PATH.npz"), chosen)
+            kw["models"] = {v: Path(p) for v, p in pairs.items()}
         if track:
-            kw["tracks"] = {**stress.DEFAULT_TRACKS, **_pairs(track, "--track", "TRACK")}
+            pairs = _for_vehicles(_pairs(track, "--track", "TRACK"), chosen)
+            kw["tracks"] = {**stress.DEFAULT_TRACKS, **pairs}
         if seeds is not None:
             kw["seeds"] = seeds
         if jobs is not None:

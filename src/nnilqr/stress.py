@@ -284,7 +284,10 @@ class StressConfig:
         for v in self.vehicles:
             vehicles.get(v)
             if not self.short and v not in self.tracks:
-                raise ValueError(f"StressConfig.tracks: no track for vehicle {v!r}")
+                raise ValueError(
+                    f"no track to stress {v!r} on: name one with --track {v}=PATH.csv (a "
+                    f"reference CSV with x, y and v columns; StressConfig.tracks)"
+                )
         if not self.scenarios:
             raise ValueError("StressConfig.scenarios must name at least one scenario")
         for s in self.scenarios:

@@ -190,7 +190,11 @@ class TuneConfig:
         train = tuple(self.train_tracks) or train
         evl = tuple(self.eval_tracks) or evl
         if not train or not evl:
-            raise ValueError(f"TuneConfig: name training and evaluation tracks for {vdef.name}")
+            raise ValueError(
+                f"the {vdef.name} has no built-in tuning tracks: name them with --train and "
+                f"--eval (TuneConfig.train_tracks / eval_tracks), disjoint, each a track name "
+                f"or a reference CSV (x, y, v), e.g. --train loop.csv --eval figure8.csv"
+            )
         both = sorted(set(train) & set(evl))
         if both:
             raise ValueError(f"TuneConfig: tracks {both} are both training and evaluation tracks")
