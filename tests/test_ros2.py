@@ -867,6 +867,82 @@ def test_live_sim_and_control_over_ros2(tmp_path: Path, request: pytest.FixtureR
     assert np.all(np.isfinite(log.channels["v_cmd"]))
 
 
+RUN_CAR_S = 12.0  # wall (= simulated) seconds of the vehicle file's run
+
+
+@pytest.mark.live
+@needs_ros
+def test_live_a_vehicle_file_with_pedals_and_steering_over_ros2(tmp_path: Path) -> None:
+    """A car defined by a file alone (the example RC car: throttle, brake and a steering-rate
+    command, a steering report) runs through the sim, control and recorder nodes on the
+    topics its definition gives; the recording trains a model without a --map."""
+    from typer.testing import CliRunner
+
+    from nnilqr import dynamics, experiments, vehicles
+    from nnilqr.cli import app
+    from nnilqr.reference import Reference
+    from nnilqr.ros2.topics import vehicle_topics
+
+    rc = str(vehicles.EXAMPLES_DIR / "rc_car.toml")
+    vdef = vehicles.get(rc)
+    topics = vehicle_topics(vdef)
+    ref_csv = _reference_csv(tmp_path / "ref.csv")
+    env = _ros_env(tmp_path)
+    bag_dir = tmp_path / "run_bag"
+    logs = {n: tmp_path / f"{n}.log" for n in ("control", "sim", "bag")}
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        procs["bag"] = _start(
+            ["nnilqr.ros2.bag", "--vehicle", rc, "--out", str(bag_dir)], logs["bag"], env
+        )
+        procs["sim"] = _start(
+            ["nnilqr.ros2.sim", "--vehicle", rc, "--reference", str(ref_csv)], logs["sim"], env
+        )
+        model, _, _ = experiments.train_on_simulated_driving(rc, 1.5, 3, 10, progress=False)
+        model_path = dynamics.save(model, tmp_path / "rc.npz")
+        procs["control"] = _start(
+            ["nnilqr.ros2.control", "--vehicle", rc, "--model", str(model_path),
+             "--reference", str(ref_csv), "--fix", "--horizon", "30", "--window-points", "64"],
+            logs["control"],
+            env,
+        )  # fmt: skip
+        for name in ("bag", "sim", "control"):
+            _wait_for(procs[name], logs[name], "ready", 150)
+        time.sleep(RUN_CAR_S)
+        assert procs["control"].poll() is None, logs["control"].read_text()[-3000:]
+    finally:
+        for name in ("sim", "control", "bag"):
+            if name in procs:
+                _stop(procs[name])
+    assert procs["bag"].returncode == 0, logs["bag"].read_text()[-3000:]
+    msgs = _read_bag(bag_dir)
+    spec = vdef.spec
+    for k, c in enumerate(topics.commands):  # every command on its own topic, finite, in bounds
+        vals = np.array([m.data for _, m in msgs[c.default]])
+        assert len(vals) > 0.9 * RUN_CAR_S / spec.dt, f"{c.default}: {len(vals)} messages"
+        assert np.all(np.isfinite(vals))
+        assert np.all((vals >= spec.lower_array[k]) & (vals <= spec.upper_array[k])), c.name
+    for _, topic in topics.steering.values():
+        assert len(msgs[topic]) > 0.9 * RUN_CAR_S / spec.dt, f"no steering report on {topic}"
+    ref = Reference.from_xy(*np.loadtxt(ref_csv, delimiter=",", skiprows=1).T)
+    s_prev, s_end, cte = None, 0.0, []
+    for _, m in msgs["/ground_truth/odom"]:
+        p = m.pose.pose
+        yaw = quaternion_to_yaw(p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)
+        pr = ref.project(p.position.x, p.position.y, yaw, s_prev=s_prev, window=10.0)
+        s_prev = float(pr.s)
+        s_end = max(s_end, s_prev)
+        cte.append(float(pr.cross_track))
+    assert s_end > 0.3 * SPEED * RUN_CAR_S, f"the car only reached s = {s_end:.1f} m"
+    assert np.max(np.abs(cte)) < 1.5, f"max |cross-track| {np.max(np.abs(cte)):.2f} m"
+    res = CliRunner().invoke(
+        app, ["train", "--vehicle", rc, "--data", str(bag_dir), "--epochs", "1", "--quiet",
+              "--out", str(tmp_path / "from_bag.npz")]
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    print(f"rc car: s_end {s_end:.1f} m, max |cte| {np.max(np.abs(cte)):.2f} m")
+
+
 RUN_SIM_S = 8.0  # simulated seconds of tracking on /clock
 
 

@@ -292,8 +292,10 @@ def _layout(
     1. ``--format`` named (not ``auto``): that format; the vehicle's ``[log]`` map, timing and
        unit scales only when it is generic (csv, parquet); the flags always.
     2. a log nnilqr wrote (an nnilqr Parquet file: ``collect``, ``track``): read as such (its
-       channels are named inside); a ROS 2 bag unless the vehicle's format is another named
-       layout: as a bag (``--map`` names its topics).
+       channels are named inside); a ROS 2 bag, unless the vehicle's ``[log]`` names its
+       topics (``format = "ros-bag"``): as a bag, its channels on the vehicle's default
+       topics (``nnilqr.ros2.topics``: what ``nnilqr ros2 record --vehicle`` records),
+       ``--map`` naming others.
     3. the vehicle's ``[log]`` format (not ``auto``): it, with its map, timing and scales,
        updated by the flags.
     4. ``--map``, ``--time`` or ``--row-dt`` given: a generic CSV/Parquet log (as the file's
@@ -337,6 +339,14 @@ def _layout(
     v_time = timing(vdef.log_time, vdef.log_row_dt, "[log] time") if vdef is not None else {}
     v_scale = dict(vdef.log_scale) if vdef is not None else {}
     v_fmt = vdef.log_format if vdef is not None else "auto"
+    bag_map: dict[str, str] = {}  # a bag recorded on the vehicle's default ROS 2 topics
+    if vdef is not None:
+        from nnilqr.ros2.topics import vehicle_topics
+
+        try:
+            bag_map = vehicle_topics(vdef).bag_mapping()
+        except ValueError:  # a state no ROS 2 topic measures: its bag needs --map
+            pass
 
     def generic(name: str, with_vehicle: bool) -> tuple[str, dict[str, str] | None, dict]:
         mp = {**(v_map if with_vehicle else {}), **flags}
@@ -376,8 +386,8 @@ def _layout(
                     soft_wrap=True,
                 )
             return found, None, {}
-        if found == "ros-bag" and v_fmt in ("auto", "csv", "parquet"):  # no table: its topics
-            return named(found)
+        if found == "ros-bag" and v_fmt != "ros-bag":  # a bag: on the vehicle's topics
+            return found, ({**bag_map, **flags} or None), dict(own_time)
         if v_fmt != "auto":
             return named(v_fmt, path)
         if given or (found is None and v_map):  # (a bag was read as a bag above)
@@ -550,18 +560,23 @@ def _data_labels(
 
 
 def _file_hashes(paths: Sequence[Path], labels: Sequence[str]) -> list[dict[str, Any]]:
-    """Provenance of each data file: path, session label, size and sha256."""
+    """Provenance of each data file: path, session label, size and sha256. A folder (a ROS 2
+    bag: metadata.yaml and its storage files) is hashed over its files in name order, each
+    file's path within it and then its bytes; its size is theirs together."""
     import hashlib
 
     out = []
     for p, lab in zip(paths, labels, strict=True):
         h = hashlib.sha256()
-        with p.open("rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        out.append(
-            {"path": str(p), "label": lab, "bytes": p.stat().st_size, "sha256": h.hexdigest()}
-        )
+        files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+        for f in files:
+            if p.is_dir():
+                h.update(f.relative_to(p).as_posix().encode() + b"\0")
+            with f.open("rb") as fh:
+                for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                    h.update(block)
+        size = sum(f.stat().st_size for f in files)
+        out.append({"path": str(p), "label": lab, "bytes": size, "sha256": h.hexdigest()})
     return out
 
 

@@ -7,8 +7,10 @@ arrive, stamped with the receive time on the node's clock (wall time, or ``/cloc
 ``use_sim_time:=true``), into a rosbag2 folder (``metadata.yaml`` plus
 one ``.mcap`` file) through :class:`rosbags.rosbag2.Writer`; the message definitions come from
 rosbags' Kilted typestore. ``nnilqr.logs.read_log(DIR, format="ros-bag")`` reads it back into a
-``Log`` (odometry -> ``v, w, x, y, heading``, ``/cmd_vel`` -> ``v_cmd, w_cmd``; GEM command
-topics through ``mapping``, see :data:`GEM_MAPPING`), so a recording trains a model unchanged.
+``Log`` (odometry -> ``v, w, x, y, heading``, ``/cmd_vel`` -> ``v_cmd, w_cmd``; every other
+channel of the vehicle through ``mapping``, :meth:`nnilqr.ros2.topics.VehicleTopics.bag_mapping`,
+which ``nnilqr train --vehicle V`` applies itself), so a recording trains a model unchanged.
+``--vehicle`` records the vehicle's topics (:meth:`~nnilqr.ros2.topics.VehicleTopics.record`).
 
 With ``twist_stamped:=true`` (the control and sim nodes' parameter of that name) the twist
 topics are recorded as ``geometry_msgs/TwistStamped``.
@@ -34,43 +36,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-#: topics recorded with ``--vehicle``, by the vehicle's command interface
-#: (``VehicleDef.command_interface``): name -> message type
-INTERFACE_TOPICS: dict[str, dict[str, str]] = {
-    "twist": {
-        "/odom": "nav_msgs/msg/Odometry",
-        "/ground_truth/odom": "nav_msgs/msg/Odometry",
-        "/fix": "sensor_msgs/msg/NavSatFix",
-        "/cmd_vel": "geometry_msgs/msg/Twist",
-        "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-    },
-    "pedals-steer-rate": {
-        "/odom": "nav_msgs/msg/Odometry",
-        "/ground_truth/odom": "nav_msgs/msg/Odometry",
-        "/fix": "sensor_msgs/msg/NavSatFix",
-        "/steering_angle": "std_msgs/msg/Float64",
-        "/steering_rate": "std_msgs/msg/Float64",
-        "/nnilqr/accel_cmd": "std_msgs/msg/Float64",
-        "/nnilqr/brake_cmd": "std_msgs/msg/Float64",
-        "/nnilqr/steer_rate_cmd": "std_msgs/msg/Float64",
-        "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-    },
-}
-
 #: s: on simulated time, how long messages are held for the first ``/clock`` (module docstring)
 HOLD_S = 5.0
 
 #: the message type of the twist topics with ``twist_stamped:=true``
 TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
-
-#: ``mapping`` for ``read_log(..., format="ros-bag")`` of a GEM recording (Float64 topics)
-GEM_MAPPING: dict[str, str] = {
-    "steer": "/steering_angle",
-    "steer_rate": "/steering_rate",
-    "throttle": "/nnilqr/accel_cmd",
-    "brake": "/nnilqr/brake_cmd",
-    "steer_rate_cmd": "/nnilqr/steer_rate_cmd",
-}
 
 
 def parse_topic(spec: str) -> tuple[str, str]:
@@ -113,11 +83,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     topics: dict[str, str] = {}
     if args.vehicle:
         from nnilqr import vehicles
+        from nnilqr.ros2.topics import vehicle_topics
 
-        interface = vehicles.get(args.vehicle).command_interface
-        if interface not in INTERFACE_TOPICS:
-            parser().error(f"no topic set for {interface!r} commands: give --topic")
-        topics = dict(INTERFACE_TOPICS[interface])
+        try:
+            topics = vehicle_topics(vehicles.get(args.vehicle)).record()
+        except (KeyError, ValueError, FileNotFoundError) as err:
+            parser().error(f"--vehicle {args.vehicle}: {err}")
     topics.update(parse_topic(s) for s in args.topic)
     if not topics:
         parser().error("give --vehicle or at least one --topic")

@@ -38,12 +38,15 @@ Subscriptions:
 
 - ``odom_topic`` (``/odom``, ``nav_msgs/Odometry``): pose (x, y, yaw of the quaternion, in the
   reference's local frame) and twist (``twist.linear.x`` the speed, ``twist.angular.z`` the yaw
-  rate);
+  rate, ``twist.linear.y`` the lateral speed of a model with a ``vy`` state);
 - ``fix_topic`` (``/fix``, ``sensor_msgs/NavSatFix``) when ``estimator:=fix`` (or ``--fix``);
-- pedals and steering only: ``steer_topic`` (``/steering_angle``) and ``steer_rate_topic``
-  (``/steering_rate``), ``std_msgs/Float64``, the road-wheel angle (rad, left positive) and its rate
-  (rad/s). With PACMod 3 these come from ``/pacmod/steering_rpt`` (``output``, a steering-WHEEL
-  angle: divide by the steering ratio).
+- a steered car (``steer_rate`` among its states: the GEM) only: ``steer_topic``
+  (``/steering_angle``) and ``steer_rate_topic`` (``/steering_rate``), ``std_msgs/Float64``, the
+  road-wheel angle (rad, left positive) and its rate (rad/s). With PACMod 3 these come from
+  ``/pacmod/steering_rpt`` (``output``, a steering-WHEEL angle: divide by the steering ratio).
+
+Every topic follows from the vehicle's definition (:mod:`nnilqr.ros2.topics`), so a vehicle
+file runs here as the built-in vehicles do.
 
 Publications:
 
@@ -58,6 +61,8 @@ Publications:
   ``/pacmod/brake_cmd`` (``SystemCmdFloat.command``) and ``/pacmod/steering_cmd``
   (``pacmod3_msgs/SteeringCmd``: ``rotation_rate`` = |rate| x steering ratio, ``command`` = the
   wheel angle being steered toward); a relay node maps them (pacmod3_msgs is not on PyPI);
+- any other vehicle: one ``std_msgs/Float64`` topic per command, in its vehicle file's units
+  (``steer`` on ``/nnilqr/steer_cmd``, parameter ``steer_cmd_topic``; :mod:`nnilqr.ros2.topics`);
 - ``diagnostics_topic`` (``/diagnostics``, ``diagnostic_msgs/DiagnosticArray``), one status
   ``nnilqr/control`` per tick: level OK / WARN (fallback) / ERROR (safe stop), message the
   status, values ``status, safe_stop, latched, solve_ms, cross_track, odom_age,
@@ -119,6 +124,7 @@ from nnilqr.ros2.core import (
     vehicle_def,
     warm_up,
 )
+from nnilqr.ros2.topics import vehicle_topics
 
 
 def parser() -> argparse.ArgumentParser:
@@ -350,6 +356,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 quaternion_to_yaw(q.x, q.y, q.z, q.w),
                 tw.linear.x,
                 tw.angular.z,
+                tw.linear.y,
             )
 
         def on_path(msg: PathMsg) -> None:
@@ -376,7 +383,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if estimator == "fix":
             node.create_subscription(NavSatFix, param(node, "fix_topic", "/fix"), on_fix, qos)
         spec = loop.spec
-        if vdef.command_interface == "twist" and twist_stamped:
+        topics = vehicle_topics(vdef)
+        for name, (pname, default) in topics.steering.items():  # a steered car's report
+            node.create_subscription(
+                Float64,
+                param(node, pname, default),
+                (lambda m: loop.on_steering(angle=m.data))
+                if name == "steer"
+                else (lambda m: loop.on_steering(rate=m.data)),
+                qos,
+            )
+        if topics.twist and twist_stamped:
             pub = node.create_publisher(TwistStamped, param(node, "cmd_topic", "/cmd_vel"), qos)
             frame_id = str(param(node, "cmd_frame_id", "base_link"))
 
@@ -387,7 +404,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 msg.twist.linear.x, msg.twist.angular.z = float(u[0]), float(u[1])
                 pub.publish(msg)
 
-        elif vdef.command_interface == "twist":
+        elif topics.twist:
             pub = node.create_publisher(Twist, param(node, "cmd_topic", "/cmd_vel"), qos)
 
             def publish(u) -> None:
@@ -396,23 +413,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 pub.publish(msg)
 
         else:
-            node.create_subscription(
-                Float64,
-                param(node, "steer_topic", "/steering_angle"),
-                lambda m: loop.on_steering(angle=m.data),
-                qos,
-            )
-            node.create_subscription(
-                Float64,
-                param(node, "steer_rate_topic", "/steering_rate"),
-                lambda m: loop.on_steering(rate=m.data),
-                qos,
-            )
-            defaults = ("/nnilqr/accel_cmd", "/nnilqr/brake_cmd", "/nnilqr/steer_rate_cmd")
-            names = ("throttle_topic", "brake_topic", "steer_rate_cmd_topic")
             pubs = [
-                node.create_publisher(Float64, param(node, n, d), qos)
-                for n, d in zip(names, defaults, strict=True)
+                node.create_publisher(Float64, param(node, c.param, c.default), qos)
+                for c in topics.commands
             ]
 
             def publish(u) -> None:

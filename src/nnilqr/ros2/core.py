@@ -74,6 +74,7 @@ from nnilqr.coverage import Coverage
 from nnilqr.estimate import FilterConfig, PoseFilter
 from nnilqr.mpc import MPC, Controller, MPCConfig, Observation, StepRecord
 from nnilqr.reference import LocalFrame, Reference
+from nnilqr.ros2.topics import state_sources
 from nnilqr.vehicles.base import VehicleSpec, safe_stop_command, sanitize_command
 from nnilqr.vehicles.definition import VehicleDef
 
@@ -668,6 +669,7 @@ class _Odom:
     pose: NDArray[np.float64]
     v: float
     w: float
+    vy: float = math.nan
 
 
 class ControlLoop:
@@ -696,7 +698,12 @@ class ControlLoop:
         self.spec: VehicleSpec = controller.spec
         self.config = config
         self.clock = clock
-        self._steered = "steer_rate" in self.spec.state_names
+        odometry, steering = state_sources(self.spec)  # a state without a topic: ValueError
+        self._steered = "steer" in steering
+        self._sources = tuple(  # per model state: ("odom", attribute) or ("steer", index)
+            ("odom", n) if n in odometry else ("steer", 1 if n == "steer_rate" else 0)
+            for n in self.spec.state_names
+        )
         self._frame = LocalFrame(float(config.origin[0]), float(config.origin[1]))
         self._lock = threading.Lock()
         self._new_odom = threading.Event()
@@ -738,11 +745,21 @@ class ControlLoop:
         return self._plan
 
     # -- inputs ---------------------------------------------------------------------------
-    def on_odometry(self, t: float, x: float, y: float, heading: float, v: float, w: float) -> None:
-        """Odometry arrived at time ``t`` (on ``clock``): pose (m, rad), speed m/s, yaw rate.
+    def on_odometry(
+        self,
+        t: float,
+        x: float,
+        y: float,
+        heading: float,
+        v: float,
+        w: float,
+        vy: float = math.nan,
+    ) -> None:
+        """Odometry arrived at time ``t`` (on ``clock``): pose (m, rad), speed m/s, yaw rate
+        rad/s and lateral speed m/s (``twist.linear.y``; a model with a ``vy`` state needs it).
         Wakes the solver (:meth:`wait_for_odometry`)."""
         pose = np.array([x, y, heading], dtype=np.float64)
-        self._odom = _Odom(float(t), pose, float(v), float(w))
+        self._odom = _Odom(float(t), pose, float(v), float(w), float(vy))
         self._new_odom.set()
 
     def on_steering(self, angle: float | None = None, rate: float | None = None) -> None:
@@ -813,19 +830,17 @@ class ControlLoop:
             pose, t_state = est
             # the filter's lateral lever (estimate.py); a localization stack's pose: unknown, 0
             lever = self._filter.lever if self.config.estimator == "fix" else 0.0
-            if self._steered:
-                angle, rate = self._steer if self._steer is not None else (math.nan, math.nan)
-                obs = Observation(
-                    t=t_state,
-                    pose=pose,
-                    model_state=np.array([odom.v, rate]),
-                    steer=angle,
-                    lever=lever,
-                )
-            else:
-                obs = Observation(
-                    t=t_state, pose=pose, model_state=np.array([odom.v, odom.w]), lever=lever
-                )
+            steer = self._steer if self._steer is not None else (math.nan, math.nan)
+            state = np.array(
+                [getattr(odom, k) if src == "odom" else steer[k] for src, k in self._sources]
+            )
+            obs = Observation(
+                t=t_state,
+                pose=pose,
+                model_state=state,
+                steer=steer[0] if self._steered else None,
+                lever=lever,
+            )
             u, rec = self.controller.step(obs)
             rows = [np.asarray(u, dtype=np.float64).reshape(1, -1)]
             shifted = getattr(self.controller, "plan", None)  # MPC.plan: the shifted plan
@@ -991,7 +1006,7 @@ def warm_up(loop: ControlLoop, reference: Reference, steps: int = 2) -> float:
     spec = loop.spec
     for k in range(steps):
         xm = np.zeros(len(spec.state_names))
-        steer = 0.0 if "steer_rate" in spec.state_names else None
+        steer = 0.0 if loop._steered else None
         loop.controller.step(
             Observation(
                 t=k * spec.dt,

@@ -21,14 +21,16 @@ at half speed, giving the other nodes twice the wall time per step); run the oth
   (:data:`~nnilqr.ros2.core.DEFAULT_ORIGIN`);
 - ``truth_topic`` (``/ground_truth/odom``, ``nav_msgs/Odometry``): the true state, for
   evaluation only (what the honest metrics use);
-- pedals and steering: ``steer_topic`` / ``steer_rate_topic`` (``std_msgs/Float64``, measured
+- a steered car: ``steer_topic`` / ``steer_rate_topic`` (``std_msgs/Float64``, measured
   road-wheel angle and rate).
 
+The twist's ``linear.y`` carries the lateral speed of a plant that has one (else 0).
 Commands: a vehicle that takes a twist ``cmd_topic`` (``/cmd_vel``, ``geometry_msgs/Twist``,
-or ``TwistStamped`` with ``twist_stamped:=true``); pedals and steering the three
-``std_msgs/Float64`` topics of :mod:`nnilqr.ros2.control`. The plant's own watchdog: without a
-command for ``cmd_timeout`` s (0.5, simulated time) it applies the vehicle's safe command (a
-real base does the same). Non-finite or out-of-bound commands are clipped by the plant and counted.
+or ``TwistStamped`` with ``twist_stamped:=true``); any other the ``std_msgs/Float64`` topics of
+:mod:`nnilqr.ros2.control`, one per command (:mod:`nnilqr.ros2.topics`). The plant's own
+watchdog: without a command for ``cmd_timeout`` s (0.5, simulated time) it applies the
+vehicle's safe command (a real base does the same). Non-finite or out-of-bound commands are
+clipped by the plant and counted.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from nnilqr.ros2.core import DEFAULT_ORIGIN, vehicle_def, yaw_to_quaternion
+from nnilqr.ros2.topics import vehicle_topics
 
 
 def parser() -> argparse.ArgumentParser:
@@ -183,43 +186,38 @@ def main(argv: Sequence[str] | None = None) -> int:
                 cmd["u"][i] = float(val)
             cmd["t"] = clock()
 
-        if vdef.command_interface == "twist" and twist_stamped:
+        topics = vehicle_topics(vdef)
+        if topics.twist and twist_stamped:
             node.create_subscription(
                 TwistStamped,
                 param(node, "cmd_topic", "/cmd_vel"),
                 lambda m: set_cmd(None, (m.twist.linear.x, m.twist.angular.z)),
                 qos,
             )
-            steer_pubs = None
-        elif vdef.command_interface == "twist":
+        elif topics.twist:
             node.create_subscription(
                 Twist,
                 param(node, "cmd_topic", "/cmd_vel"),
                 lambda m: set_cmd(None, (m.linear.x, m.angular.z)),
                 qos,
             )
-            steer_pubs = None
         else:
-            topics = (
-                ("throttle_topic", "/nnilqr/accel_cmd"),
-                ("brake_topic", "/nnilqr/brake_cmd"),
-                ("steer_rate_cmd_topic", "/nnilqr/steer_rate_cmd"),
-            )
-            for i, (pname, default) in enumerate(topics):
+            for i, c in enumerate(topics.commands):
                 node.create_subscription(
                     Float64,
-                    param(node, pname, default),
+                    param(node, c.param, c.default),
                     lambda m, i=i: set_cmd(i, m.data),
                     qos,
                 )
-            steer_pubs = (
-                node.create_publisher(Float64, param(node, "steer_topic", "/steering_angle"), qos),
-                node.create_publisher(
-                    Float64, param(node, "steer_rate_topic", "/steering_rate"), qos
-                ),
-            )
+        steer_pubs = {  # the steering report a steered car's controller reads
+            name: node.create_publisher(Float64, param(node, pname, default), qos)
+            for name, (pname, default) in topics.steering.items()
+        }
+        vy_name = "vy" if "vy" in ix else None
 
-        def odom_msg(stamp: Any, x: float, y: float, h: float, v: float, w: float) -> Odometry:
+        def odom_msg(
+            stamp: Any, x: float, y: float, h: float, v: float, w: float, vy: float
+        ) -> Odometry:
             msg = Odometry()
             msg.header.stamp = stamp
             msg.header.frame_id = "map"
@@ -229,6 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             o = msg.pose.pose.orientation
             o.x, o.y, o.z, o.w = q
             msg.twist.twist.linear.x, msg.twist.twist.angular.z = float(v), float(w)
+            msg.twist.twist.linear.y = float(vy)
             return msg
 
         def noisy(name: str) -> float:
@@ -239,9 +238,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             x, y, h, v = (float(state[ix[n]]) for n in ("x", "y", "heading", "v"))
             w = float(state[ix[w_name]])
             h = math.atan2(math.sin(h), math.cos(h))
-            truth_pub.publish(odom_msg(stamp, x, y, h, v, w))
+            vy = float(state[ix[vy_name]]) if vy_name else 0.0
+            truth_pub.publish(odom_msg(stamp, x, y, h, v, w, vy))
             m = gps.measure(t, x, y, h, v)
-            odom_pub.publish(odom_msg(stamp, m.x, m.y, m.heading, noisy("v"), noisy(w_name)))
+            vy_meas = noisy(vy_name) if vy_name else 0.0
+            odom_pub.publish(
+                odom_msg(stamp, m.x, m.y, m.heading, noisy("v"), noisy(w_name), vy_meas)
+            )
             if m.valid and m.t_fix > sim["t_fix"]:
                 sim["t_fix"] = m.t_fix
                 lat, lon = frame.to_latlon(np.array([m.x]), np.array([m.y]))
@@ -255,9 +258,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 fix.position_covariance = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 4 * var]
                 fix.position_covariance_type = NavSatFix.COVARIANCE_TYPE_DIAGONAL_KNOWN
                 fix_pub.publish(fix)
-            if steer_pubs is not None:
-                steer_pubs[0].publish(Float64(data=noisy("steer")))
-                steer_pubs[1].publish(Float64(data=noisy("steer_rate")))
+            for name, pub in steer_pubs.items():
+                pub.publish(Float64(data=noisy(name)))
 
         def on_tick() -> None:
             nonlocal state
