@@ -487,3 +487,28 @@ def test_pedals_table_sets_idle_and_brake_start_and_is_checked(tmp_path: Path) -
         vehicles.get(bad)
     with pytest.raises(ValueError, match="has no pedals"):
         read_vehicle_file(_write(tmp_path, BASE + "\n[pedals]\nidle = 0\n"))
+
+
+def test_the_joystick_drives_a_car_with_tyres_within_its_grip_and_speed() -> None:
+    """The IAC car's simulated joystick (a race car with power for far beyond its top speed):
+    the throttle is released past 1.5x the top speed, and at speed the steering angle stays
+    within the tyres' grip, so the drive is of driving, not of a spin (it once ran away to
+    2x the top speed and the collection stopped it as diverged)."""
+    from nnilqr import collect
+    from nnilqr.vehicles.families import JOYSTICK_GRIP_SHARE, JOYSTICK_SPEED_SHARE
+
+    defn = load_vehicle(IAC)
+    plant = defn.plant()[0]
+    rec = collect.drive(plant, defn.joystick(plant), 4.0, seed=0, progress=False)
+    assert np.all(np.isfinite(rec.true))
+    names = rec.state_names
+    v = rec.true[:, names.index("v")]
+    top = defn.top_speed
+    assert v.max() > top, "the drive covers speeds beyond the references' top"
+    assert v.max() <= 1.05 * JOYSTICK_SPEED_SHARE * top
+    steer = rec.commands[:, defn.spec.control_names.index("steer")]
+    L = plant.params.cog_to_front + plant.params.cog_to_rear
+    a_lat = v**2 * np.tan(np.abs(steer)) / L
+    grip = JOYSTICK_GRIP_SHARE * 9.81 * plant.params.friction
+    assert np.all(a_lat[v > 5.0] <= grip * (1 + 1e-9))
+    assert np.any(a_lat[v > 5.0] > 0.5 * grip), "the steering still uses the grip"

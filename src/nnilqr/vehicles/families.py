@@ -482,27 +482,51 @@ def plant_values(table: Mapping[str, Any], where: str, family: Family) -> dict[s
 JOYSTICK_STEER_CHASE_S = 0.3
 
 
+#: the share of the tyres' grip a joystick driver steers up to at speed (a plant with tyres)
+JOYSTICK_GRIP_SHARE = 0.8
+#: the joystick driver's speed limit, times the vehicle's top speed
+JOYSTICK_SPEED_SHARE = 1.5
+
+
 def joystick(vehicle: Vehicle) -> Callable[[Plant], Callable[[Any, Any], Any]]:
     """``joystick(plant) -> fn(stick [2] in [-1, 1], state [p]) -> command [m]``.
 
     twist: the sticks scale to the upper bounds. Pedals: axis 0 > 0 presses the throttle to
     its upper bound, < 0 brakes (never both); axis 1 sets a steering angle ``axis 1 *
     max_steer``, commanded directly (pedals-steer) or chased by the steering rate with time
-    constant :data:`JOYSTICK_STEER_CHASE_S` (pedals-steer-rate).
+    constant :data:`JOYSTICK_STEER_CHASE_S` (pedals-steer-rate). As a driver does, the
+    throttle is released beyond :data:`JOYSTICK_SPEED_SHARE` times the vehicle's top speed
+    (the log covers some speed beyond what the references ask, never a run-away that the
+    collection would take for a diverged plant), and on a plant with tyres (its parameters
+    have a ``friction``) the angle is kept within what they hold at the speed driven:
+    ``|steer| <= atan(wheelbase * a / v^2)``, ``a`` :data:`JOYSTICK_GRIP_SHARE` of
+    ``friction * g`` (a car at 40 m/s steered 0.2 rad spins, and the log it leaves is of a
+    spin, not of driving).
     """
     spec = vehicle.spec
     lo, hi = spec.lower_array, spec.upper_array
     interface = vehicle.family.command_interface
     max_steer = vehicle.geometry.get("max_steer", 0.0)
+    wheelbase = vehicle.geometry.get("wheelbase", 0.0)
+    v_max = JOYSTICK_SPEED_SHARE * float(vehicle.top_speed)
 
     def bind(plant: Plant) -> Callable[[Any, Any], Any]:
         i_steer = plant.state_names.index("steer") if "steer" in plant.state_names else None
+        i_v = plant.state_names.index(spec.state_names[0])
+        friction = getattr(getattr(plant, "params", None), "friction", None)
+        grip = JOYSTICK_GRIP_SHARE * 9.81 * float(friction) if friction else math.inf
 
         def fn(stick: Any, state: Any) -> Any:
             a, b = (float(c) for c in np.clip(np.asarray(stick, dtype=np.float64), -1.0, 1.0))
             if interface == "twist":
                 return np.clip(np.array([a, b]) * hi, lo, hi)
-            target = b * max_steer
+            v = float(np.asarray(state)[i_v])
+            if v >= v_max:
+                a = min(a, 0.0)
+            limit = max_steer
+            if math.isfinite(grip) and wheelbase > 0 and v > 0:
+                limit = min(max_steer, math.atan(wheelbase * grip / (v * v)))
+            target = b * limit
             if interface == "pedals-steer":
                 steer = target
             else:
