@@ -870,12 +870,31 @@ def test_live_sim_and_control_over_ros2(tmp_path: Path, request: pytest.FixtureR
 RUN_CAR_S = 12.0  # wall (= simulated) seconds of the vehicle file's run
 
 
+def _arc_csv(path: Path, straight: float, radius: float, arc: float, speed: float) -> Path:
+    """A straight of ``straight`` m, then a left arc of ``arc`` m at ``radius``, at ``speed``."""
+    step = max(0.5, speed / 10.0)
+    s1 = np.arange(0.0, straight, step)
+    phi = np.arange(0.0, arc / radius, step / radius)
+    x = np.concatenate([s1, straight + radius * np.sin(phi)])
+    y = np.concatenate([np.zeros_like(s1), radius * (1.0 - np.cos(phi))])
+    rows = "".join(f"{a:.6f},{b:.6f},{speed:.3f}\n" for a, b in zip(x, y, strict=True))
+    path.write_text("x,y,v\n" + rows)
+    return path
+
+
 @pytest.mark.live
 @needs_ros
-def test_live_a_vehicle_file_with_pedals_and_steering_over_ros2(tmp_path: Path) -> None:
-    """A car defined by a file alone (the example RC car: throttle, brake and a steering-rate
-    command, a steering report) runs through the sim, control and recorder nodes on the
-    topics its definition gives; the recording trains a model without a --map."""
+@pytest.mark.parametrize(
+    ("vehicle", "speed"),
+    [("rc_car", SPEED), ("iac", 10.0)],
+    ids=["rc_car-pedals-and-steering-rate", "iac-lateral-speed-and-steering-angle"],
+)
+def test_live_a_vehicle_file_over_ros2(tmp_path: Path, vehicle: str, speed: float) -> None:
+    """A car defined by a file alone runs through the sim, control and recorder nodes on the
+    topics its definition gives: the example RC car (throttle, brake and a steering-rate
+    command, a steering report) and the IAC car (throttle, brake pressure in kPa, a steering
+    angle command; its model's lateral speed from the odometry's twist). The recording trains
+    a model without a --map."""
     from typer.testing import CliRunner
 
     from nnilqr import dynamics, experiments, vehicles
@@ -883,10 +902,13 @@ def test_live_a_vehicle_file_with_pedals_and_steering_over_ros2(tmp_path: Path) 
     from nnilqr.reference import Reference
     from nnilqr.ros2.topics import vehicle_topics
 
-    rc = str(vehicles.EXAMPLES_DIR / "rc_car.toml")
+    rc = str(vehicles.EXAMPLES_DIR / f"{vehicle}.toml")
     vdef = vehicles.get(rc)
     topics = vehicle_topics(vdef)
-    ref_csv = _reference_csv(tmp_path / "ref.csv")
+    if speed == SPEED:
+        ref_csv = _reference_csv(tmp_path / "ref.csv")
+    else:  # a car at speed: bends of 100 m radius
+        ref_csv = _arc_csv(tmp_path / "ref.csv", 60.0, 100.0, 150.0, speed)
     env = _ros_env(tmp_path)
     bag_dir = tmp_path / "run_bag"
     logs = {n: tmp_path / f"{n}.log" for n in ("control", "sim", "bag")}
@@ -933,14 +955,17 @@ def test_live_a_vehicle_file_with_pedals_and_steering_over_ros2(tmp_path: Path) 
         s_prev = float(pr.s)
         s_end = max(s_end, s_prev)
         cte.append(float(pr.cross_track))
-    assert s_end > 0.3 * SPEED * RUN_CAR_S, f"the car only reached s = {s_end:.1f} m"
+    assert s_end > 0.3 * speed * RUN_CAR_S, f"the car only reached s = {s_end:.1f} m"
     assert np.max(np.abs(cte)) < 1.5, f"max |cross-track| {np.max(np.abs(cte)):.2f} m"
     res = CliRunner().invoke(
         app, ["train", "--vehicle", rc, "--data", str(bag_dir), "--epochs", "1", "--quiet",
               "--out", str(tmp_path / "from_bag.npz")]
     )  # fmt: skip
     assert res.exit_code == 0, res.output
-    print(f"rc car: s_end {s_end:.1f} m, max |cte| {np.max(np.abs(cte)):.2f} m")
+    if "vy" in spec.state_names:  # the sim publishes the lateral speed the model needs
+        vy = np.array([m.twist.twist.linear.y for _, m in msgs["/odom"]])
+        assert np.all(np.isfinite(vy)) and np.any(vy != 0.0)
+    print(f"{vehicle}: s_end {s_end:.1f} m, max |cte| {np.max(np.abs(cte)):.2f} m")
 
 
 RUN_SIM_S = 8.0  # simulated seconds of tracking on /clock
