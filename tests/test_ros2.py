@@ -632,6 +632,35 @@ def _start(args: list[str], log: Path, env: dict[str, str]) -> subprocess.Popen:
     )
 
 
+def _start_recorder_and_sim(
+    vehicle: str,
+    ref_csv: Path,
+    bag_dir: Path,
+    logs: dict[str, Path],
+    env: dict[str, str],
+    procs: dict[str, subprocess.Popen],
+) -> None:
+    """The recorder of ``vehicle``'s topics into ``bag_dir`` and its sim at ``ref_csv``'s
+    start, into ``procs`` (the caller stops them)."""
+    procs["bag"] = _start(
+        ["nnilqr.ros2.bag", "--vehicle", vehicle, "--out", str(bag_dir)], logs["bag"], env
+    )
+    procs["sim"] = _start(
+        ["nnilqr.ros2.sim", "--vehicle", vehicle, "--reference", str(ref_csv)], logs["sim"], env
+    )
+
+
+def _start_control(
+    vehicle: str, model: Path, ref_csv: Path, log: Path, env: dict[str, str]
+) -> subprocess.Popen:
+    """The control node on ``ref_csv`` with the fix filter and a short horizon."""
+    return _start(
+        ["nnilqr.ros2.control", "--vehicle", vehicle, "--model", str(model),
+         "--reference", str(ref_csv), "--fix", "--horizon", "30", "--window-points", "64"],
+        log, env,
+    )  # fmt: skip
+
+
 def _path_publisher(tmp_path: Path, env: dict[str, str], period: float) -> subprocess.Popen:
     """The path node publishing the test reference on ``/plan`` every ``period`` s."""
     return _start(
@@ -779,23 +808,11 @@ def test_live_sim_and_control_over_ros2(tmp_path: Path, request: pytest.FixtureR
         # recorder and sim start first and the model trains while they come up; the sim idles
         # (its own command timeout holds it at rest) while the controller compiles; the run is
         # timed from the controller's first tracking tick
-        procs["bag"] = _start(
-            ["nnilqr.ros2.bag", "--vehicle", "warthog", "--out", str(bag_dir)], logs["bag"], env
-        )
-        procs["sim"] = _start(
-            ["nnilqr.ros2.sim", "--vehicle", "warthog", "--reference", str(ref_csv)],
-            logs["sim"],
-            env,
-        )
+        _start_recorder_and_sim("warthog", ref_csv, bag_dir, logs, env, procs)
         t_train = time.monotonic()
         model = request.getfixturevalue("warthog_model")
         t_train = time.monotonic() - t_train
-        procs["control"] = _start(
-            ["nnilqr.ros2.control", "--vehicle", "warthog", "--model", str(model),
-             "--reference", str(ref_csv), "--fix", "--horizon", "30", "--window-points", "64"],
-            logs["control"],
-            env,
-        )  # fmt: skip
+        procs["control"] = _start_control("warthog", model, ref_csv, logs["control"], env)
         for name in ("bag", "sim", "control"):
             _wait_for(procs[name], logs[name], "ready", 150)
         time.sleep(RUN_S)
@@ -914,20 +931,10 @@ def test_live_a_vehicle_file_over_ros2(tmp_path: Path, vehicle: str, speed: floa
     logs = {n: tmp_path / f"{n}.log" for n in ("control", "sim", "bag")}
     procs: dict[str, subprocess.Popen] = {}
     try:
-        procs["bag"] = _start(
-            ["nnilqr.ros2.bag", "--vehicle", rc, "--out", str(bag_dir)], logs["bag"], env
-        )
-        procs["sim"] = _start(
-            ["nnilqr.ros2.sim", "--vehicle", rc, "--reference", str(ref_csv)], logs["sim"], env
-        )
+        _start_recorder_and_sim(rc, ref_csv, bag_dir, logs, env, procs)
         model, _, _ = experiments.train_on_simulated_driving(rc, 1.5, 3, 10, progress=False)
         model_path = dynamics.save(model, tmp_path / "rc.npz")
-        procs["control"] = _start(
-            ["nnilqr.ros2.control", "--vehicle", rc, "--model", str(model_path),
-             "--reference", str(ref_csv), "--fix", "--horizon", "30", "--window-points", "64"],
-            logs["control"],
-            env,
-        )  # fmt: skip
+        procs["control"] = _start_control(rc, model_path, ref_csv, logs["control"], env)
         for name in ("bag", "sim", "control"):
             _wait_for(procs[name], logs[name], "ready", 150)
         time.sleep(RUN_CAR_S)
