@@ -181,3 +181,16 @@ def test_a_bag_on_the_vehicles_topics_trains_without_a_map(tmp_path: Path, vehic
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     assert out.exists()
+
+
+def test_the_topics_command_lists_a_vehicles_topics_with_units_and_parameters() -> None:
+    res = CliRunner().invoke(app, ["ros2", "topics", "--vehicle", IAC])
+    assert res.exit_code == 0, res.output
+    rows = [" ".join(line.split()) for line in res.output.splitlines()]
+    assert any("/nnilqr/brake_pressure_cmd" in r and "kPa" in r and "brake_pressure_cmd_topic" in r
+               for r in rows)  # fmt: skip
+    assert any("vy (twist.twist.linear.y)" in r for r in rows)
+    res = CliRunner().invoke(app, ["ros2", "topics", "--vehicle", "warthog"])
+    assert res.exit_code == 0 and "/cmd_vel" in res.output and "/steering" not in res.output
+    res = CliRunner().invoke(app, ["ros2", "topics", "--vehicle", "no_such_car"])
+    assert res.exit_code == 2

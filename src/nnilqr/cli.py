@@ -64,7 +64,8 @@ ros2_app = typer.Typer(
     rich_markup_mode=None,
     help=(
         "The live ROS 2 nodes (control, sim, record). They run in the ROS 2 environment "
-        "(.venv-ros2, `make ros2-env`); pass `--help` after the node name for its options."
+        "(.venv-ros2, `make ros2-env`); pass `--help` after the node name for its options. "
+        "`topics --vehicle V` lists the topics V runs on (no ROS needed)."
     ),
     no_args_is_help=True,
 )
@@ -2442,6 +2443,53 @@ def _ros_command(node: str) -> None:
 
 for _node in _ROS_NODES:
     _ros_command(_node)
+
+
+@ros2_app.command("topics")
+def ros2_topics(vehicle: VehicleOpt) -> None:
+    """List the ROS 2 topics a vehicle runs on: what the control node subscribes to (the
+    odometry fields and steering reports the model's states come from) and publishes (the
+    commands, with units and the ROS parameter that renames each), as the sim node mirrors them
+    and `nnilqr ros2 record --vehicle` records them. Needs no ROS.
+
+    Example:
+
+        \b
+        nnilqr ros2 topics --vehicle vehicles/iac.toml
+    """
+    from rich.table import Table
+
+    with _user_errors():
+        from nnilqr.ros2.topics import vehicle_topics
+
+        vdef = _vehicle(vehicle)
+        topics = vehicle_topics(vdef)
+    spec = vdef.spec
+    units = dict(zip(spec.state_names, spec.state_units, strict=True))
+    tab = Table(title=f"ROS 2 topics of the {vdef.name}")
+    for col in ("direction", "topic", "message", "carries", "unit", "parameter"):
+        tab.add_column(col)
+    tab.add_row("in", "/odom", "nav_msgs/Odometry", "pose (x, y, yaw)", "m, rad", "odom_topic")
+    for name, field_ in topics.odometry.items():
+        tab.add_row("in", "/odom", "nav_msgs/Odometry", f"{name} ({field_})", units[name], "")
+    for name, (param, topic) in topics.steering.items():
+        unit = "rad" if name == "steer" else "rad/s"
+        tab.add_row("in", topic, "std_msgs/Float64", name, unit, param)
+    tab.add_row("in", "/fix", "sensor_msgs/NavSatFix", "GNSS fix (with --fix)", "deg", "fix_topic")
+    if topics.twist:
+        names = ", ".join(spec.control_names)
+        tab.add_row(
+            "out", "/cmd_vel", "geometry_msgs/Twist", f"{names} (linear.x, angular.z)",
+            ", ".join(spec.control_units), "cmd_topic",
+        )  # fmt: skip
+    for c in topics.commands:
+        tab.add_row("out", c.default, "std_msgs/Float64", c.name, c.unit, c.param)
+    tab.add_row(
+        "out", "/diagnostics", "diagnostic_msgs/DiagnosticArray", "status, solve time, ...",
+        "", "diagnostics_topic",
+    )  # fmt: skip
+    _console().print(tab)
+
 
 if __name__ == "__main__":  # pragma: no cover
     app()
