@@ -687,4 +687,5 @@ def test_a_log_collected_with_another_vehicle_is_named(tmp_path: Path) -> None:
     )  # fmt: skip
     flat = " ".join(res.output.split())
     assert res.exit_code == 0, res.output
-    assert "a log nnilqr wrote names its channels" in flat and "not applied" in flat
+    assert flat.count("a log nnilqr wrote names its channels") == 1, "once per file"
+    assert "not applied" in flat

@@ -159,8 +159,6 @@ def main(
     ),
 ) -> None:
     """nnilqr: neural-network dynamics + iLQR tracking for wheeled vehicles."""
-    import warnings
-
     warnings.showwarning = _warning_line
 
 
@@ -361,7 +359,12 @@ def _layout(
             return generic(_generic_kind(path) if path is not None else name, True)
         return name, (flags or None), dict(own_time)
 
+    chosen: dict[Path, tuple[str, dict[str, str] | None, dict[str, Any]]] = {}
+
     def resolve(path: Path) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
+        # each file once: reading it and recording its layout in the provenance ask twice
+        if path in chosen:
+            return chosen[path]
         name, mp, opts = pick(path)
         if name in ("csv", "parquet") and not ({"time", "row_dt"} & set(opts)):
             raise LogError(
@@ -369,7 +372,8 @@ def _layout(
                 f"column) or --row-dt SECONDS (its rows' spacing), or time / row_dt in the "
                 f"vehicle file's [log] table"
             )
-        return name, mp, opts
+        chosen[path] = (name, mp, opts)
+        return chosen[path]
 
     def pick(path: Path) -> tuple[str, dict[str, str] | None, dict[str, Any]]:
         if fmt != "auto":
