@@ -224,7 +224,7 @@ def learned_model_step(model: Any, spec: VehicleSpec) -> tuple[Any, Any]:
             for n, a, b in zip(names, have, need, strict=False)
             if a and a != b
         ]
-        if have and odd:
+        if odd:
             raise ValueError(
                 f"{spec.name}: the model's {what} are in other units than the vehicle's: "
                 f"{', '.join(odd)}; a model predicts in the units it was trained in: train it "
